@@ -1,0 +1,31 @@
+"""anomalynav: learn safe terrain from a legged robot's footsteps; flag the rest as anomalous.
+
+Public API (imported lazily so that the CLI starts fast)::
+
+    from anomalynav import Detector, PatchSet, load_anna, ModalitySet
+"""
+
+from __future__ import annotations
+
+import importlib
+from typing import Any
+
+__version__ = "0.1.0"
+
+_EXPORTS = {
+    "Detector": "anomalynav.detector",
+    "PatchSet": "anomalynav.data.patchset",
+    "load_anna": "anomalynav.data.anna",
+    "write_anna": "anomalynav.data.anna",
+    "ModalitySet": "anomalynav.modalities",
+    "InputError": "anomalynav.errors",
+    "evaluate_scores": "anomalynav.metrics",
+}
+
+__all__ = ["__version__", *_EXPORTS]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module 'anomalynav' has no attribute {name!r}")

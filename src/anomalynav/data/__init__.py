@@ -1,0 +1,1 @@
+"""On-disk formats: ANNA patch folders (and, later, sorties and ROS bags)."""
