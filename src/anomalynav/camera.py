@@ -17,11 +17,27 @@ def intrinsics(fx: float, fy: float, cx: float, cy: float) -> np.ndarray:
     return np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
 
 
+def ray_axes(K: np.ndarray, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
+    """Normalised image coordinates of the pixel grid, separably.
+
+    Returns ``(x, y)``: (W,) float64 ``(u - cx) / fx`` per column and (H,) float64
+    ``(v - cy) / fy`` per row, so that the ray of pixel (v, u) is ``[x[u], y[v], 1]``
+    (optical frame, z component 1; pixel centres at integer coordinates). Assumes K has no
+    skew, as ``intrinsics`` builds it.
+    """
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+    x = (np.arange(width, dtype=np.float64) - cx) / fx
+    y = (np.arange(height, dtype=np.float64) - cy) / fy
+    return x, y
+
+
 def pixel_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
     """(H, W, 3) float64 rays q = K^-1 [u, v, 1] per pixel centre (z component 1)."""
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    return np.stack([(u - cx) / fx, (v - cy) / fy, np.ones_like(u)], axis=-1)
+    x, y = ray_axes(K, height, width)
+    out = np.ones((height, width, 3), dtype=np.float64)
+    out[..., 0] = x[None, :]
+    out[..., 1] = y[:, None]
+    return out
 
 
 def back_project(depth: np.ndarray, K: np.ndarray) -> np.ndarray:

@@ -9,8 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
+import numba
 import numpy as np
 
+from anomalynav.camera import ray_axes
 from anomalynav.errors import InputError
 
 #: Modalities in canonical stack order, with their channel counts.
@@ -68,6 +71,7 @@ class ModalitySet:
 
 def _horz_vert(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Split (..., 3) gravity-frame vectors into horizontal norm and vertical component."""
+    v = np.asarray(v, dtype=np.float32)
     return np.hypot(v[..., 0], v[..., 1]), v[..., 2]
 
 
@@ -83,27 +87,345 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
         normals: (..., H, W, 3) float32 gravity-aligned unit normals towards the camera.
     Returns:
         (..., C, H, W) float32, channels in canonical order; only the raw arrays the
-        modality set needs are required.
+        modality set needs are required. Non-finite values become 0.
     """
     ms = ModalitySet.parse(modalities)
-    chans: list[np.ndarray] = []
     needed = {"RGB": rgb, "D": depth, "G": points, "N": normals, "A": normals}
     for m in ms.names:
         if needed[m] is None:
             raise ValueError(f"modality {m} needs its raw array")
+    base = np.shape(needed[ms.names[0]])
+    lead_hw = base if ms.names[0] == "D" else base[:-1]
+    out = np.empty((*lead_hw[:-2], ms.n_channels, *lead_hw[-2:]), dtype=np.float32)
+    k = 0
     for m in ms.names:
         if m == "RGB":
-            chans.extend(np.moveaxis(np.asarray(rgb, dtype=np.float32) / 255.0, -1, 0))
+            for c in range(3):
+                np.multiply(rgb[..., c], np.float32(1 / 255), out=out[..., k + c, :, :],
+                            dtype=np.float32)
         elif m == "D":
-            chans.append(np.asarray(depth, dtype=np.float32) / DEPTH_SCALE_M)
+            np.divide(depth, np.float32(DEPTH_SCALE_M), out=out[..., k, :, :],
+                      dtype=np.float32)
         elif m == "G":
-            horz, vert = _horz_vert(np.asarray(points, dtype=np.float32) / DEPTH_SCALE_M)
+            horz, vert = _horz_vert(points)
+            horz, vert = horz / np.float32(DEPTH_SCALE_M), vert / np.float32(DEPTH_SCALE_M)
             keep = (horz <= 1.0) & (horz >= 0.0) & (vert <= 1.0)
-            chans.extend([np.where(keep, horz, 0.0), np.where(keep, vert, 0.0)])
+            np.multiply(horz, keep, out=out[..., k, :, :])
+            np.multiply(vert, keep, out=out[..., k + 1, :, :])
         elif m == "N":
-            chans.extend(_horz_vert(np.asarray(normals, dtype=np.float32)))
+            horz, vert = _horz_vert(normals)
+            out[..., k, :, :] = horz
+            out[..., k + 1, :, :] = vert
         else:  # "A"
-            horz, vert = _horz_vert(np.asarray(normals, dtype=np.float32))
-            chans.append(np.arctan2(vert, horz) / np.pi)
-    out = np.stack(chans, axis=-3).astype(np.float32, copy=False)
-    return np.nan_to_num(out, nan=0.0, posinf=0.0, neginf=0.0)
+            horz, vert = _horz_vert(normals)
+            np.divide(np.arctan2(vert, horz), np.float32(np.pi), out=out[..., k, :, :])
+        k += CHANNELS[m]
+    if not np.isfinite(out).all():
+        np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# Geometry per frame: gravity-aligned points (G) and FALS normals (N, A)
+# --------------------------------------------------------------------------------------------
+
+#: Default FALS window (pixels, odd). FACTS.md §3: with D435 noise at 848x480, 11-21 px gives
+#: ~5-1.5 deg of normal noise at 2 m; 15 px gives ~2.8 deg.
+DEFAULT_WINDOW = 15
+#: Default depth-jump threshold: two 4-neighbours whose depths differ by more than this
+#: factor (z_far > (1 + max_jump) z_near) are taken to lie on different surfaces.
+DEFAULT_MAX_JUMP = 0.25
+#: A window whose valid pixels are nearly collinear cannot fix a plane: its (u, v) covariance
+#: determinant must reach this share of a full window's.
+_MIN_DET_SHARE = 0.05
+
+
+def _rotation(R_oc: np.ndarray) -> np.ndarray:
+    R = np.ascontiguousarray(R_oc, dtype=np.float64)
+    if R.shape != (3, 3) or not np.all(np.isfinite(R)):
+        raise ValueError(f"R_oc must be a finite 3x3 rotation, got shape {R.shape}")
+    return R
+
+
+def _depth_and_mask(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(H, W) float32 depth with invalid set to 0, and the (H, W) bool mask of valid depth."""
+    d = np.asarray(depth, dtype=np.float32)
+    if d.ndim != 2:
+        raise ValueError(f"depth must be (H, W), got shape {d.shape}")
+    with np.errstate(invalid="ignore"):
+        valid = np.isfinite(d) & (d > 0)
+    return np.where(valid, d, np.float32(0.0)), valid
+
+
+def gravity_points(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray) -> np.ndarray:
+    """Back-project z-depth and rotate it into the gravity-aligned odometry frame (ANNA depth_3d).
+
+    ``p = R_oc K^-1 [u, v, 1]^T d`` (paper eq. 4): camera-centred, rotation only.
+
+    Args:
+        depth: (H, W) float32 z-depth in metres; 0 (or NaN/inf/negative) = invalid.
+        K: 3x3 camera matrix (no skew) of the depth image.
+        R_oc: 3x3 rotation taking optical-frame vectors (x right, y down, z forward) into the
+            gravity-aligned odometry frame (z up).
+    Returns:
+        (H, W, 3) float32 points in metres, gravity frame, camera at the origin; 0 where the
+        depth is invalid. ``p[..., 2]`` is the height relative to the camera (negative below).
+    """
+    d, _ = _depth_and_mask(depth)
+    R = _rotation(R_oc)
+    x, y = ray_axes(K, *d.shape)
+    x32, y32 = x.astype(np.float32), y.astype(np.float32)
+    out = np.empty((*d.shape, 3), dtype=np.float32)
+    for k in range(3):
+        # Rotated ray R q, q = [x, y, 1], built separably; then scaled by the z-depth.
+        row = (np.float32(R[k, 1]) * y32 + np.float32(R[k, 2]))[:, None]
+        np.multiply(np.float32(R[k, 0]) * x32[None, :] + row, d, out=out[..., k])
+    return out
+
+
+def _box(a: np.ndarray, window: int, out: np.ndarray | None = None) -> np.ndarray:
+    """Un-normalised window sum, zeros outside the image (same dtype in and out)."""
+    return cv2.boxFilter(a, -1, (window, window), dst=out, normalize=False,
+                         borderType=cv2.BORDER_CONSTANT)
+
+
+def fals_normals(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
+                 window: int = DEFAULT_WINDOW, min_valid_fraction: float = 0.5,
+                 max_jump: float = DEFAULT_MAX_JUMP) -> tuple[np.ndarray, np.ndarray]:
+    """Surface normals by FALS (Badino et al., ICRA 2011) with masked box filters, O(1)/pixel.
+
+    Method. On a plane ``n~ . p = 1`` seen through rays ``q = [x, y, 1]`` (x = (u-cx)/fx,
+    y = (v-cy)/fy) the inverse depth ``w = 1/z = n~ . q`` is affine in (u, v). Per pixel we fit
+    ``w = w0 + gu (u-u0) + gv (v-v0)`` by least squares over the valid pixels of the
+    ``window x window`` neighbourhood and read off ``n~ = [fx gu, fy gv, w0 - gu (u0-cx) -
+    gv (v0-cy)]``. This is FALS's normal equation ``M n~ = b`` (M = sum m q q^T,
+    b = sum m q w) solved in centred pixel coordinates: the 2x2 (u, v) covariance of a window
+    is ~(N^2-1)/12 I, condition ~1, instead of FALS's M (~1e4 at 15 px, ~1e5 at 5 px). The
+    residual is in inverse depth, which for stereo has depth-independent noise (sigma_z ~ z^2),
+    so the unweighted fit is the right one (FALS weights by 1/|q|^2, nearly constant in a
+    window). Holes: nine masked window sums (count, u, v, uu, uv, vv, w, uw, vw), each one
+    ``cv2.boxFilter`` (zero padding), so the cost does not depend on the window; the per-pixel
+    terms and the 2x2 solves are single numba passes. The sums are float64 because the
+    centred moments are small differences of large sums (~1e-5 relative): float32 sums give
+    up to 0.2 deg error on noise-free planes at 15 px (measured), float64 ~1e-4 deg.
+    ~25 ms at 848x480 on one core.
+
+    A normal is invalid (zero) where: the pixel's depth is invalid; fewer than
+    ``min_valid_fraction`` of the window's pixels have depth (outside the image counts as
+    missing); the valid pixels are nearly collinear; or the window contains a depth jump,
+    i.e. a pair of 4-neighbours with ``z_far > (1 + max_jump) z_near``. A per-pair ratio is
+    used, not the window's depth range, because a ground plane near the horizon legitimately
+    spans a large depth range in one window (adjacent pixels on the ground differ by
+    ~z / (fy h), ~5 % at 10 m for a camera 0.5 m high), and D435 noise on the ratio of two
+    neighbours is ~0.54 % per metre of range (FACTS.md §4; ~5 % at 10 m): 0.25 keeps both
+    (4-5 sigma at 10 m) while catching occlusion edges (e.g. 2 m in front of 3 m is 0.5).
+    Smaller steps are not flagged; their windows give blended normals.
+
+    Args:
+        depth: (H, W) float32 z-depth in metres; 0 (or NaN/inf/negative) = invalid.
+        K: 3x3 camera matrix (no skew).
+        R_oc: 3x3 rotation optical frame -> gravity-aligned odometry frame.
+        window: odd window side in pixels (default 15, for 848x480 D435 data; 11-21 suits it).
+        min_valid_fraction: share of the window area (window^2) that must have valid depth.
+        max_jump: relative depth jump between neighbours treated as a discontinuity.
+    Returns:
+        normals: (H, W, 3) float32 unit normals in the gravity-aligned frame, oriented towards
+            the camera (n . p < 0 for the pixel's point p); 0 where invalid.
+        valid: (H, W) bool.
+    """
+    if window < 3 or window % 2 == 0:
+        raise ValueError(f"window must be an odd integer >= 3, got {window}")
+    if not 0.0 < min_valid_fraction <= 1.0:
+        raise ValueError(f"min_valid_fraction must be in (0, 1], got {min_valid_fraction}")
+    if max_jump <= 0.0:
+        raise ValueError(f"max_jump must be > 0, got {max_jump}")
+    d, _ = _depth_and_mask(depth)
+    R = _rotation(R_oc)
+    H, W = d.shape
+    fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
+
+    # One pass for the per-pixel terms (count, u, v, uu, uv, vv, w, uw, vw; pixel coordinates
+    # centred on the image) and the depth-jump flags, then 10 box filters, then one pass
+    # solving the 2x2 systems. float64 throughout the sums (see above).
+    terms = np.empty((9, H, W), dtype=np.float64)
+    jump = np.zeros((H, W), dtype=np.float32)
+    _fals_terms(d, 1.0 + float(max_jump), terms, jump)
+    sums = np.empty_like(terms)
+    for k in range(9):
+        _box(terms[k], window, out=sums[k])
+    jumps_in_window = _box(jump, window)
+    full_var = (window * window - 1) / 12.0
+    out = np.empty((H, W, 3), dtype=np.float32)
+    ok = np.empty((H, W), dtype=np.bool_)
+    _fals_solve(sums, jumps_in_window, d, min_valid_fraction * window * window - 1e-6,
+                _MIN_DET_SHARE * full_var * full_var, fx, fy, cx, cy, R, out, ok)
+    return out, ok
+
+
+@numba.njit(cache=True, nogil=True)
+def _fals_terms(d: np.ndarray, ratio: float, terms: np.ndarray, jump: np.ndarray) -> None:
+    """Fill ``terms`` (9, H, W) with the masked FALS terms and flag depth jumps in ``jump``."""
+    H, W = d.shape
+    uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
+    for i in range(H):
+        dv = i - vc
+        for j in range(W):
+            z = d[i, j]
+            if z > 0.0:
+                du = j - uc
+                w = 1.0 / z
+                terms[0, i, j] = 1.0
+                terms[1, i, j] = du
+                terms[2, i, j] = dv
+                terms[3, i, j] = du * du
+                terms[4, i, j] = du * dv
+                terms[5, i, j] = dv * dv
+                terms[6, i, j] = w
+                terms[7, i, j] = w * du
+                terms[8, i, j] = w * dv
+                if j + 1 < W:
+                    z2 = d[i, j + 1]
+                    if z2 > 0.0 and (z > ratio * z2 or z2 > ratio * z):
+                        jump[i, j] = 1.0
+                        jump[i, j + 1] = 1.0
+                if i + 1 < H:
+                    z2 = d[i + 1, j]
+                    if z2 > 0.0 and (z > ratio * z2 or z2 > ratio * z):
+                        jump[i, j] = 1.0
+                        jump[i + 1, j] = 1.0
+            else:
+                for k in range(9):
+                    terms[k, i, j] = 0.0
+
+
+@numba.njit(cache=True, nogil=True)
+def _fals_solve(sums: np.ndarray, jumps: np.ndarray, d: np.ndarray, min_count: float,
+                min_det: float, fx: float, fy: float, cx: float, cy: float, R: np.ndarray,
+                out: np.ndarray, ok: np.ndarray) -> None:
+    """Per pixel: centred moments, 2x2 solve for the inverse-depth gradient, unit normal."""
+    H, W = d.shape
+    uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
+    for i in range(H):
+        dv = i - vc
+        for j in range(W):
+            out[i, j, 0] = 0.0
+            out[i, j, 1] = 0.0
+            out[i, j, 2] = 0.0
+            ok[i, j] = False
+            s = sums[0, i, j]
+            if d[i, j] <= 0.0 or jumps[i, j] > 0.5 or s < min_count:
+                continue
+            inv = 1.0 / s
+            mu = sums[1, i, j] * inv
+            mv = sums[2, i, j] * inv
+            mw = sums[6, i, j] * inv
+            cuu = sums[3, i, j] * inv - mu * mu
+            cuv = sums[4, i, j] * inv - mu * mv
+            cvv = sums[5, i, j] * inv - mv * mv
+            cuw = sums[7, i, j] * inv - mu * mw
+            cvw = sums[8, i, j] * inv - mv * mw
+            det = cuu * cvv - cuv * cuv
+            if det <= min_det:
+                continue  # valid pixels (nearly) collinear: no plane
+            gu = (cvv * cuw - cuv * cvw) / det
+            gv = (cuu * cvw - cuv * cuw) / det
+            du = j - uc
+            w0 = mw + gu * (du - mu) + gv * (dv - mv)  # fitted 1/z at this pixel
+            if w0 <= 0.0:
+                continue  # fitted plane not in front of the camera
+            # n~ = [fx gu, fy gv, c] with n~ . q = 1/z on the plane; it points away from the
+            # camera (n~ . q > 0), so the normal towards it is -n~ / |n~|.
+            nx = fx * gu
+            ny = fy * gv
+            nz = w0 - gu * (j - cx) - gv * (i - cy)
+            norm = np.sqrt(nx * nx + ny * ny + nz * nz)
+            if not norm > 0.0:
+                continue
+            nx, ny, nz = -nx / norm, -ny / norm, -nz / norm
+            for k in range(3):
+                out[i, j, k] = R[k, 0] * nx + R[k, 1] * ny + R[k, 2] * nz
+            ok[i, j] = True
+
+
+@dataclass(frozen=True, eq=False)
+class FrameGeometry:
+    """Raw geometry of one depth frame (see ``frame_geometry``).
+
+    Attributes:
+        points: (H, W, 3) float32 gravity-aligned camera-centred points, metres; 0 if invalid.
+        normals: (H, W, 3) float32 gravity-aligned unit normals towards the camera; 0 if invalid.
+        valid_depth: (H, W) bool, depth present (finite, > 0).
+        valid_normals: (H, W) bool, FALS normal valid (implies ``valid_depth``).
+    """
+
+    points: np.ndarray
+    normals: np.ndarray
+    valid_depth: np.ndarray
+    valid_normals: np.ndarray
+
+
+def frame_geometry(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
+                   window: int = DEFAULT_WINDOW, *, min_valid_fraction: float = 0.5,
+                   max_jump: float = DEFAULT_MAX_JUMP) -> FrameGeometry:
+    """Points and FALS normals of a (H, W) float32 z-depth frame (metres, 0 = invalid).
+
+    ``K``: 3x3 camera matrix; ``R_oc``: 3x3 optical -> gravity-aligned rotation. Other
+    arguments as in ``fals_normals``.
+    """
+    _, valid_depth = _depth_and_mask(depth)
+    points = gravity_points(depth, K, R_oc)
+    normals, valid_normals = fals_normals(depth, K, R_oc, window, min_valid_fraction, max_jump)
+    return FrameGeometry(points, normals, valid_depth, valid_normals)
+
+
+def frame_stack(modalities: str | ModalitySet, rgb: np.ndarray | None,
+                depth: np.ndarray | None, K: np.ndarray | None, R_oc: np.ndarray | None,
+                window: int = DEFAULT_WINDOW, *, min_valid_fraction: float = 0.5,
+                max_jump: float = DEFAULT_MAX_JUMP) -> tuple[np.ndarray, np.ndarray]:
+    """Network input for a whole frame, scaled as ``stack`` does for patches.
+
+    Args:
+        modalities: e.g. ``"RGB+G+N"``.
+        rgb: (H, W, 3) uint8 R,G,B (needed for RGB only).
+        depth: (H, W) float32 z-depth, metres, 0 = invalid (needed for D, G, N, A).
+        K: 3x3 camera matrix of the depth image (needed for G, N, A).
+        R_oc: 3x3 optical -> gravity-aligned rotation (needed for G, N, A).
+        window, min_valid_fraction, max_jump: FALS settings (``fals_normals``); normals are
+            only computed when N or A is requested.
+    Returns:
+        stack: (C, H, W) float32, channels in canonical order, never NaN. Depth-derived
+            channels are 0 where their input is invalid (D, G: no depth; N, A: no normal);
+            RGB is kept everywhere.
+        valid: (H, W) bool, AND of what the requested modalities need: all True for RGB
+            only; depth valid for D and G; normal valid for N and A.
+    """
+    ms = ModalitySet.parse(modalities)
+    names = set(ms.names)
+    geo = names - {"RGB"}
+    if geo and depth is None:
+        raise ValueError(f"modalities {ms} need a depth image")
+    if geo - {"D"} and (K is None or R_oc is None):
+        raise ValueError(f"modalities {ms} need K and R_oc")
+    if "RGB" in names and rgb is None:
+        raise ValueError(f"modalities {ms} need an RGB image")
+    if depth is not None:
+        shape = np.shape(depth)
+    elif rgb is not None:
+        shape = np.shape(rgb)[:2]
+    else:
+        raise ValueError("frame_stack needs an RGB or a depth image")
+    if "RGB" in names and np.shape(rgb) != (*shape, 3):
+        raise ValueError(f"rgb has shape {np.shape(rgb)}, expected {(*shape, 3)}")
+
+    valid = np.ones(shape[:2], dtype=bool)
+    d = points = normals = None
+    if geo:
+        d, valid_depth = _depth_and_mask(depth)
+        valid &= valid_depth
+    if "G" in names:
+        points = gravity_points(d, K, R_oc)
+    if names & {"N", "A"}:
+        normals, valid_normals = fals_normals(d, K, R_oc, window, min_valid_fraction, max_jump)
+        valid &= valid_normals
+    out = stack(ms, rgb=rgb, depth=d, points=points, normals=normals)
+    return out, valid
