@@ -1,0 +1,566 @@
+"""The sortie format: one robot walk as RGB-D frames, camera poses and footholds.
+
+A sortie is a folder (see ``docs/sortie-format.md``)::
+
+    sortie.json               format, version, camera (model, K, size), depth scale, robot, ...
+    poses.csv                 frame, stamp, T_world_camera (3x4, row-major) per frame
+    footholds.csv             stamp, foot, x, y, z (world frame) at every touchdown
+    frames/<i>_rgb.png        8-bit colour, true R,G,B in the file
+    frames/<i>_depth.png      16-bit z-depth in units of depth_scale (mm), 0 = invalid (16UC1)
+    frames/<i>_label.png      optional ground truth: 0 unknown/no return, 1 traversable,
+                              2 untraversable
+    frames/<i>_hazard.png     optional ground truth: hazard class per pixel (``Hazard``)
+    world/                    optional world ground truth (simulated sorties): world.json,
+                              height.npy, hazard.png, material.png
+
+This module is the only one that reads or writes the layout: ``read_sortie`` gives a
+``Sortie``; ``SortieWriter`` writes one atomically (the simulator and ingesters use it).
+World frame: gravity-aligned odometry frame, z up (REP 103). Camera: optical frame (x right,
+y down, z forward); ``T_world_camera`` (4, 4) float64 maps camera points into the world.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import csv
+import functools
+import json
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from enum import IntEnum
+from pathlib import Path
+from types import TracebackType
+from typing import Any
+
+import cv2
+import numpy as np
+
+from anomalynav import camera
+from anomalynav.atomic import atomic_dir
+from anomalynav.errors import InputError
+
+FORMAT_NAME = "anomalynav.sortie"
+FORMAT_VERSION = 1
+
+LABEL_UNKNOWN = 0
+LABEL_TRAVERSABLE = 1
+LABEL_UNTRAVERSABLE = 2
+
+
+class Hazard(IntEnum):
+    """Hazard class per pixel (``frames/<i>_hazard.png``) and per world cell."""
+
+    NONE = 0  #: traversable ground
+    WALL = 1  #: walls and buildings
+    RUBBLE = 2  #: boxes and rubble
+    STEP = 3  #: steps and curbs
+    SLOPE = 4  #: steep slopes
+    POLE = 5  #: poles and trees
+    VEGETATION = 6  #: tall vegetation
+    WATER = 7  #: water puddles (visual only; depth fails on them)
+    MUD = 8  #: mud (visual only)
+    FIRE = 9  #: fire and its pit (visual only; flames give spurious depth)
+    NO_RETURN = 255  #: the ray hits nothing (sky, beyond the world)
+
+
+HAZARD_NAMES: dict[int, str] = {
+    Hazard.NONE: "none", Hazard.WALL: "wall/building", Hazard.RUBBLE: "box/rubble",
+    Hazard.STEP: "step/curb", Hazard.SLOPE: "steep slope", Hazard.POLE: "pole/tree",
+    Hazard.VEGETATION: "tall vegetation", Hazard.WATER: "water", Hazard.MUD: "mud",
+    Hazard.FIRE: "fire", Hazard.NO_RETURN: "no return",
+}
+#: Hazards that are in the geometry (and so in depth) rather than only in appearance.
+GEOMETRIC_HAZARDS = (Hazard.WALL, Hazard.RUBBLE, Hazard.STEP, Hazard.SLOPE, Hazard.POLE,
+                     Hazard.VEGETATION)
+VISUAL_HAZARDS = (Hazard.WATER, Hazard.MUD, Hazard.FIRE)
+
+_POSE_COLUMNS = ["frame", "stamp"] + [f"T{r}{c}" for r in range(3) for c in range(4)]
+_FOOTHOLD_COLUMNS = ["stamp", "foot", "x", "y", "z"]
+
+
+def label_from_hazard(hazard: np.ndarray) -> np.ndarray:
+    """Traversability label (uint8: 0 unknown, 1 traversable, 2 untraversable) per class."""
+    hazard = np.asarray(hazard)
+    out = np.full(hazard.shape, LABEL_UNTRAVERSABLE, dtype=np.uint8)
+    out[hazard == Hazard.NONE] = LABEL_TRAVERSABLE
+    out[hazard == Hazard.NO_RETURN] = LABEL_UNKNOWN
+    return out
+
+
+@dataclass(frozen=True, eq=False)
+class Frame:
+    """One RGB-D frame of a sortie.
+
+    Attributes:
+        index: frame number in the sortie.
+        stamp: seconds.
+        rgb: (H, W, 3) uint8, R,G,B order.
+        depth: (H, W) float32 z-depth in metres, 0 = invalid.
+        T_world_camera: (4, 4) float64 camera (optical frame) pose in the world frame.
+        label: (H, W) uint8 ground-truth label (0/1/2) or None.
+        hazard: (H, W) uint8 ground-truth hazard class (``Hazard``) or None.
+    """
+
+    index: int
+    stamp: float
+    rgb: np.ndarray
+    depth: np.ndarray
+    T_world_camera: np.ndarray
+    label: np.ndarray | None = None
+    hazard: np.ndarray | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class Footholds:
+    """Footholds at touchdown: (M,) float64 stamps (s), (M,) foot names, (M, 3) world xyz (m)."""
+
+    stamp: np.ndarray
+    foot: np.ndarray
+    xyz: np.ndarray
+
+    def __len__(self) -> int:
+        return len(self.stamp)
+
+
+@dataclass(frozen=True, eq=False)
+class WorldTruth:
+    """Ground truth of a simulated world on a regular grid of height samples (vertices).
+
+    Vertex (row j, column i) sits at world ``x = origin[0] + i * resolution``,
+    ``y = origin[1] + j * resolution``; row 0 is the smallest y. A vertex's hazard and material
+    hold for the square cell of side ``resolution`` centred on it.
+
+    Attributes:
+        height: (ny, nx) float32 terrain height z in metres (world frame); the surface is the
+            bilinear interpolation of these samples.
+        hazard: (ny, nx) uint8 hazard class (``Hazard``); 0 = traversable.
+        material: (ny, nx) uint8 material id (names in ``material_names``).
+        resolution: metres between neighbouring vertices.
+        origin: (2,) float64 world x, y of vertex (0, 0).
+        material_names: id -> name.
+    """
+
+    height: np.ndarray
+    hazard: np.ndarray
+    material: np.ndarray
+    resolution: float
+    origin: np.ndarray
+    material_names: dict[int, str] = field(default_factory=dict)
+
+    @property
+    def traversable(self) -> np.ndarray:
+        """(ny, nx) bool: cells without a hazard."""
+        return self.hazard == Hazard.NONE
+
+    def index(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Nearest vertex (row j, column i) of (N, 2) world points, clipped to the grid."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        ny, nx = self.height.shape
+        i = np.clip(np.rint((xy[:, 0] - self.origin[0]) / self.resolution), 0, nx - 1)
+        j = np.clip(np.rint((xy[:, 1] - self.origin[1]) / self.resolution), 0, ny - 1)
+        return j.astype(np.intp), i.astype(np.intp)
+
+    def height_at(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) float64 bilinear surface height at (N, 2) world points (clamped to the grid)."""
+        xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
+        ny, nx = self.height.shape
+        gx = np.clip((xy[:, 0] - self.origin[0]) / self.resolution, 0, nx - 1 - 1e-9)
+        gy = np.clip((xy[:, 1] - self.origin[1]) / self.resolution, 0, ny - 1 - 1e-9)
+        i, j = np.floor(gx).astype(np.intp), np.floor(gy).astype(np.intp)
+        u, v = gx - i, gy - j
+        h = self.height.astype(np.float64)
+        return ((h[j, i] * (1 - u) + h[j, i + 1] * u) * (1 - v)
+                + (h[j + 1, i] * (1 - u) + h[j + 1, i + 1] * u) * v)
+
+    def hazard_at(self, xy: np.ndarray) -> np.ndarray:
+        """(N,) uint8 hazard class of the cells holding (N, 2) world points."""
+        j, i = self.index(xy)
+        return self.hazard[j, i]
+
+
+@dataclass(frozen=True, eq=False)
+class Sortie:
+    """A sortie on disk; frames are read on demand with ``frame(i)``.
+
+    Attributes:
+        root: the sortie folder.
+        meta: the whole of sortie.json.
+        K: (3, 3) float64 intrinsics of the (depth-registered) colour camera.
+        width, height: image size in pixels.
+        depth_scale: metres per unit of the 16-bit depth PNGs.
+        indices: (N,) int frame numbers (file names).
+        stamps: (N,) float64 seconds.
+        poses: (N, 4, 4) float64 T_world_camera per frame.
+        footholds: every touchdown of the walk.
+    """
+
+    root: Path
+    meta: dict[str, Any]
+    K: np.ndarray
+    width: int
+    height: int
+    depth_scale: float
+    indices: np.ndarray
+    stamps: np.ndarray
+    poses: np.ndarray
+    footholds: Footholds
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def frame_path(self, i: int, kind: str) -> Path:
+        """Path of frame i's ``kind`` image (rgb, depth, label or hazard)."""
+        return self.root / "frames" / f"{int(self.indices[i]):06d}_{kind}.png"
+
+    def frame(self, i: int) -> Frame:
+        """Read frame i (0 <= i < len); raise InputError naming a missing or bad file."""
+        if not 0 <= i < len(self):
+            raise IndexError(f"frame {i} out of range 0..{len(self) - 1}")
+        shape = (self.height, self.width)
+        bgr = _read_png(self.frame_path(i, "rgb"), cv2.IMREAD_COLOR, (*shape, 3), np.uint8)
+        raw = _read_png(self.frame_path(i, "depth"), cv2.IMREAD_UNCHANGED, shape, np.uint16)
+        optional = {}
+        for kind in ("label", "hazard"):
+            path = self.frame_path(i, kind)
+            optional[kind] = (_read_png(path, cv2.IMREAD_UNCHANGED, shape, np.uint8)
+                              if path.exists() else None)
+        return Frame(index=int(self.indices[i]), stamp=float(self.stamps[i]),
+                     rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
+                     depth=(raw.astype(np.float32) * np.float32(self.depth_scale)),
+                     T_world_camera=self.poses[i].copy(), **optional)
+
+    @functools.cached_property
+    def world(self) -> WorldTruth | None:
+        """The world's ground truth (simulated sorties), or None when the sortie has none."""
+        return _read_world(self.root / "world") if (self.root / "world").exists() else None
+
+    def footholds_seen(self, i: int, depth: np.ndarray | None = None, *, min_depth: float = 0.1,
+                       margin: int = 0) -> tuple[np.ndarray, np.ndarray]:
+        """Footholds that frame i sees: in view and not occluded by its measured depth.
+
+        Occlusion test (FACTS.md §5): visible if the projected depth is at most the measured
+        depth + max(4 cm, 3 sigma_Z) with sigma_Z = 0.0038 z^2; no measured depth -> not seen.
+
+        Args:
+            depth: (H, W) float32 measured depth of frame i (read from disk when None).
+            min_depth: metres; nearer points are not seen.
+            margin: pixels; the foothold must be this far inside the image.
+        Returns:
+            (K,) indices into ``footholds`` and (K, 2) float64 pixel coordinates (u, v).
+        """
+        if depth is None:
+            depth = self.frame(i).depth
+        p_cam = camera.transform(camera.invert(self.poses[i]), self.footholds.xyz)
+        uv, z = camera.project(p_cam, self.K)
+        ok = z > min_depth
+        uv = np.where(ok[:, None], uv, -1.0)
+        u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        ok &= (u >= margin) & (u < self.width - margin) & (v >= margin) & (v < self.height - margin)
+        idx = np.flatnonzero(ok)
+        measured = depth[v[idx].astype(np.intp), u[idx].astype(np.intp)]
+        z_idx = z[idx]
+        tol = np.maximum(0.04, 3 * 0.0038 * z_idx**2)
+        seen = (measured > 0) & (z_idx <= measured + tol)
+        return idx[seen], uv[idx[seen]]
+
+
+def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np.ndarray:
+    """Read a PNG with OpenCV and check its shape and dtype; InputError naming the file."""
+    if not path.exists():
+        raise InputError("missing frame file", path)
+    img = cv2.imread(str(path), flags)
+    if img is None:
+        raise InputError("unreadable PNG", path)
+    if img.shape != shape or img.dtype != dtype:
+        raise InputError(f"expected {np.dtype(dtype).name} image of shape {shape}, found "
+                         f"{img.dtype.name} {img.shape}", path)
+    return img
+
+
+def _read_json(path: Path) -> dict[str, Any]:
+    if not path.exists():
+        raise InputError(f"missing {path.name}", path)
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"not valid JSON ({exc})", path) from None
+    if not isinstance(data, dict):
+        raise InputError("expected a JSON object", path)
+    return data
+
+
+def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
+    """Rows of a CSV file whose header must be ``columns``."""
+    if not path.exists():
+        raise InputError(f"missing {path.name}", path)
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            rows = list(csv.reader(f))
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise InputError(f"unreadable CSV ({exc})", path) from None
+    if not rows or [c.strip() for c in rows[0]] != columns:
+        raise InputError(f"expected header {','.join(columns)}", path)
+    body = [r for r in rows[1:] if r]
+    for n, r in enumerate(body, start=2):
+        if len(r) != len(columns):
+            raise InputError(f"line {n}: expected {len(columns)} columns, found {len(r)}", path)
+    return body
+
+
+def _floats(rows: list[list[str]], cols: slice, path: Path) -> np.ndarray:
+    try:
+        out = np.array([[float(x) for x in r[cols]] for r in rows], dtype=np.float64)
+    except ValueError as exc:
+        raise InputError(f"bad number ({exc})", path) from None
+    if not np.isfinite(out).all():
+        raise InputError("non-finite number", path)
+    return out
+
+
+def _get(meta: dict[str, Any], path: Path, *keys: str) -> Any:
+    node: Any = meta
+    for k in keys:
+        if not isinstance(node, dict) or k not in node:
+            raise InputError(f"missing key {'.'.join(keys)}", path)
+        node = node[k]
+    return node
+
+
+def read_sortie(path: str | Path) -> Sortie:
+    """Open a sortie folder: read sortie.json, poses.csv, footholds.csv; check frame files.
+
+    Raises InputError naming the file when the sortie is malformed (missing sortie.json, bad
+    CSV, missing frame file).
+    """
+    root = Path(path)
+    if not root.is_dir():
+        raise InputError("not a sortie folder", root)
+    meta_path = root / "sortie.json"
+    meta = _read_json(meta_path)
+    if meta.get("format") != FORMAT_NAME:
+        raise InputError(f"not a sortie (format is not {FORMAT_NAME!r})", meta_path)
+    if not isinstance(meta.get("version"), int) or meta["version"] > FORMAT_VERSION:
+        raise InputError(f"unsupported sortie version {meta.get('version')!r}", meta_path)
+    try:
+        K = np.asarray(_get(meta, meta_path, "camera", "K"), dtype=np.float64)
+        width = int(_get(meta, meta_path, "camera", "width"))
+        height = int(_get(meta, meta_path, "camera", "height"))
+        depth_scale = float(_get(meta, meta_path, "depth_scale"))
+    except (TypeError, ValueError):
+        raise InputError("bad camera or depth_scale entry", meta_path) from None
+    if K.shape != (3, 3) or width <= 0 or height <= 0 or not depth_scale > 0:
+        raise InputError("bad camera K, size or depth_scale", meta_path)
+
+    pose_path = root / "poses.csv"
+    rows = _read_csv(pose_path, _POSE_COLUMNS)
+    nums = _floats(rows, slice(0, None), pose_path)
+    nums = nums.reshape(len(rows), len(_POSE_COLUMNS))
+    indices = nums[:, 0].astype(np.int64)
+    if (indices != nums[:, 0]).any() or (indices < 0).any() or len(set(indices)) != len(rows):
+        raise InputError("frame numbers must be distinct non-negative integers", pose_path)
+    poses = np.tile(np.eye(4), (len(rows), 1, 1))
+    poses[:, :3, :] = nums[:, 2:].reshape(-1, 3, 4)
+    R = poses[:, :3, :3]
+    if len(rows) and np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-5:
+        raise InputError("a pose's rotation is not orthonormal", pose_path)
+
+    foot_path = root / "footholds.csv"
+    frows = _read_csv(foot_path, _FOOTHOLD_COLUMNS)
+    fstamp = _floats(frows, slice(0, 1), foot_path).reshape(-1)
+    fxyz = _floats(frows, slice(2, 5), foot_path).reshape(-1, 3)
+    footholds = Footholds(stamp=fstamp, foot=np.array([r[1] for r in frows], dtype=str),
+                          xyz=fxyz)
+
+    sortie = Sortie(root=root, meta=meta, K=K, width=width, height=height,
+                    depth_scale=depth_scale, indices=indices, stamps=nums[:, 1].copy(),
+                    poses=poses, footholds=footholds)
+    for i in range(len(sortie)):
+        for kind in ("rgb", "depth"):
+            if not sortie.frame_path(i, kind).exists():
+                raise InputError("missing frame file", sortie.frame_path(i, kind))
+    return sortie
+
+
+def _read_world(folder: Path) -> WorldTruth:
+    info_path = folder / "world.json"
+    info = _read_json(info_path)
+    try:
+        resolution = float(_get(info, info_path, "resolution"))
+        origin = np.asarray(_get(info, info_path, "origin"), dtype=np.float64)
+        names = {int(k): str(v) for k, v in _get(info, info_path, "material_names").items()}
+    except (TypeError, ValueError, AttributeError):
+        raise InputError("bad resolution, origin or material_names", info_path) from None
+    height_path = folder / "height.npy"
+    if not height_path.exists():
+        raise InputError("missing height.npy", height_path)
+    try:
+        height = np.load(height_path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable .npy ({exc})", height_path) from None
+    if height.ndim != 2 or height.dtype != np.float32:
+        raise InputError("expected a 2-D float32 array", height_path)
+    hazard = _read_png(folder / "hazard.png", cv2.IMREAD_UNCHANGED, height.shape, np.uint8)
+    material = _read_png(folder / "material.png", cv2.IMREAD_UNCHANGED, height.shape, np.uint8)
+    return WorldTruth(height=height, hazard=hazard, material=material, resolution=resolution,
+                      origin=origin, material_names=names)
+
+
+def _fmt(x: float) -> str:
+    """Shortest text that reads back to the same float64."""
+    return repr(float(x))
+
+
+class SortieWriter:
+    """Write a sortie folder atomically (it appears only when the ``with`` block succeeds).
+
+    Example::
+
+        with SortieWriter(out, K=K, width=W, height=H, meta={"source": "rosbag"}) as w:
+            w.add_frame(stamp, rgb, depth, T_world_camera)
+            w.set_footholds(stamps, feet, xyz)
+
+    Args:
+        root: the sortie folder to create (replaced if it exists).
+        K: (3, 3) intrinsics; width, height: image size in pixels.
+        camera: extra camera fields for sortie.json (model, name, baseline, range, ...).
+        meta: extra top-level fields for sortie.json (source, world, condition, seed, robot).
+        depth_scale: metres per unit of the 16-bit depth PNGs (0.001: millimetres).
+    """
+
+    def __init__(self, root: str | Path, *, K: np.ndarray, width: int, height: int,
+                 camera: dict[str, Any] | None = None, meta: dict[str, Any] | None = None,
+                 depth_scale: float = 0.001) -> None:
+        self.root = Path(root)
+        self.K = np.asarray(K, dtype=np.float64)
+        self.width, self.height = int(width), int(height)
+        self.camera = dict(camera or {})
+        self.meta = dict(meta or {})
+        self.depth_scale = float(depth_scale)
+        self._poses: list[tuple[float, np.ndarray]] = []
+        self._footholds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._has = {"label": False, "hazard": False, "world": False}
+        self._stack = contextlib.ExitStack()
+        self._tmp: Path | None = None
+
+    def __enter__(self) -> SortieWriter:
+        self._tmp = self._stack.enter_context(atomic_dir(self.root))
+        (self._tmp / "frames").mkdir()
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
+                 tb: TracebackType | None) -> bool | None:
+        if exc_type is None:
+            self._finish()
+        return self._stack.__exit__(exc_type, exc, tb)
+
+    @property
+    def folder(self) -> Path:
+        """The temporary folder being written (renamed to ``root`` on success)."""
+        if self._tmp is None:
+            raise RuntimeError("SortieWriter used outside its with block")
+        return self._tmp
+
+    def add_frame(self, stamp: float, rgb: np.ndarray, depth: np.ndarray,
+                  T_world_camera: np.ndarray, *, label: np.ndarray | None = None,
+                  hazard: np.ndarray | None = None) -> int:
+        """Write one frame now; returns its number.
+
+        Args:
+            stamp: seconds.
+            rgb: (H, W, 3) uint8 R,G,B.
+            depth: (H, W) z-depth in metres; 0, negative or non-finite = invalid. Stored as
+                uint16 units of depth_scale (rounded; beyond the 16-bit range -> invalid).
+            T_world_camera: (4, 4) camera pose in the world frame.
+            label, hazard: optional (H, W) uint8 ground truth.
+        """
+        i = len(self._poses)
+        shape = (self.height, self.width)
+        rgb = np.asarray(rgb)
+        if rgb.shape != (*shape, 3) or rgb.dtype != np.uint8:
+            raise ValueError(f"rgb must be uint8 {(*shape, 3)}, got {rgb.dtype} {rgb.shape}")
+        depth = np.asarray(depth, dtype=np.float64)
+        if depth.shape != shape:
+            raise ValueError(f"depth must have shape {shape}, got {depth.shape}")
+        units = np.where(np.isfinite(depth) & (depth > 0), depth / self.depth_scale, 0.0)
+        units = np.rint(units)
+        units[units > np.iinfo(np.uint16).max] = 0
+        self._write_png(f"{i:06d}_rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self._write_png(f"{i:06d}_depth.png", units.astype(np.uint16))
+        for kind, img in (("label", label), ("hazard", hazard)):
+            if img is None:
+                continue
+            img = np.asarray(img)
+            if img.shape != shape or img.dtype != np.uint8:
+                raise ValueError(f"{kind} must be uint8 {shape}")
+            self._write_png(f"{i:06d}_{kind}.png", img)
+            self._has[kind] = True
+        T = np.asarray(T_world_camera, dtype=np.float64)
+        if T.shape != (4, 4) or not np.isfinite(T).all():
+            raise ValueError("T_world_camera must be a finite 4x4 matrix")
+        self._poses.append((float(stamp), T))
+        return i
+
+    def set_footholds(self, stamp: Sequence[float] | np.ndarray, foot: Sequence[str],
+                      xyz: np.ndarray) -> None:
+        """Footholds of the walk: (M,) stamps (s), M foot names, (M, 3) world points (m)."""
+        s = np.asarray(stamp, dtype=np.float64).reshape(-1)
+        p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
+        names = [str(f) for f in foot]
+        if not len(s) == len(names) == len(p):
+            raise ValueError("footholds: stamp, foot and xyz differ in length")
+        if any("," in f or "\n" in f for f in names):
+            raise ValueError("foot names must not contain commas or newlines")
+        self._footholds = (s, np.array(names, dtype=str), p)
+
+    def set_world(self, truth: WorldTruth) -> None:
+        """Store the world's ground truth under world/."""
+        folder = self.folder / "world"
+        folder.mkdir(exist_ok=True)
+        np.save(folder / "height.npy", np.ascontiguousarray(truth.height, dtype=np.float32),
+                allow_pickle=False)
+        for name, arr in (("hazard", truth.hazard), ("material", truth.material)):
+            if not cv2.imwrite(str(folder / f"{name}.png"), np.ascontiguousarray(arr, np.uint8)):
+                raise OSError(f"could not write {folder / name}.png")
+        info = {"resolution": float(truth.resolution),
+                "origin": [float(x) for x in truth.origin],
+                "shape": list(truth.height.shape),
+                "grid": "vertex (row j, column i) at x = origin[0] + i*resolution, "
+                        "y = origin[1] + j*resolution; row 0 = smallest y",
+                "material_names": {str(k): v for k, v in sorted(truth.material_names.items())},
+                "hazard_classes": {str(int(k)): v for k, v in HAZARD_NAMES.items()}}
+        (folder / "world.json").write_text(json.dumps(info, indent=1, sort_keys=True) + "\n",
+                                           encoding="utf-8")
+        self._has["world"] = True
+
+    def _write_png(self, name: str, img: np.ndarray) -> None:
+        path = self.folder / "frames" / name
+        if not cv2.imwrite(str(path), img):
+            raise OSError(f"could not write {path}")
+
+    def _finish(self) -> None:
+        folder = self.folder
+        with (folder / "poses.csv").open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(_POSE_COLUMNS)
+            for i, (stamp, T) in enumerate(self._poses):
+                w.writerow([str(i), _fmt(stamp), *(_fmt(x) for x in T[:3, :].ravel())])
+        s, names, p = self._footholds or (np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)))
+        with (folder / "footholds.csv").open("w", newline="", encoding="utf-8") as f:
+            w = csv.writer(f, lineterminator="\n")
+            w.writerow(_FOOTHOLD_COLUMNS)
+            for k in range(len(s)):
+                w.writerow([_fmt(s[k]), names[k], *(_fmt(x) for x in p[k])])
+        cam = {"model": "pinhole", "distortion": {"model": "none", "coeffs": []}, **self.camera,
+               "width": self.width, "height": self.height,
+               "K": [[float(x) for x in row] for row in self.K]}
+        meta = {**self.meta, "format": FORMAT_NAME, "version": FORMAT_VERSION,
+                "frames": len(self._poses), "camera": cam, "depth_scale": self.depth_scale,
+                "depth_encoding": "16UC1",
+                "ground_truth": {"frame_labels": self._has["label"],
+                                 "frame_hazards": self._has["hazard"],
+                                 "world": "world/" if self._has["world"] else None}}
+        if self._has["hazard"]:
+            meta["hazard_classes"] = {str(int(k)): v for k, v in HAZARD_NAMES.items()}
+        (folder / "sortie.json").write_text(
+            json.dumps(meta, indent=1, sort_keys=True, allow_nan=False) + "\n", encoding="utf-8")
+

@@ -1,0 +1,231 @@
+"""The sortie format: write/read round trip, file conventions, and malformed input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from anomalynav import camera
+from anomalynav.data.sortie import (
+    Hazard,
+    SortieWriter,
+    WorldTruth,
+    label_from_hazard,
+    read_sortie,
+)
+from anomalynav.errors import InputError
+
+W, H = 40, 30
+K = camera.intrinsics(30.0, 30.0, 19.5, 14.5)
+
+
+def _pose(x: float) -> np.ndarray:
+    """Camera at (x, 0, 1) looking along world +x (optical frame rotated into the world)."""
+    T = np.eye(4)
+    T[:3, :3] = camera.R_LINK_OPTICAL
+    T[:3, 3] = (x, 0.0, 1.0)
+    return T
+
+
+def _frames(n: int, rng: np.random.Generator) -> list[dict[str, np.ndarray]]:
+    out = []
+    for _ in range(n):
+        depth = rng.uniform(0.3, 12.0, (H, W)).astype(np.float32)
+        depth[rng.random((H, W)) < 0.2] = 0.0
+        hazard = rng.choice([0, 1, 7, 255], (H, W)).astype(np.uint8)
+        out.append({"rgb": rng.integers(0, 256, (H, W, 3), dtype=np.uint8), "depth": depth,
+                    "hazard": hazard, "label": label_from_hazard(hazard)})
+    return out
+
+
+def _world(rng: np.random.Generator) -> WorldTruth:
+    return WorldTruth(height=rng.normal(0, 0.1, (20, 30)).astype(np.float32),
+                      hazard=rng.integers(0, 10, (20, 30), dtype=np.uint8),
+                      material=rng.integers(0, 15, (20, 30), dtype=np.uint8), resolution=0.05,
+                      origin=np.array([-1.0, 2.5]), material_names={0: "asphalt", 1: "gravel"})
+
+
+@pytest.fixture
+def written(tmp_path: Path) -> tuple[Path, list[dict[str, np.ndarray]], WorldTruth]:
+    rng = np.random.default_rng(0)
+    frames = _frames(3, rng)
+    world = _world(rng)
+    root = tmp_path / "s"
+    with SortieWriter(root, K=K, width=W, height=H, camera={"name": "test cam"},
+                      meta={"source": "test", "world": "none", "seed": 3}) as w:
+        for i, f in enumerate(frames):
+            w.add_frame(0.1 * i + 1 / 3, f["rgb"], f["depth"], _pose(0.5 * i),
+                        label=f["label"], hazard=f["hazard"])
+        w.set_footholds([0.0, 0.25, 1 / 7], ["LF", "RH", "RF"],
+                        [[1.0, 0.1, 0.0], [2.0, -0.1, 0.05], [np.pi, 0.0, -0.01]])
+        w.set_world(world)
+    return root, frames, world
+
+
+def test_round_trip(written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root, frames, world = written
+    s = read_sortie(root)
+    assert len(s) == 3 and (s.width, s.height) == (W, H)
+    np.testing.assert_array_equal(s.K, K)
+    assert s.meta["source"] == "test" and s.meta["camera"]["name"] == "test cam"
+    assert s.depth_scale == 0.001
+    np.testing.assert_array_equal(s.stamps, [1 / 3, 0.1 + 1 / 3, 0.2 + 1 / 3])
+    for i, f in enumerate(frames):
+        fr = s.frame(i)
+        np.testing.assert_array_equal(fr.rgb, f["rgb"])
+        np.testing.assert_array_equal(fr.label, f["label"])
+        np.testing.assert_array_equal(fr.hazard, f["hazard"])
+        np.testing.assert_array_equal(fr.T_world_camera, _pose(0.5 * i))
+        assert fr.depth.dtype == np.float32
+        np.testing.assert_array_equal(fr.depth == 0, f["depth"] == 0)
+        assert np.abs(fr.depth - f["depth"]).max() <= 0.0005 + 1e-6
+    assert list(s.footholds.foot) == ["LF", "RH", "RF"]
+    np.testing.assert_array_equal(s.footholds.stamp, [0.0, 0.25, 1 / 7])
+    assert s.footholds.xyz[2, 0] == np.pi
+    w = s.world
+    assert w is not None
+    np.testing.assert_array_equal(w.height, world.height)
+    np.testing.assert_array_equal(w.hazard, world.hazard)
+    np.testing.assert_array_equal(w.material, world.material)
+    np.testing.assert_array_equal(w.origin, world.origin)
+    assert w.resolution == 0.05 and w.material_names[1] == "gravel"
+
+
+def test_files_follow_ros_and_viewer_conventions(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root, frames, _ = written
+    raw = cv2.imread(str(root / "frames" / "000000_depth.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and raw.shape == (H, W)  # 16UC1 millimetres
+    np.testing.assert_array_equal(raw, np.rint(frames[0]["depth"] * 1000).astype(np.uint16))
+    bgr = cv2.imread(str(root / "frames" / "000000_rgb.png"), cv2.IMREAD_COLOR)
+    np.testing.assert_array_equal(bgr[..., ::-1], frames[0]["rgb"])  # the file holds R,G,B
+    meta = json.loads((root / "sortie.json").read_text())
+    assert meta["format"] == "anomalynav.sortie" and meta["depth_encoding"] == "16UC1"
+    assert meta["hazard_classes"]["9"] == "fire"
+    header = (root / "poses.csv").read_text().splitlines()[0]
+    assert header == "frame,stamp,T00,T01,T02,T03,T10,T11,T12,T13,T20,T21,T22,T23"
+    assert (root / "footholds.csv").read_text().splitlines()[0] == "stamp,foot,x,y,z"
+    height = np.load(root / "world" / "height.npy", allow_pickle=False)
+    assert height.dtype == np.float32
+
+
+def test_writer_failure_leaves_nothing(tmp_path: Path) -> None:
+    root = tmp_path / "s"
+    with pytest.raises(ValueError), SortieWriter(root, K=K, width=W, height=H) as w:
+        w.add_frame(0.0, np.zeros((H, W, 3), np.uint8), np.zeros((H, W)), np.eye(4))
+        w.add_frame(0.1, np.zeros((H + 1, W, 3), np.uint8), np.zeros((H, W)), np.eye(4))
+    assert not root.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_depth_encoding_limits(tmp_path: Path) -> None:
+    depth = np.array([[0.0, -1.0, np.nan, np.inf], [0.0004, 0.0006, 65.535, 70.0]])
+    with SortieWriter(tmp_path / "s", K=K, width=4, height=2) as w:
+        w.add_frame(0.0, np.zeros((2, 4, 3), np.uint8), depth, np.eye(4))
+    got = read_sortie(tmp_path / "s").frame(0).depth
+    np.testing.assert_allclose(got, [[0, 0, 0, 0], [0, 0.001, 65.535, 0]], atol=1e-6)
+
+
+def test_frame_index_out_of_range(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    with pytest.raises(IndexError):
+        read_sortie(written[0]).frame(3)
+
+
+def test_footholds_seen_checks_view_and_occlusion(tmp_path: Path) -> None:
+    with SortieWriter(tmp_path / "s", K=K, width=W, height=H) as w:
+        w.add_frame(0.0, np.zeros((H, W, 3), np.uint8), np.full((H, W), 3.0), _pose(0.0))
+        # ahead at 2 m (in front of the 3 m surface), at 5 m (behind it), behind the camera,
+        # far to the side (out of view)
+        w.set_footholds([0, 0, 0, 0], ["LF", "RF", "LH", "RH"],
+                        [[2.0, 0.0, 1.0], [5.0, 0.0, 1.0], [-2.0, 0.0, 1.0], [2.0, 9.0, 1.0]])
+    s = read_sortie(tmp_path / "s")
+    idx, uv = s.footholds_seen(0)
+    assert idx.tolist() == [0]
+    np.testing.assert_allclose(uv[0], [K[0, 2], K[1, 2]])
+    idx, _ = s.footholds_seen(0, np.zeros((H, W), np.float32))  # no measured depth: unseen
+    assert len(idx) == 0
+
+
+def _corrupt(root: Path, name: str, text: str | bytes) -> Path:
+    path = root / name
+    if isinstance(text, bytes):
+        path.write_bytes(text)
+    else:
+        path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(("name", "content", "needle"), [
+    ("sortie.json", None, "missing sortie.json"),
+    ("sortie.json", "{not json", "not valid JSON"),
+    ("sortie.json", '{"format": "other", "version": 1}', "not a sortie"),
+    ("poses.csv", "frame,stamp\n0,0.0\n", "expected header"),
+    ("poses.csv", None, "missing poses.csv"),
+    ("footholds.csv", "stamp,foot,x,y,z\n0.0,LF,1.0,abc,0.0\n", "bad number"),
+    ("footholds.csv", "stamp,foot,x,y,z\n0.0,LF,1.0\n", "expected 5 columns"),
+    ("frames/000001_depth.png", None, "missing frame file"),
+])
+def test_malformed_sortie_names_the_file(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth], name: str,
+        content: str | None, needle: str) -> None:
+    root = written[0]
+    if content is None:
+        (root / name).unlink()
+    else:
+        _corrupt(root, name, content)
+    with pytest.raises(InputError) as err:
+        read_sortie(root)
+    assert needle in str(err.value)
+    assert err.value.path is not None and err.value.path.name == Path(name).name
+    assert "\n" not in str(err.value)
+
+
+def test_bad_pose_values(written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    lines = (root / "poses.csv").read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[2] = "2.0"  # T00: no longer a rotation
+    _corrupt(root, "poses.csv", "\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    with pytest.raises(InputError, match="orthonormal"):
+        read_sortie(root)
+
+
+def test_unreadable_or_wrong_frame_png(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    _corrupt(root, "frames/000000_rgb.png", b"not a png at all")
+    cv2.imwrite(str(root / "frames" / "000001_depth.png"), np.zeros((H, W), np.uint8))
+    s = read_sortie(root)
+    with pytest.raises(InputError, match="unreadable PNG") as err:
+        s.frame(0)
+    assert err.value.path.name == "000000_rgb.png"
+    with pytest.raises(InputError, match="uint16") as err:
+        s.frame(1)
+    assert err.value.path.name == "000001_depth.png"
+
+
+def test_bad_world_files(written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    (root / "world" / "hazard.png").unlink()
+    with pytest.raises(InputError, match="missing") as err:
+        _ = read_sortie(root).world
+    assert err.value.path.name == "hazard.png"
+
+
+def test_not_a_folder(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="not a sortie folder"):
+        read_sortie(tmp_path / "nothing")
+
+
+def test_world_truth_lookups() -> None:
+    h = np.array([[0.0, 1.0], [2.0, 3.0]], np.float32)
+    w = WorldTruth(height=h, hazard=np.array([[0, 1], [7, 0]], np.uint8),
+                   material=np.zeros((2, 2), np.uint8), resolution=0.5, origin=np.array([1.0, 2.0]))
+    np.testing.assert_allclose(w.height_at([[1.25, 2.25], [1.5, 2.5]]), [1.5, 3.0])
+    assert w.hazard_at([[1.4, 2.1], [1.1, 2.4]]).tolist() == [Hazard.WALL, Hazard.WATER]
+    assert w.traversable.tolist() == [[True, False], [False, True]]
