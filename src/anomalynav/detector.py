@@ -1,0 +1,513 @@
+"""``Detector``: the eight anomaly detection methods of the paper's Table I, one estimator.
+
+In the style of scikit-learn / PyOD: ``__init__`` only stores hyperparameters; ``fit``
+validates its input once, trains and sets trailing-underscore state; ``score`` returns
+(N,) float64 with higher = more anomalous for every method; ``predict`` thresholds it.
+
+The threshold is the ``threshold_quantile`` quantile of the scores of held-out training
+patches (a seeded ``val_fraction`` split), i.e. of positives the model never trained on;
+the monitor set passed to ``fit`` is only logged and never selects an epoch or threshold.
+
+A saved model is a folder with ``model.safetensors`` (tensors only) and ``model.json``
+(everything else, including the tensors' SHA-256); loading never unpickles anything.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from anomalynav import __version__
+from anomalynav.atomic import atomic_file
+from anomalynav.data.patchset import PATCH_SIZE, PatchSet
+from anomalynav.errors import InputError
+from anomalynav.metrics import evaluate_scores
+from anomalynav.modalities import ModalitySet
+from anomalynav.models import AnomalyModel, AutoEncoder, Decoder, Head, per_sample
+from anomalynav.train import (
+    Schedule,
+    TrainLog,
+    TrainSettings,
+    batched,
+    resolve_settings,
+    run_stage,
+)
+
+MODEL_JSON = "model.json"
+MODEL_TENSORS = "model.safetensors"
+FORMAT = "anomalynav-detector"
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class Method:
+    """One column of Table I: which head, and how the encoder is trained.
+
+    ``pretrain``: the encoder is first trained as an autoencoder (for ``ae`` that stage is
+    the whole method). ``frozen``: the encoder is frozen after pretraining and the head is
+    trained on its cached features.
+    """
+
+    name: str
+    title: str
+    head: Head
+    pretrain: bool
+    frozen: bool = False
+    soft: bool = False
+
+
+METHODS: dict[str, Method] = {m.name: m for m in (
+    Method("ae", "Autoencoder", "ae", pretrain=True),
+    Method("svdd-soft", "SVDD Soft, no pretraining", "svdd", pretrain=False, soft=True),
+    Method("svdd-hard", "SVDD Hard, no pretraining", "svdd", pretrain=False),
+    Method("svdd-soft-pre", "SVDD Soft, pretrained", "svdd", pretrain=True, soft=True),
+    Method("svdd-hard-pre", "SVDD Hard, pretrained", "svdd", pretrain=True),
+    Method("nvp", "NVP, no pretraining", "nvp", pretrain=False),
+    Method("nvp-pre", "NVP, pretrained", "nvp", pretrain=True),
+    Method("nvp-fixed", "NVP, fixed features", "nvp", pretrain=True, frozen=True),
+)}
+
+_Scorer = Callable[[torch.Tensor], torch.Tensor]
+
+
+def _method(name: str) -> Method:
+    if name not in METHODS:
+        raise InputError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
+    return METHODS[name]
+
+
+def _device(spec: str | torch.device) -> torch.device:
+    if str(spec) == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    try:
+        return torch.device(spec)
+    except (RuntimeError, TypeError) as exc:
+        raise InputError(f"unknown device {spec!r} (use auto, cpu, cuda or cuda:N)") from exc
+
+
+def _as_model_input(data: torch.Tensor | np.ndarray, device: torch.device) -> torch.Tensor:
+    """float32 tensor on ``device``; channels-last for image batches (faster convolutions)."""
+    t = torch.as_tensor(data, dtype=torch.float32).to(device)
+    return t.contiguous(memory_format=torch.channels_last) if t.dim() == 4 else t
+
+
+def _heldout_split(n: int, fraction: float, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seeded (train, held-out) index split; at least one sample on each side if n > 1."""
+    n_val = min(max(round(fraction * n), 1 if fraction > 0 else 0), n - 1)
+    perm = np.random.default_rng(seed).permutation(n)
+    return np.sort(perm[n_val:]), np.sort(perm[:n_val])
+
+
+def _names_hash(names: tuple[str, ...]) -> str:
+    return hashlib.sha256("\n".join(names).encode("utf-8")).hexdigest()
+
+
+def _sha256(path: Path) -> str:
+    with path.open("rb") as f:
+        return hashlib.file_digest(f, "sha256").hexdigest()
+
+
+class Detector:
+    """Anomaly detector for (N, C, 32, 32) patches: ``Detector(...).fit(train).score(x)``.
+
+    Args:
+        method: one of ``METHODS``: ae, svdd-soft, svdd-hard, svdd-soft-pre,
+            svdd-hard-pre, nvp, nvp-pre, nvp-fixed.
+        modalities: e.g. ``"RGB+G+N"``; training and scoring data must have exactly these.
+        preset: ``"fast"`` (default, CPU-friendly) or ``"paper"`` (see anomalynav.train).
+        epochs, ae_epochs, batch_size, lr: override the preset. ``epochs``: the main stage
+            (for ``nvp-fixed`` the flow on cached features); ``ae_epochs``: the autoencoder
+            stage, i.e. the pretraining of ``-pre`` / ``nvp-fixed`` and the whole of ``ae``.
+        seed: seeds initialisation, split and shuffling, without touching global RNGs.
+        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ...
+        n_couplings: Real-NVP coupling layers (paper: 6).
+        val_fraction: share of the training patches held out for the threshold.
+        threshold_quantile: quantile of held-out scores used as threshold.
+
+    Fitted state: ``model_``, ``threshold_``, ``threshold_info_``, ``history_`` (one
+    record per epoch and stage), ``settings_``, ``train_summary_``, ``val_index_`` (indices
+    of the held-out patches; after ``fit`` only).
+    """
+
+    def __init__(self, method: str = "nvp-fixed", modalities: str | ModalitySet = "RGB+G+N", *,
+                 preset: str = "fast", epochs: int | None = None, ae_epochs: int | None = None,
+                 batch_size: int | None = None, lr: float | None = None, seed: int = 0,
+                 device: str = "auto", n_couplings: int = 6, val_fraction: float = 0.1,
+                 threshold_quantile: float = 0.95) -> None:
+        self.method = method
+        self.modalities = modalities
+        self.preset = preset
+        self.epochs = epochs
+        self.ae_epochs = ae_epochs
+        self.batch_size = batch_size
+        self.lr = lr
+        self.seed = seed
+        self.device = device
+        self.n_couplings = n_couplings
+        self.val_fraction = val_fraction
+        self.threshold_quantile = threshold_quantile
+
+    _PARAMS = ("method", "modalities", "preset", "epochs", "ae_epochs", "batch_size", "lr",
+               "seed", "device", "n_couplings", "val_fraction", "threshold_quantile")
+
+    def get_params(self) -> dict[str, Any]:
+        """Hyperparameters as given to ``__init__`` (modalities as a string)."""
+        params = {k: getattr(self, k) for k in self._PARAMS}
+        params["modalities"] = str(params["modalities"])
+        return params
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"Detector({args})"
+
+    # ------------------------------------------------------------------ validation
+    def _check_params(self) -> tuple[Method, ModalitySet, TrainSettings]:
+        spec = _method(self.method)
+        modalities = ModalitySet.parse(self.modalities)
+        if not 0.0 <= self.val_fraction < 1.0:
+            raise InputError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
+        if not 0.0 < self.threshold_quantile <= 1.0:
+            raise InputError(f"threshold_quantile must be in (0, 1], got "
+                             f"{self.threshold_quantile}")
+        if int(self.n_couplings) < 1:
+            raise InputError(f"n_couplings must be >= 1, got {self.n_couplings}")
+        try:
+            settings = resolve_settings(self.preset, frozen_encoder=spec.frozen,
+                                        epochs=self.epochs, ae_epochs=self.ae_epochs,
+                                        batch_size=self.batch_size, lr=self.lr)
+        except ValueError as exc:
+            raise InputError(str(exc)) from exc
+        return spec, modalities, settings
+
+    @staticmethod
+    def _check_patches(patches: object, modalities: ModalitySet, what: str) -> PatchSet:
+        if not isinstance(patches, PatchSet):
+            raise InputError(f"{what} must be a PatchSet, got {type(patches).__name__}")
+        if patches.modalities != modalities:
+            raise InputError(
+                f"{what} has modalities {patches.modalities} ({patches.modalities.n_channels} "
+                f"channels) but the detector uses {modalities} ({modalities.n_channels}); "
+                f"use patches.with_modalities({str(modalities)!r})")
+        if len(patches) == 0:
+            raise InputError(f"{what} is empty")
+        return patches
+
+    def _check_fitted(self) -> None:
+        if not hasattr(self, "model_"):
+            raise RuntimeError("this Detector is not fitted: call fit() or Detector.load()")
+
+    def _input(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """Validate scoring input against the model: (N, C, 32, 32) float32, finite."""
+        ms: ModalitySet = self.modalities_
+        expects = f"model expects {ms} ({ms.n_channels} channels)"
+        if isinstance(x, PatchSet):
+            if x.modalities != ms:
+                raise InputError(f"{expects}, data has {x.modalities} "
+                                 f"({x.modalities.n_channels}); use "
+                                 f"patches.with_modalities({str(ms)!r})")
+            arr = x.x
+        else:
+            arr = np.asarray(x, dtype=np.float32)
+            if arr.ndim != 4 or arr.shape[2:] != (PATCH_SIZE, PATCH_SIZE):
+                raise InputError(f"{expects}: an (N, {ms.n_channels}, {PATCH_SIZE}, "
+                                 f"{PATCH_SIZE}) array, data has shape {arr.shape}")
+            if arr.shape[1] != ms.n_channels:
+                raise InputError(f"{expects} ({', '.join(ms.channel_names)}), data has "
+                                 f"{arr.shape[1]} channels")
+        if not np.isfinite(arr).all():
+            raise InputError("data contains NaN or infinite values (invalid pixels must be 0)")
+        return arr
+
+    # ------------------------------------------------------------------ training
+    def fit(self, train: PatchSet, monitor: tuple[PatchSet, PatchSet] | None = None,
+            log_dir: str | Path | None = None, progress: bool = True) -> Detector:
+        """Train on traversable patches; set the threshold from a held-out share of them.
+
+        Args:
+            train: positive (traversable) patches with this detector's modalities.
+            monitor: optional (positive, negative) patch sets whose AUROC under each stage's
+                own score (pretraining: reconstruction error) is logged per epoch
+                (TensorBoard / JSONL / ``history_`` only; it never selects anything).
+            log_dir: folder for TensorBoard events and ``train_log.jsonl``.
+            progress: show one tqdm bar per training stage.
+        Returns:
+            self, fitted.
+        """
+        spec, modalities, settings = self._check_params()
+        train = self._check_patches(train, modalities, "training data")
+        if len(train) < 2:
+            raise InputError("training data needs at least 2 patches")
+        if monitor is not None:
+            if len(monitor) != 2:
+                raise InputError("monitor must be a (positive, negative) pair of PatchSets")
+            monitor = (self._check_patches(monitor[0], modalities, "monitor positives"),
+                       self._check_patches(monitor[1], modalities, "monitor negatives"))
+        device = _device(self.device)
+        train_idx, val_idx = _heldout_split(len(train), self.val_fraction, self.seed)
+        x_all = train.x
+        x_train = _as_model_input(x_all[train_idx], device)
+        x_val = _as_model_input(x_all[val_idx], device)
+        mon = None if monitor is None else tuple(_as_model_input(m.x, device) for m in monitor)
+
+        log = TrainLog(log_dir)
+        fork = ([torch.cuda.current_device() if device.index is None else device.index]
+                if device.type == "cuda" else [])
+        try:
+            with torch.random.fork_rng(devices=fork):
+                torch.manual_seed(self.seed)
+                gen = torch.Generator().manual_seed(self.seed)
+                model = AnomalyModel(modalities.n_channels, spec.head, soft=spec.soft,
+                                     n_couplings=int(self.n_couplings))
+                model = model.to(device, memory_format=torch.channels_last)
+                history: list[dict[str, Any]] = []
+                common = {"generator": gen, "log": log, "progress": progress}
+                if spec.pretrain:
+                    ae = (model.autoencoder() if spec.head == "ae" else AutoEncoder(
+                        model.encoder, Decoder(modalities.n_channels).to(
+                            device, memory_format=torch.channels_last)))
+                    history += _stage(f"{spec.name} pretrain", "pretrain", ae.loss, ae.loss,
+                                      lambda b, e, ae=ae: ae.loss(b).mean(), ae.parameters(),
+                                      x_train, x_val, mon, settings.pretrain, **common)
+                if spec.head != "ae":
+                    history += _train_head(spec, model, settings, x_train, x_val, mon,
+                                           **common)
+        finally:
+            log.close()
+
+        model.eval()
+        model.requires_grad_(False)
+        self.model_ = model
+        self.method_ = spec
+        self.modalities_ = modalities
+        self.device_ = device
+        self.settings_ = settings.to_dict()
+        self.history_ = history
+        self.val_index_ = val_idx
+        held = x_val if len(val_idx) else x_train
+        scores = self._score_tensor(held)
+        self.threshold_ = float(np.quantile(scores, self.threshold_quantile))
+        self.threshold_info_ = {
+            "rule": ("quantile of held-out training (positive) scores" if len(val_idx)
+                     else "quantile of training scores (val_fraction=0: nothing held out)"),
+            "quantile": float(self.threshold_quantile), "n_scores": len(scores),
+            "val_fraction": float(self.val_fraction), "split_seed": int(self.seed)}
+        self.train_summary_ = {
+            "n_patches": len(train), "n_train": len(train_idx),
+            "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
+            "modalities": str(modalities)}
+        return self
+
+    # ------------------------------------------------------------------ scoring
+    def _score_tensor(self, x: torch.Tensor | np.ndarray) -> np.ndarray:
+        model, device = self.model_, self.device_
+        with torch.inference_mode():
+            out = batched(lambda b: model.score(_as_model_input(b, device)),
+                          torch.as_tensor(x))
+        return out.double().cpu().numpy().reshape(-1)
+
+    def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64.
+
+        ae: mean squared reconstruction error; svdd: ||f(x) - c||^2 (soft: minus R^2);
+        nvp: -log p(f(x)).
+        """
+        self._check_fitted()
+        return self._score_tensor(self._input(x))
+
+    def predict(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """(N,) bool: True = anomalous (score above ``threshold_``)."""
+        return self.score(x) > self.threshold_
+
+    # ------------------------------------------------------------------ persistence
+    def _description(self) -> dict[str, Any]:
+        model: AnomalyModel = self.model_
+        ms: ModalitySet = self.modalities_
+        desc: dict[str, Any] = {
+            "format": FORMAT, "format_version": FORMAT_VERSION, "package_version": __version__,
+            "method": self.method_.name, "method_title": self.method_.title,
+            "modalities": str(ms), "n_channels": ms.n_channels,
+            "channel_names": list(ms.channel_names),
+            "scaling": "anomalynav.modalities.stack (ANNA loader): RGB/255, D/10 m, "
+                       "G=[horz, vert]/10 m (0 outside [0, 1] / above 1), N=[horz, vert]",
+            "architecture": model.architecture,
+            "score": {"ae": "mean squared reconstruction error",
+                      "svdd": "||f(x) - c||^2" + (" - R^2" if self.method_.soft else ""),
+                      "nvp": "-log p(f(x))"}[model.head] + " (higher = more anomalous)",
+            "params": self.get_params(), "training": self.settings_,
+            "threshold": {"value": self.threshold_, **self.threshold_info_},
+            "training_data": self.train_summary_, "history": self.history_}
+        if model.svdd is not None:
+            desc["svdd"] = {"center": "tensor svdd.center in model.safetensors",
+                            "radius": float(model.svdd.radius),
+                            "radius_tensor": "svdd.radius", "nu": model.svdd.nu}
+        if model.flow is not None:
+            desc["standardisation"] = "tensors flow.mean, flow.std in model.safetensors"
+        return desc
+
+    def save(self, folder: str | Path) -> Path:
+        """Write ``folder/model.safetensors`` and ``folder/model.json``; returns ``folder``.
+
+        Each file is written atomically (temporary name, then rename), the tensors first and
+        the description last; the description records the tensors' SHA-256, so a torn pair
+        (a crash between the two renames) is refused by ``load``. Other files in the folder
+        (e.g. a run's ``logs/``) are left alone.
+        """
+        from safetensors.torch import save_file
+
+        self._check_fitted()
+        tensors = {k: v.detach().cpu().contiguous() for k, v in self.model_.state_dict().items()}
+        folder = Path(folder)
+        with atomic_file(folder / MODEL_TENSORS) as tmp:
+            save_file(tensors, str(tmp), metadata={"format": FORMAT})
+            digest = _sha256(tmp)
+        desc = {**self._description(), "tensors_sha256": digest}
+        with atomic_file(folder / MODEL_JSON) as tmp:
+            tmp.write_text(json.dumps(desc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
+        return folder
+
+    @classmethod
+    def load(cls, folder: str | Path, device: str | None = None) -> Detector:
+        """Read a folder written by ``save`` (no unpickling); ``device`` overrides the saved one.
+
+        Raises InputError naming the file when a file is missing or damaged, or when the
+        tensors do not match the architecture in ``model.json``.
+        """
+        folder = Path(folder)
+        desc = _read_description(folder / MODEL_JSON)
+        jpath = folder / MODEL_JSON
+        try:
+            det = cls(**desc["params"])
+            spec = _method(det.method)
+            modalities = ModalitySet.parse(desc["modalities"])
+            model = AnomalyModel.from_architecture(desc["architecture"])
+            threshold = desc["threshold"]
+            threshold_value = float(threshold.pop("value"))
+        except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
+            raise InputError(f"not a valid detector description ({exc})", jpath) from exc
+        if model.architecture["in_channels"] != modalities.n_channels:
+            raise InputError("architecture and modalities disagree on the channel count", jpath)
+        _load_tensors(model, folder / MODEL_TENSORS, desc.get("tensors_sha256"))
+        if device is not None:
+            det.device = device
+        det.device_ = _device(det.device)
+        det.model_ = model.to(det.device_, memory_format=torch.channels_last).eval()
+        det.model_.requires_grad_(False)
+        det.method_ = spec
+        det.modalities_ = modalities
+        det.threshold_ = threshold_value
+        det.threshold_info_ = threshold
+        det.settings_ = desc.get("training", {})
+        det.history_ = desc.get("history", [])
+        det.train_summary_ = desc.get("training_data", {})
+        return det
+
+
+def _read_description(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InputError("missing model description (a model folder holds model.json and "
+                         "model.safetensors, as written by Detector.save)", path)
+    try:
+        desc = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise InputError(f"damaged model description ({exc})", path) from exc
+    if not isinstance(desc, dict) or desc.get("format") != FORMAT:
+        raise InputError(f"not an anomalynav detector description (format != {FORMAT!r})",
+                         path)
+    if not isinstance(desc.get("format_version"), int) or desc["format_version"] > FORMAT_VERSION:
+        raise InputError(f"unsupported model format version {desc.get('format_version')!r} "
+                         f"(this anomalynav reads up to {FORMAT_VERSION})", path)
+    return desc
+
+
+def _load_tensors(model: AnomalyModel, path: Path, sha256: str | None) -> None:
+    from safetensors import SafetensorError
+    from safetensors.torch import load_file
+
+    if not path.is_file():
+        raise InputError("missing model weights", path)
+    if sha256 is not None and _sha256(path) != sha256:
+        raise InputError(f"damaged model weights: SHA-256 differs from the one recorded in "
+                         f"{MODEL_JSON} (truncated, edited or from another save)", path)
+    try:
+        tensors = load_file(str(path))
+    except (OSError, SafetensorError, ValueError, RuntimeError) as exc:
+        raise InputError(f"damaged model weights ({exc})", path) from exc
+    expected = {k: (tuple(v.shape), v.dtype) for k, v in model.state_dict().items()}
+    found = {k: (tuple(v.shape), v.dtype) for k, v in tensors.items()}
+    if expected != found:
+        missing = sorted(set(expected) - set(found))
+        extra = sorted(set(found) - set(expected))
+        wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
+        raise InputError("tensors do not match the architecture in model.json "
+                         f"(missing {missing[:3]}, unexpected {extra[:3]}, "
+                         f"wrong shape/dtype {wrong[:3]})", path)
+    model.load_state_dict(tensors, strict=True)
+
+
+def _stage(desc: str, name: str, val_loss: _Scorer, score: _Scorer,
+           loss_fn: Callable[[torch.Tensor, int], torch.Tensor], params: Any,
+           data: torch.Tensor, val: torch.Tensor, monitor: tuple[torch.Tensor, ...] | None,
+           schedule: Schedule, *, generator: torch.Generator, log: TrainLog,
+           progress: bool) -> list[dict[str, Any]]:
+    """One training stage with held-out loss and monitor AUROC hooks (per-sample fns)."""
+    def val_fn() -> float:
+        return float(batched(val_loss, val).mean())
+
+    def monitor_fn() -> float:
+        assert monitor is not None
+        pos, neg = (batched(score, m).double().cpu().numpy() for m in monitor)
+        return evaluate_scores(pos, neg)["auroc"]
+
+    return run_stage(name, params, loss_fn, data, schedule, generator=generator,
+                     val_fn=val_fn if len(val) else None,
+                     monitor_fn=None if monitor is None else monitor_fn,
+                     log=log, progress=progress, desc=desc)
+
+
+def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings,
+                x_train: torch.Tensor, x_val: torch.Tensor,
+                monitor: tuple[torch.Tensor, ...] | None, **common: Any
+                ) -> list[dict[str, Any]]:
+    """Main stage of the svdd / nvp methods (with a trainable or frozen encoder).
+
+    A frozen encoder embeds the training, held-out and monitor patches once; the head is
+    then trained on the cached (N, 128) features. Otherwise the head's loss is taken
+    through the encoder and both are trained. The SVDD centre / flow standardisation come
+    from an initial forward pass over the training split.
+    """
+    if spec.frozen:
+        model.encoder.requires_grad_(False)
+        def encode(x: torch.Tensor) -> torch.Tensor:
+            return batched(lambda b: model.encoder(b).flatten(1), x)
+        x_train, x_val = encode(x_train), encode(x_val)
+        monitor = None if monitor is None else tuple(encode(m) for m in monitor)
+        embed: _Scorer = torch.nn.Identity()
+    else:
+        embed = model.encoder
+    y0 = batched(lambda b: embed(b).flatten(1), x_train)
+    if model.svdd is not None:
+        model.svdd.set_center(y0)
+    if model.flow is not None:
+        model.flow.set_standardisation(y0)
+    warmup = settings.svdd_warmup_epochs
+
+    def loss_fn(batch: torch.Tensor, epoch: int) -> torch.Tensor:
+        y = embed(batch)
+        loss = per_sample(model.head_loss(y)).mean()
+        if model.svdd is not None and epoch >= warmup:
+            model.svdd.update_radius(model.svdd.distance(y))
+        return loss
+
+    return _stage(f"{spec.name} main", "main", lambda b: per_sample(model.head_loss(embed(b))),
+                  lambda b: per_sample(model.head_score(embed(b))), loss_fn,
+                  model.parameters(), x_train, x_val, monitor, settings.main, **common)
+
+
+__all__ = ["METHODS", "Detector", "Method"]

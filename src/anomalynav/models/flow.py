@@ -1,0 +1,136 @@
+"""Real-NVP (Dinh et al. 2017) on the 128-d embedding, in plain torch.
+
+Each affine coupling splits its input by slicing into a conditioning half and a transformed
+half; an MLP (two hidden layers, width 256) of the first gives a log-scale s and a shift t
+for the second: z2 = x2 * exp(s) + t, with s = clamp * tanh(raw / clamp) bounded so that
+training cannot blow up, and log|det| = sum(s). Before every coupling a fixed permutation
+(a registered buffer) reorders the vector: halves swapped before odd couplings (so the
+halves alternate, as the paper's code does) and a fixed random shuffle before the even
+ones after the first, so every feature is mixed with every other. The last layer of every
+MLP starts at zero, so an untrained flow is the identity.
+
+Everything acts per vector, (N, D) -> (N, D): a (B, D, h, w) feature map is scored by
+viewing it as (B * h * w, D) (see ``FlowHead``).
+"""
+
+from __future__ import annotations
+
+import math
+
+import torch
+from torch import nn
+
+#: Width of the coupling MLPs (2 x 128 in the authors' code).
+HIDDEN = 256
+#: Bound on the log-scale of every coupling.
+SCALE_CLAMP = 2.0
+#: Seed of the fixed shuffles (an architecture constant; the buffers are saved anyway).
+_PERM_SEED = 1234
+_LOG_2PI = math.log(2.0 * math.pi)
+
+
+def _permutation(index: int, dim: int) -> torch.Tensor:
+    """Fixed permutation applied before coupling ``index``."""
+    if index == 0:
+        return torch.arange(dim)
+    if index % 2 == 1:
+        return torch.roll(torch.arange(dim), dim // 2)
+    return torch.randperm(dim, generator=torch.Generator().manual_seed(_PERM_SEED + index))
+
+
+class AffineCoupling(nn.Module):
+    """Permute, then x = [x1, x2] -> [x1, x2 * exp(s(x1)) + t(x1)]; (N, D) -> (N, D)."""
+
+    def __init__(self, dim: int, index: int, hidden: int = HIDDEN,
+                 scale_clamp: float = SCALE_CLAMP) -> None:
+        super().__init__()
+        self.split = dim // 2
+        self.scale_clamp = scale_clamp
+        perm = _permutation(index, dim)
+        self.register_buffer("perm", perm)
+        self.register_buffer("inv_perm", torch.argsort(perm))
+        self.net = nn.Sequential(
+            nn.Linear(self.split, hidden), nn.ReLU(),
+            nn.Linear(hidden, hidden), nn.ReLU(),
+            nn.Linear(hidden, 2 * (dim - self.split)),
+        )
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def _scale_shift(self, x1: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        s, t = self.net(x1).chunk(2, dim=-1)
+        return self.scale_clamp * torch.tanh(s / self.scale_clamp), t
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, D) -> (z (N, D), log|det dz/dx| (N,))."""
+        x = x[:, self.perm]
+        x1, x2 = x[:, :self.split], x[:, self.split:]
+        s, t = self._scale_shift(x1)
+        return torch.cat([x1, x2 * torch.exp(s) + t], dim=1), s.sum(dim=1)
+
+    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, D) -> x with forward(x)[0] == z."""
+        z1, z2 = z[:, :self.split], z[:, self.split:]
+        s, t = self._scale_shift(z1)
+        x = torch.cat([z1, (z2 - t) * torch.exp(-s)], dim=1)
+        return x[:, self.inv_perm]
+
+
+class RealNVP(nn.Module):
+    """A stack of affine couplings with a standard normal prior on z = g(y)."""
+
+    def __init__(self, dim: int, n_couplings: int = 6, hidden: int = HIDDEN,
+                 scale_clamp: float = SCALE_CLAMP) -> None:
+        super().__init__()
+        self.dim = dim
+        self.couplings = nn.ModuleList(
+            AffineCoupling(dim, i, hidden, scale_clamp) for i in range(n_couplings))
+
+    def forward(self, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """(N, D) -> (z = g(y) (N, D), log|det dg/dy| (N,))."""
+        logdet = y.new_zeros(y.shape[0])
+        for coupling in self.couplings:
+            y, ld = coupling(y)
+            logdet = logdet + ld
+        return y, logdet
+
+    def inverse(self, z: torch.Tensor) -> torch.Tensor:
+        """(N, D) -> y = g^-1(z)."""
+        for coupling in reversed(self.couplings):
+            z = coupling.inverse(z)
+        return z
+
+    def log_prob(self, y: torch.Tensor) -> torch.Tensor:
+        """(N, D) -> (N,) log p(y) = log N(g(y); 0, I) + log|det dg/dy|."""
+        z, logdet = self(y)
+        return -0.5 * (z.square().sum(dim=1) + self.dim * _LOG_2PI) + logdet
+
+
+class FlowHead(nn.Module):
+    """Standardise the embedding with stored statistics, then Real-NVP; scores -log p(y).
+
+    The mean and std are buffers (saved with the model), so an exported model scores as in
+    training; the constant log|det| of the standardisation is included, so ``nll`` is the
+    true negative log-density of y.
+    """
+
+    def __init__(self, dim: int, n_couplings: int = 6, hidden: int = HIDDEN,
+                 scale_clamp: float = SCALE_CLAMP) -> None:
+        super().__init__()
+        self.flow = RealNVP(dim, n_couplings, hidden, scale_clamp)
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("std", torch.ones(dim))
+
+    @torch.no_grad()
+    def set_standardisation(self, y: torch.Tensor) -> None:
+        """Store mean and std of (N, D) embeddings (std floored to stay invertible)."""
+        std = y.std(dim=0)
+        self.mean.copy_(y.mean(dim=0))
+        self.std.copy_(std.clamp_min(1e-6 * float(std.max()) + 1e-12))
+
+    def nll(self, y: torch.Tensor) -> torch.Tensor:
+        """-log p(y): (B, D) -> (B,), or a (B, D, h, w) map -> (B, h, w), per vector."""
+        vectors = y.movedim(1, -1)
+        flat = vectors.reshape(-1, vectors.shape[-1])
+        log_p = self.flow.log_prob((flat - self.mean) / self.std) - self.std.log().sum()
+        return -log_p.reshape(vectors.shape[:-1])

@@ -1,0 +1,227 @@
+"""Training loops shared by all methods: presets, one minibatch loop, logging.
+
+Every stage of every method (autoencoder pretraining, Deep SVDD, Real-NVP with a trainable
+encoder, Real-NVP on cached features) runs through ``run_stage``: the training data is one
+contiguous tensor on the training device, shuffled per epoch by a local generator, cut into
+minibatches by indexing (no per-sample Python); Adam with weight decay 0.5e-6 and a
+MultiStepLR schedule (x0.1). Per epoch it records the training loss, an optional held-out
+loss and an optional monitor AUROC, shows them on a tqdm bar and writes them to TensorBoard
+and a JSONL file when a log folder is given. Nothing here selects an epoch or a threshold.
+
+Presets (``PRESETS``):
+
+- ``paper``: FACTS.md section 2 exactly. Adam lr 1e-4, batch 200; pretraining 350 epochs
+  (lr x0.1 at 250), main training 150 epochs (x0.1 at 100), SVDD warm-up 10 epochs.
+- ``fast`` (default): the same schedule shape, compressed for 2 CPU cores. With lr 1e-3 and
+  batch 64 (about 3x the paper's updates per epoch at 10x the step size) the autoencoder
+  converges in ~30 epochs instead of 350, and the encoder-training stages in ~30 instead of
+  150; the flow on cached 128-d features costs ~0.3 s per epoch, so it keeps 100 epochs.
+  Milestones and the SVDD warm-up keep the paper's fractions of each stage (5/7, 2/3,
+  1/15). Tuned on tests/synthetic.py data: nvp-fixed RGB+G+N on 1,500 patches reached a
+  held-out AE error of 0.0038 and AUROC 0.996 (flat vs steps/walls) in 62 s, against 0.0035
+  and 0.992 in 749 s with ``paper``; see benchmarks/bench_train.py for timings.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import nn
+from tqdm.auto import tqdm
+
+#: Adam weight decay of the paper (Deep SVDD's value).
+WEIGHT_DECAY = 0.5e-6
+#: Learning-rate factor at every milestone.
+GAMMA = 0.1
+#: Batch size used when scoring (no gradients), independent of the training batch.
+SCORE_BATCH = 512
+
+
+@dataclass(frozen=True)
+class Schedule:
+    """One stage's optimiser settings: Adam(lr, weight_decay), MultiStepLR(milestones)."""
+
+    epochs: int
+    lr: float
+    batch_size: int
+    milestones: tuple[int, ...]
+    gamma: float = GAMMA
+    weight_decay: float = WEIGHT_DECAY
+
+
+@dataclass(frozen=True)
+class Preset:
+    """Named training settings; milestones and warm-up are fractions of their stage."""
+
+    name: str
+    lr: float
+    batch_size: int
+    ae_epochs: int          # autoencoder (the `ae` method and the pretraining of `-pre`, fixed)
+    epochs: int             # main stage that trains the encoder (svdd*, nvp, nvp-pre)
+    fixed_epochs: int       # flow on cached features of a frozen encoder (nvp-fixed)
+    ae_milestone: float = 250 / 350
+    milestone: float = 100 / 150
+    svdd_warmup: float = 10 / 150
+
+
+PRESETS: dict[str, Preset] = {
+    "paper": Preset("paper", lr=1e-4, batch_size=200, ae_epochs=350, epochs=150,
+                    fixed_epochs=150),
+    "fast": Preset("fast", lr=1e-3, batch_size=64, ae_epochs=30, epochs=30, fixed_epochs=100),
+}
+
+
+@dataclass(frozen=True)
+class TrainSettings:
+    """Resolved schedules of both stages (what ``model.json`` records)."""
+
+    preset: str
+    pretrain: Schedule
+    main: Schedule
+    svdd_warmup_epochs: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form."""
+        return asdict(self)
+
+
+def _schedule(epochs: int, milestone: float, lr: float, batch_size: int) -> Schedule:
+    at = round(milestone * epochs)
+    return Schedule(epochs=epochs, lr=lr, batch_size=batch_size,
+                    milestones=(at,) if 0 < at < epochs else ())
+
+
+def resolve_settings(preset: str, *, frozen_encoder: bool, epochs: int | None = None,
+                     ae_epochs: int | None = None, batch_size: int | None = None,
+                     lr: float | None = None) -> TrainSettings:
+    """Preset values with the user's overrides; milestones scale with the epoch counts.
+
+    ``epochs`` overrides the main stage (for ``nvp-fixed`` the flow on cached features),
+    ``ae_epochs`` the autoencoder stage. Raises ValueError for an unknown preset or a
+    non-positive count.
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose from {', '.join(PRESETS)}")
+    p = PRESETS[preset]
+    main_epochs = epochs if epochs is not None else (p.fixed_epochs if frozen_encoder
+                                                     else p.epochs)
+    ae_n = ae_epochs if ae_epochs is not None else p.ae_epochs
+    lr = p.lr if lr is None else lr
+    bs = p.batch_size if batch_size is None else batch_size
+    if min(main_epochs, ae_n, bs) < 1 or not lr > 0:
+        raise ValueError("epochs, ae_epochs and batch_size must be >= 1 and lr > 0")
+    return TrainSettings(preset=preset, pretrain=_schedule(ae_n, p.ae_milestone, lr, bs),
+                         main=_schedule(main_epochs, p.milestone, lr, bs),
+                         svdd_warmup_epochs=round(p.svdd_warmup * main_epochs))
+
+
+class TrainLog:
+    """Per-epoch records to TensorBoard (``log_dir``) and ``log_dir/train_log.jsonl``.
+
+    With ``log_dir=None`` it only keeps the records in memory (``records``).
+    """
+
+    def __init__(self, log_dir: str | Path | None = None) -> None:
+        self.records: list[dict[str, Any]] = []
+        self.log_dir = None if log_dir is None else Path(log_dir)
+        self._writer = None
+        self._jsonl = None
+        if self.log_dir is not None:
+            from torch.utils.tensorboard import SummaryWriter  # slow import: only when used
+
+            self.log_dir.mkdir(parents=True, exist_ok=True)
+            self._writer = SummaryWriter(str(self.log_dir))
+            self._jsonl = (self.log_dir / "train_log.jsonl").open("a", encoding="utf-8")
+
+    def log(self, record: dict[str, Any]) -> None:
+        """Store one epoch record {stage, epoch, train_loss, val_loss, monitor_auroc, ...}."""
+        self.records.append(record)
+        if self._writer is not None and self._jsonl is not None:
+            for key in ("train_loss", "val_loss", "monitor_auroc", "lr"):
+                if record.get(key) is not None:
+                    self._writer.add_scalar(f"{record['stage']}/{key}", record[key],
+                                            record["epoch"])
+            self._jsonl.write(json.dumps(record) + "\n")
+            self._jsonl.flush()
+
+    def close(self) -> None:
+        """Flush and close the files."""
+        if self._writer is not None:
+            self._writer.close()
+        if self._jsonl is not None:
+            self._jsonl.close()
+        self._writer = self._jsonl = None
+
+
+def batched(fn: Callable[[torch.Tensor], torch.Tensor], data: torch.Tensor,
+            batch_size: int = SCORE_BATCH) -> torch.Tensor:
+    """Apply ``fn`` to ``data`` in batches without gradients; concatenate along dim 0."""
+    with torch.no_grad():
+        out = [fn(data[i:i + batch_size]) for i in range(0, data.shape[0], batch_size)]
+    return torch.cat(out) if out else data.new_zeros((0,))
+
+
+def run_stage(name: str, params: Iterable[nn.Parameter],
+              loss_fn: Callable[[torch.Tensor, int], torch.Tensor], data: torch.Tensor,
+              schedule: Schedule, *, generator: torch.Generator,
+              val_fn: Callable[[], float] | None = None,
+              monitor_fn: Callable[[], float] | None = None,
+              log: TrainLog | None = None, progress: bool = True,
+              desc: str | None = None) -> list[dict[str, Any]]:
+    """Train ``params`` by minibatch Adam on ``loss_fn(batch, epoch)`` (a scalar mean loss).
+
+    Args:
+        name: stage name for logs and the progress bar ("pretrain", "main").
+        data: (N, ...) training inputs on the training device (patches or features).
+        generator: CPU generator for the per-epoch shuffles (determinism without global
+            seeding).
+        val_fn: held-out mean loss, called after every epoch.
+        monitor_fn: monitor AUROC, called after every epoch (logged only).
+        desc: label of the progress bar (default ``name``).
+    Returns:
+        One record per epoch: stage, epoch, train_loss, val_loss, monitor_auroc, lr, seconds.
+    """
+    params = [p for p in params if p.requires_grad]
+    opt = torch.optim.Adam(params, lr=schedule.lr, weight_decay=schedule.weight_decay)
+    sched = torch.optim.lr_scheduler.MultiStepLR(opt, list(schedule.milestones),
+                                                 gamma=schedule.gamma)
+    n, bs = data.shape[0], schedule.batch_size
+    records: list[dict[str, Any]] = []
+    bar = tqdm(range(schedule.epochs), desc=desc or name, unit="epoch", disable=not progress,
+               dynamic_ncols=True)
+    for epoch in bar:
+        start = time.perf_counter()
+        lr = opt.param_groups[0]["lr"]
+        order = torch.randperm(n, generator=generator).to(data.device)
+        total = torch.zeros((), device=data.device)
+        for i in range(0, n, bs):
+            batch = data[order[i:i + bs]]
+            loss = loss_fn(batch, epoch)
+            opt.zero_grad(set_to_none=True)
+            loss.backward()
+            opt.step()
+            total += loss.detach() * batch.shape[0]
+        sched.step()
+        train_loss = float(total) / max(n, 1)
+        if not math.isfinite(train_loss):
+            raise FloatingPointError(f"{name}: training loss became {train_loss} at epoch "
+                                     f"{epoch}; try a lower learning rate")
+        record: dict[str, Any] = {
+            "stage": name, "epoch": epoch, "train_loss": train_loss,
+            "val_loss": None if val_fn is None else float(val_fn()),
+            "monitor_auroc": None if monitor_fn is None else float(monitor_fn()),
+            "lr": lr, "seconds": time.perf_counter() - start}
+        records.append(record)
+        if log is not None:
+            log.log(record)
+        bar.set_postfix({k: f"{v:.4g}" for k, v in record.items()
+                         if k in ("train_loss", "val_loss", "monitor_auroc") and v is not None})
+    bar.close()
+    return records

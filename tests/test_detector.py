@@ -1,0 +1,154 @@
+"""The Detector contract over all eight methods, quality on G+N, validation and files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from synthetic import make_patches, make_split
+
+from anomalynav.data.patchset import PatchSet
+from anomalynav.detector import METHODS, Detector
+from anomalynav.errors import InputError
+from anomalynav.metrics import evaluate_scores
+
+TINY = {"epochs": 2, "ae_epochs": 2}
+
+
+@pytest.fixture(scope="module")
+def flat() -> dict[str, tuple[PatchSet, PatchSet]]:
+    """Per modality set: (200 training, 40 test) flat-ground patches."""
+    train, test = make_patches(200, "flat", seed=0), make_patches(40, "flat", seed=1)
+    return {m: (train.with_modalities(m), test.with_modalities(m))
+            for m in ("RGB", "D", "RGB+G+N")}
+
+
+@pytest.fixture(scope="module")
+def saved(tmp_path_factory: pytest.TempPathFactory, flat: dict) -> tuple[Detector, Path]:
+    """A small fitted nvp-fixed RGB+G+N model and its folder."""
+    det = Detector("nvp-fixed", "RGB+G+N", **TINY).fit(flat["RGB+G+N"][0], progress=False)
+    return det, det.save(tmp_path_factory.mktemp("model") / "nvp")
+
+
+@pytest.mark.parametrize("modalities", ["RGB", "D", "RGB+G+N"])
+@pytest.mark.parametrize("method", list(METHODS))
+def test_contract(method: str, modalities: str, flat: dict, tmp_path: Path) -> None:
+    train, test = flat[modalities]
+    det = Detector(method, modalities, seed=3, **TINY)
+    assert det.fit(train, progress=False) is det
+    scores = det.score(test)
+    assert scores.shape == (len(test),) and scores.dtype == np.float64
+    assert np.isfinite(scores).all()
+    # Polarity (sign convention of every head): inputs far outside the training range
+    # (x10; the bias-free encoder is positively homogeneous, so their embeddings are
+    # scaled x10 too) must score higher. Quality is tested on G+N below.
+    assert det.score(test.x * 10).mean() > scores.mean()
+    pred = det.predict(test)
+    assert pred.dtype == bool and pred.shape == (len(test),)
+    np.testing.assert_array_equal(pred, scores > det.threshold_)
+    assert det.history_ and all(np.isfinite(r["train_loss"]) for r in det.history_)
+
+    (tmp_path / "model" / "logs").mkdir(parents=True)  # save() leaves other files alone
+    loaded = Detector.load(det.save(tmp_path / "model"))
+    assert (tmp_path / "model" / "logs").is_dir()
+    np.testing.assert_array_equal(loaded.score(test.x), scores)
+    assert loaded.threshold_ == det.threshold_
+    assert loaded.get_params() == det.get_params()
+
+    again = Detector(method, modalities, seed=3, **TINY).fit(train, progress=False)
+    np.testing.assert_array_equal(again.score(test), scores)
+
+
+def test_nvp_fixed_on_gn_separates_steps_and_walls_from_ground() -> None:
+    train, pos, neg = make_split(300, 100, seed=0, modalities="G+N")
+    det = Detector("nvp-fixed", "G+N", ae_epochs=5, epochs=20).fit(train, progress=False)
+    result = evaluate_scores(det.score(pos), det.score(neg))
+    assert result["auroc"] > 0.95, result
+
+
+def test_threshold_is_quantile_of_heldout_training_scores(saved: tuple, flat: dict) -> None:
+    det, _ = saved
+    train = flat["RGB+G+N"][0]
+    assert len(det.val_index_) == round(0.1 * len(train))
+    heldout = det.score(train.subset(det.val_index_))
+    assert det.threshold_ == pytest.approx(float(np.quantile(heldout, 0.95)), rel=1e-12)
+    assert "held-out" in det.threshold_info_["rule"]
+    desc = json.loads((saved[1] / "model.json").read_text())
+    assert desc["threshold"]["value"] == det.threshold_
+    assert desc["training_data"]["n_heldout"] == len(det.val_index_)
+
+
+def test_monitor_is_logged_but_selects_nothing(flat: dict, tmp_path: Path) -> None:
+    train, test = flat["RGB+G+N"]
+    neg = make_patches(20, "wall", seed=2)
+    plain = Detector("nvp-fixed", "RGB+G+N", **TINY).fit(train, progress=False)
+    watched = Detector("nvp-fixed", "RGB+G+N", **TINY).fit(
+        train, monitor=(test, neg), log_dir=tmp_path / "logs", progress=False)
+    np.testing.assert_array_equal(watched.score(test), plain.score(test))
+    assert watched.threshold_ == plain.threshold_
+    lines = [json.loads(s) for s in (tmp_path / "logs" / "train_log.jsonl").read_text()
+             .splitlines()]
+    assert [r["stage"] for r in lines] == ["pretrain"] * 2 + ["main"] * 2
+    assert all(0.0 <= r["monitor_auroc"] <= 1.0 and r["val_loss"] is not None for r in lines)
+    assert list((tmp_path / "logs").glob("events.out.tfevents.*"))
+
+
+def test_fit_leaves_global_rng_alone(flat: dict) -> None:
+    torch.manual_seed(123)
+    state = torch.get_rng_state()
+    np_state = np.random.get_state()[1].copy()
+    Detector("svdd-hard", "D", epochs=1).fit(flat["D"][0], progress=False)
+    assert torch.equal(torch.get_rng_state(), state)
+    assert np.array_equal(np.random.get_state()[1], np_state)
+
+
+def test_bad_method_and_mismatched_modalities_are_refused(saved: tuple, flat: dict) -> None:
+    rgb_train, rgb_test = flat["RGB"]
+    with pytest.raises(InputError, match="unknown method"):
+        Detector("svdd", "RGB").fit(rgb_train, progress=False)
+    with pytest.raises(InputError, match="training data has modalities RGB"):
+        Detector("ae", "RGB+G+N").fit(rgb_train, progress=False)
+    det, _ = saved
+    with pytest.raises(InputError, match=r"model expects RGB\+G\+N \(7 channels\), data has "
+                                         r"RGB \(3\)"):
+        det.score(rgb_test)
+    with pytest.raises(InputError, match=r"7 channels.*data has 3 channels"):
+        det.score(rgb_test.x)
+    with pytest.raises(InputError, match="NaN"):
+        det.score(np.full((1, 7, 32, 32), np.nan, dtype=np.float32))
+
+
+def test_damaged_model_files_are_refused(saved: tuple, tmp_path: Path) -> None:
+    _, folder = saved
+    good_json = (folder / "model.json").read_text()
+    good_tensors = (folder / "model.safetensors").read_bytes()
+
+    def copy(json_text: str, tensors: bytes) -> Path:
+        out = tmp_path / f"m{len(list(tmp_path.iterdir()))}"
+        out.mkdir()
+        (out / "model.json").write_text(json_text)
+        (out / "model.safetensors").write_bytes(tensors)
+        return out
+
+    with pytest.raises(InputError, match=r"model\.json"):
+        Detector.load(copy(good_json[: len(good_json) // 2], good_tensors))
+    with pytest.raises(InputError, match=r"model\.safetensors.*SHA-256"):
+        Detector.load(copy(good_json, good_tensors[: len(good_tensors) // 2]))
+    unhashed = json.loads(good_json)
+    del unhashed["tensors_sha256"]
+    with pytest.raises(InputError, match=r"model\.safetensors: damaged"):
+        Detector.load(copy(json.dumps(unhashed), good_tensors[: len(good_tensors) // 2]))
+    desc = json.loads(good_json)
+    desc["architecture"]["n_couplings"] = 4
+    with pytest.raises(InputError, match=r"model\.safetensors.*do not match"):
+        Detector.load(copy(json.dumps(desc), good_tensors))
+    desc = json.loads(good_json)
+    desc["method"] = "nope"
+    desc["params"]["method"] = "nope"
+    with pytest.raises(InputError, match=r"model\.json"):
+        Detector.load(copy(json.dumps(desc), good_tensors))
+    with pytest.raises(InputError, match=r"model\.json"):
+        Detector.load(tmp_path / "missing")

@@ -1,0 +1,130 @@
+"""Shapes and invariants of the networks (encoder, decoder, Real-NVP, Deep SVDD)."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from anomalynav.models import AnomalyModel
+from anomalynav.models.autoencoder import AutoEncoder, Decoder
+from anomalynav.models.encoder import Encoder, feature_map_size
+from anomalynav.models.flow import FlowHead, RealNVP
+from anomalynav.models.svdd import SVDDHead
+
+
+def _randomise_last_layers(flow: RealNVP, gen: torch.Generator) -> None:
+    """Zero-initialised couplings are the identity; make them non-trivial for the tests."""
+    with torch.no_grad():
+        for coupling in flow.couplings:
+            last = coupling.net[-1]
+            last.weight.copy_(torch.randn(last.weight.shape, generator=gen) * 0.5)
+            last.bias.copy_(torch.randn(last.bias.shape, generator=gen) * 0.5)
+
+
+@pytest.mark.parametrize("channels", [1, 3, 7])
+def test_encoder_decoder_patch_shapes(channels: int) -> None:
+    x = torch.rand(5, channels, 32, 32)
+    y = Encoder(channels)(x)
+    assert y.shape == (5, 128, 1, 1)
+    x_hat = Decoder(channels)(y)
+    assert x_hat.shape == x.shape
+    assert x_hat.abs().max() <= 1.0
+    assert AutoEncoder(Encoder(channels), Decoder(channels)).loss(x).shape == (5,)
+
+
+def test_fully_convolutional_on_an_image() -> None:
+    torch.manual_seed(0)
+    enc, dec = Encoder(7), Decoder(7)
+    image = torch.rand(1, 7, 480, 848)
+    with torch.no_grad():
+        y = enc(image)
+        assert y.shape == (1, 128, 480 // 4 - 7, 848 // 4 - 7)
+        assert y.shape[2:] == feature_map_size(480, 848)
+        assert dec(y).shape == image.shape
+        # Map cell (i, j) is the embedding of the 32x32 patch at pixel (4i, 4j).
+        for i, j in [(0, 0), (3, 10), (100, 200)]:
+            patch = image[:, :, 4 * i:4 * i + 32, 4 * j:4 * j + 32]
+            torch.testing.assert_close(enc(patch)[0, :, 0, 0], y[0, :, i, j],
+                                       rtol=1e-4, atol=1e-5)
+
+
+def test_flow_is_invertible() -> None:
+    gen = torch.Generator().manual_seed(0)
+    flow = RealNVP(128, n_couplings=6).double()
+    _randomise_last_layers(flow, gen)
+    y = torch.randn(64, 128, generator=gen, dtype=torch.float64)
+    z, logdet = flow(y)
+    assert z.shape == y.shape and logdet.shape == (64,)
+    assert not torch.allclose(z, y)
+    torch.testing.assert_close(flow.inverse(z), y, rtol=1e-7, atol=1e-7)
+
+
+def test_flow_logdet_equals_autograd_jacobian() -> None:
+    gen = torch.Generator().manual_seed(1)
+    flow = RealNVP(6, n_couplings=5, hidden=16).double()
+    _randomise_last_layers(flow, gen)
+    for y in torch.randn(4, 6, generator=gen, dtype=torch.float64):
+        jac = torch.autograd.functional.jacobian(lambda v: flow(v[None])[0][0], y)
+        _, logabsdet = torch.linalg.slogdet(jac)
+        torch.testing.assert_close(flow(y[None])[1][0], logabsdet, rtol=1e-9, atol=1e-9)
+
+
+def test_untrained_flow_is_standard_normal_and_scale_is_bounded() -> None:
+    flow = RealNVP(8, n_couplings=4, hidden=16)
+    y = torch.randn(10, 8)
+    expected = torch.distributions.Normal(0.0, 1.0).log_prob(y).sum(dim=1)
+    torch.testing.assert_close(flow.log_prob(y), expected)
+    _randomise_last_layers(flow, torch.Generator().manual_seed(2))
+    with torch.no_grad():
+        for coupling in flow.couplings:
+            coupling.net[-1].weight.mul_(1e3)
+    _, logdet = flow(y * 100)
+    assert logdet.abs().max() <= 4 * 4 * flow.couplings[0].scale_clamp + 1e-4
+
+
+def test_flow_head_scores_per_vector_on_maps() -> None:
+    head = FlowHead(16, n_couplings=3, hidden=32)
+    _randomise_last_layers(head.flow, torch.Generator().manual_seed(3))
+    fmap = torch.randn(2, 16, 3, 5) * 3 + 1
+    head.set_standardisation(fmap.movedim(1, -1).reshape(-1, 16))
+    nll_map = head.nll(fmap)
+    assert nll_map.shape == (2, 3, 5)
+    vectors = fmap.movedim(1, -1).reshape(-1, 16)
+    torch.testing.assert_close(nll_map.reshape(-1), head.nll(vectors))
+    # The standardisation's Jacobian is included: -log p of y, not of the standardised y.
+    expected = -(head.flow.log_prob((vectors - head.mean) / head.std) - head.std.log().sum())
+    torch.testing.assert_close(head.nll(vectors), expected)
+
+
+def test_svdd_center_rule_and_soft_boundary() -> None:
+    head = SVDDHead(5, soft=True, nu=0.1)
+    y = torch.tensor([[0.05, -0.05, 0.0, 0.5, -0.3]]).repeat(4, 1)
+    head.set_center(y)
+    torch.testing.assert_close(head.center, torch.tensor([0.1, -0.1, 0.1, 0.5, -0.3]))
+    dist = torch.arange(1.0, 11.0)
+    head.update_radius(dist)
+    assert math.isclose(float(head.radius), float(torch.quantile(dist.sqrt(), 0.9)),
+                        rel_tol=1e-6)
+    emb = torch.randn(7, 5)
+    d = head.distance(emb)
+    torch.testing.assert_close(d, ((emb - head.center) ** 2).sum(dim=1))
+    torch.testing.assert_close(head.score(emb), d - head.radius ** 2)
+    r2 = head.radius ** 2
+    torch.testing.assert_close(head.loss(emb), r2 + torch.relu(d - r2) / 0.1)
+    hard = SVDDHead(5, soft=False)
+    hard.set_center(y)
+    torch.testing.assert_close(hard.loss(emb), hard.distance(emb))
+    torch.testing.assert_close(hard.score(emb), hard.distance(emb))
+
+
+@pytest.mark.parametrize("head", ["ae", "svdd", "nvp"])
+def test_model_score_maps(head: str) -> None:
+    model = AnomalyModel(4, head)  # type: ignore[arg-type]
+    with torch.no_grad():
+        assert model.score(torch.rand(3, 4, 32, 32)).shape == (3,)
+        expected = (64, 96) if head == "ae" else feature_map_size(64, 96)
+        assert model.score_map(torch.rand(2, 4, 64, 96)).shape == (2, *expected)
+    rebuilt = AnomalyModel.from_architecture(model.architecture)
+    assert rebuilt.state_dict().keys() == model.state_dict().keys()
