@@ -15,14 +15,18 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(PY) -m pytest -q
 
+# The main job (simulate -> extract -> train -> report) arrives with issue 4.
 demo: $(STAMP)
-	$(PY) -m anomalynav.demo --out demo-output
+	@echo "make demo: the end-to-end demo arrives with issue 4 (foothold labels from sorties)."
+	@echo "Until then: make test, and .venv/bin/anomalynav --help for train and evaluate."
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 
 bench: $(STAMP)
-	$(PY) benchmarks/bench_core.py
+	$(PY) benchmarks/bench_modalities.py
+	$(PY) benchmarks/bench_train.py
+	$(PY) benchmarks/bench_sim.py
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache

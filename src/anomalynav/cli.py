@@ -1,0 +1,251 @@
+"""The ``anomalynav`` command line: one command per pipeline stage, mirroring the Python API.
+
+Bad input ends with one line on stderr naming the file and the problem, and exit code 2.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from anomalynav.errors import InputError
+
+app = typer.Typer(
+    add_completion=False,
+    no_args_is_help=True,
+    pretty_exceptions_enable=False,
+    help="Learn safe terrain from a legged robot's footsteps; flag everything else as anomalous.",
+)
+
+METHODS = ("ae", "svdd-soft", "svdd-hard", "svdd-soft-pre", "svdd-hard-pre", "nvp", "nvp-pre",
+           "nvp-fixed")
+PRESETS = ("fast", "paper")
+DEVICES = ("auto", "cpu", "cuda")
+
+
+def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
+    """Validate an option against its allowed values with a one-line error."""
+    if value not in allowed:
+        raise InputError(f"unknown {what} {value!r}; choose from {', '.join(allowed)}")
+    return value
+
+
+def _existing_dir(path: Path, what: str) -> Path:
+    if not path.is_dir():
+        raise InputError(f"{what} folder does not exist" if not path.exists()
+                         else f"{what} is not a folder", path)
+    return path
+
+
+@app.command()
+def train(
+    data_root: Annotated[Path, typer.Argument(help="Root of an ANNA-layout patch dataset.")],
+    out: Annotated[Path, typer.Option("--out", help="Run folder to write (model + logs).")],
+    train_folders: Annotated[list[str], typer.Option(
+        "--train", help="Training folder under DATA_ROOT (repeatable; searched recursively).")],
+    modalities: Annotated[str, typer.Option(help="Modality set, e.g. RGB+G+N, D, RGB+D+A.")
+                          ] = "RGB+G+N",
+    method: Annotated[str, typer.Option(help="One of: " + ", ".join(METHODS))] = "nvp-fixed",
+    preset: Annotated[str, typer.Option(
+        help="fast: CPU-friendly default; paper: the paper's 350+150 epochs, lr 1e-4.")] = "fast",
+    epochs: Annotated[int | None, typer.Option(help="Main-stage epochs (overrides preset).")
+                      ] = None,
+    ae_epochs: Annotated[int | None, typer.Option(
+        help="Autoencoder (pre)training epochs (overrides preset).")] = None,
+    batch_size: Annotated[int | None, typer.Option(help="Batch size (overrides preset).")
+                          ] = None,
+    lr: Annotated[float | None, typer.Option(help="Learning rate (overrides preset).")] = None,
+    seed: Annotated[int, typer.Option(help="Random seed; same seed, same numbers.")] = 0,
+    device: Annotated[str, typer.Option(help="auto (CUDA if present), cpu or cuda.")] = "auto",
+    monitor_pos: Annotated[str | None, typer.Option(
+        help="Folder of traversable patches whose AUROC is logged (monitoring only).")] = None,
+    monitor_neg: Annotated[str | None, typer.Option(
+        help="Folder of untraversable patches for the monitored AUROC.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
+    from anomalynav.modalities import ModalitySet
+
+    _choice(method, METHODS, "method")
+    _choice(preset, PRESETS, "preset")
+    _choice(device, DEVICES, "device")
+    ms = ModalitySet.parse(modalities)
+    from anomalynav.atomic import atomic_dir
+    from anomalynav.data.anna import load_anna
+    from anomalynav.detector import Detector
+
+    _existing_dir(data_root, "data root")
+    if (monitor_pos is None) != (monitor_neg is None):
+        raise InputError("--monitor-pos and --monitor-neg go together")
+    t0 = time.perf_counter()
+    train_set = load_anna(data_root, train_folders, modalities=ms, progress=progress)
+    monitor = None
+    if monitor_pos is not None and monitor_neg is not None:
+        monitor = (load_anna(data_root, [monitor_pos], modalities=ms, progress=progress),
+                   load_anna(data_root, [monitor_neg], modalities=ms, progress=progress))
+    det = Detector(method=method, modalities=str(ms), preset=preset, epochs=epochs,
+                   ae_epochs=ae_epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
+    with atomic_dir(out) as tmp:
+        det.fit(train_set, monitor=monitor, log_dir=tmp / "logs", progress=progress)
+        det.save(tmp)
+    typer.echo(f"trained {method} on {ms} ({len(train_set)} patches) in "
+               f"{time.perf_counter() - t0:.1f} s; threshold {det.threshold_:.4g}; "
+               f"model in {out}")
+
+
+@app.command()
+def evaluate(
+    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    data_root: Annotated[Path, typer.Argument(help="Root of an ANNA-layout patch dataset.")],
+    pos: Annotated[str, typer.Option(help="Folder of traversable (positive) test patches.")],
+    neg: Annotated[str, typer.Option(help="Folder of untraversable (negative) test patches.")],
+    json_path: Annotated[Path | None, typer.Option(
+        "--json", help="Write the metrics here (the ROC plot goes next to it).")] = None,
+    roc: Annotated[Path | None, typer.Option(help="Write the ROC plot (PNG) here.")] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
+    from anomalynav.atomic import atomic_file
+    from anomalynav.data.anna import load_anna
+    from anomalynav.detector import Detector
+    from anomalynav.metrics import evaluate_scores, plot_roc
+
+    _existing_dir(run_dir, "run")
+    _existing_dir(data_root, "data root")
+    det = Detector.load(run_dir)
+    pos_set = load_anna(data_root, [pos], modalities=det.modalities, progress=progress)
+    neg_set = load_anna(data_root, [neg], modalities=det.modalities, progress=progress)
+    s_pos, s_neg = det.score(pos_set), det.score(neg_set)
+    result = {**evaluate_scores(s_pos, s_neg), "method": det.method,
+              "modalities": str(det.modalities), "pos": pos, "neg": neg,
+              "run": str(run_dir)}
+    typer.echo(f"{det.method} {det.modalities}: AUROC {result['auroc']:.4f}  "
+               f"TPR@5%FPR {result['tpr_at_5fpr']:.4f}  "
+               f"(n_pos {result['n_pos']}, n_neg {result['n_neg']})")
+    if roc is None and json_path is not None:
+        roc = json_path.with_name(json_path.stem + "_roc.png")
+    if roc is not None:
+        plot_roc({f"{det.method} {det.modalities}": (s_pos, s_neg)}, roc,
+                 title=f"ROC on {pos} vs {neg}")
+        result["roc_png"] = str(roc)
+        typer.echo(f"ROC plot: {roc}")
+    if json_path is not None:
+        with atomic_file(json_path) as tmp:
+            tmp.write_text(json.dumps(result, indent=2) + "\n")
+        typer.echo(f"metrics: {json_path}")
+
+
+def _resolution(text: str | None) -> tuple[int, int] | None:
+    if text is None:
+        return None
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise InputError(f"resolution {text!r} is not WIDTHxHEIGHT, e.g. 848x480") from None
+    if w < 32 or h < 32:
+        raise InputError(f"resolution {text!r} is too small (at least 32x32)")
+    return w, h
+
+
+@app.command()
+def simulate(
+    out: Annotated[Path, typer.Option("--out", help="Sortie folder to write.")],
+    world: Annotated[str, typer.Option(help="base (park/forest/farm) or site (rescue ground).")
+                     ] = "site",
+    condition: Annotated[str, typer.Option(help="sun, twilight, rain, wet or fire.")] = "sun",
+    frames: Annotated[int, typer.Option(help="Number of frames.")] = 100,
+    seed: Annotated[int, typer.Option(help="Random seed; same seed, same files.")] = 0,
+    resolution: Annotated[str | None, typer.Option(
+        help="WIDTHxHEIGHT (default: 640x480 base, 848x480 site).")] = None,
+    pitch: Annotated[float | None, typer.Option(
+        help="Camera downward pitch in degrees (default varies with the seed).")] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Simulate a sortie: RGB-D frames, poses, footholds and ground truth of a legged robot."""
+    if frames < 1:
+        raise InputError(f"--frames must be at least 1, got {frames}")
+    size = _resolution(resolution)
+    from anomalynav.sim import simulate_sortie
+
+    path = simulate_sortie(out, world=world, condition=condition, frames=frames, seed=seed,
+                           resolution=size, pitch_deg=pitch, progress=progress)
+    typer.echo(f"sortie written to {path}")
+
+
+@app.command()
+def show(
+    sortie: Annotated[Path, typer.Argument(help="Sortie folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Contact sheet PNG to write.")],
+    frames: Annotated[int, typer.Option(help="Number of frames on the sheet.")] = 6,
+) -> None:
+    """Draw a contact sheet of a sortie (RGB, depth, labels, footholds) as a PNG."""
+    from anomalynav.sim import contact_sheet
+
+    _existing_dir(sortie, "sortie")
+    typer.echo(f"contact sheet: {contact_sheet(sortie, out, n_frames=frames)}")
+
+
+@app.command()
+def extract(
+    sortie: Annotated[Path, typer.Argument(help="Sortie folder (simulated or ingested).")],
+    out: Annotated[Path, typer.Option("--out", help="Patch folder to write (ANNA layout).")],
+    negatives: Annotated[str | None, typer.Option(
+        help="'gt' (from the sortie's ground truth) or a labels JSON of (frame, u, v, label)."
+    )] = None,
+    limit: Annotated[int | None, typer.Option(
+        help="At most this many positives and this many negatives (balanced).")] = None,
+    horizon: Annotated[float, typer.Option(
+        help="Metres of travel before a touchdown within which frames may view the foothold."
+    )] = 3.0,
+    max_views: Annotated[int, typer.Option(help="At most this many patches per foothold.")
+                         ] = 3,
+    window: Annotated[int, typer.Option(help="FALS normal window in pixels (odd).")] = 15,
+    seed: Annotated[int, typer.Option(help="Random seed for the subsampling.")] = 0,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Cut foothold patches (positives) and, for test sorties, negatives into ANNA folders."""
+    _existing_dir(sortie, "sortie")
+    if limit is not None and limit < 1:
+        raise InputError(f"--limit must be at least 1, got {limit}")
+    from anomalynav.extract import extract_sortie
+
+    summary = extract_sortie(sortie, out, negatives=negatives, limit=limit, horizon_m=horizon,
+                             window=window, seed=seed, progress=progress, max_views=max_views)
+    counts = summary.get("counts", summary)
+    typer.echo(f"patches written to {out}: {json.dumps(counts)}")
+
+
+@app.command()
+def demo(
+    out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("demo-output"),
+    seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Simulate, extract, train three models, evaluate on five conditions, write a report."""
+    from anomalynav.demo import DemoConfig, run_demo
+
+    run_demo(out, DemoConfig(seed=seed), progress=progress)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: run the CLI, turning bad input into one line and exit code 2.
+
+    Usage errors (a missing option, say) are click's own: usage, message, exit code 2.
+    """
+    try:
+        app(args=argv)
+    except InputError as exc:
+        print(f"anomalynav: error: {exc}", file=sys.stderr)
+        return 2
+    except SystemExit as exc:
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

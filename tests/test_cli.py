@@ -1,0 +1,165 @@
+"""End-to-end CLI: train -> evaluate on a generated ANNA-layout dataset, and every bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from synthetic import make_patches
+
+from anomalynav.cli import main
+from anomalynav.data.anna import write_anna
+from anomalynav.data.patchset import PatchSet
+
+FAST = ["--epochs", "3", "--ae-epochs", "3", "--no-progress"]
+
+
+@pytest.fixture(scope="module")
+def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A tiny ANNA-layout dataset: train/ (flat ground), val/sun_pos, val/sun_neg (steps)."""
+    root = tmp_path_factory.mktemp("anna")
+    write_anna(root / "train", make_patches(240, "flat", seed=1))
+    write_anna(root / "val" / "sun_pos", make_patches(60, "flat", seed=2))
+    neg = PatchSet.concat([make_patches(30, "step", seed=3), make_patches(30, "wall", seed=4)])
+    write_anna(root / "val" / "sun_neg", neg)
+    return root
+
+
+@pytest.fixture(scope="module")
+def run_dir(dataset: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    run = tmp_path_factory.mktemp("runs") / "nvp"
+    rc = main(["train", str(dataset), "--train", "train", "--modalities", "RGB+G+N",
+               "--method", "nvp-fixed", "--out", str(run), "--seed", "0", *FAST])
+    assert rc == 0
+    return run
+
+
+def test_train_writes_model_and_curves(run_dir: Path) -> None:
+    meta = json.loads((run_dir / "model.json").read_text())
+    assert meta["method"] == "nvp-fixed"
+    assert meta["modalities"] == "RGB+G+N"
+    assert (run_dir / "model.safetensors").stat().st_size > 0
+    assert list((run_dir / "logs").rglob("events.out.tfevents.*")), "no TensorBoard curves"
+    assert not [p for p in run_dir.parent.iterdir() if p.name.startswith(".")], "temp left"
+
+
+def test_evaluate_prints_and_writes_metrics(run_dir: Path, dataset: Path,
+                                            capsys: pytest.CaptureFixture[str],
+                                            tmp_path: Path) -> None:
+    out = tmp_path / "sun.json"
+    rc = main(["evaluate", str(run_dir), str(dataset), "--pos", "val/sun_pos", "--neg",
+               "val/sun_neg", "--json", str(out), "--no-progress"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    assert {"auroc", "tpr_at_5fpr", "n_pos", "n_neg", "method", "modalities"} <= res.keys()
+    assert (res["n_pos"], res["n_neg"]) == (60, 60)
+    assert res["auroc"] > 0.9, res
+    assert f"AUROC {res['auroc']:.4f}" in capsys.readouterr().out
+    assert (tmp_path / "sun_roc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_same_seed_same_model(run_dir: Path, dataset: Path, tmp_path: Path) -> None:
+    again = tmp_path / "again"
+    assert main(["train", str(dataset), "--train", "train", "--modalities", "RGB+G+N",
+                 "--method", "nvp-fixed", "--out", str(again), "--seed", "0", *FAST]) == 0
+    a = (run_dir / "model.safetensors").read_bytes()
+    assert a == (again / "model.safetensors").read_bytes()
+
+
+def _expect_error(argv: list[str], capsys: pytest.CaptureFixture[str], *needles: str) -> str:
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    assert "Traceback" not in err
+    for needle in needles:
+        assert needle in err, err
+    return err
+
+
+def _train_argv(root: Path, out: Path, folder: str = "train", **opts: str) -> list[str]:
+    args = ["train", str(root), "--train", folder, "--out", str(out), *FAST]
+    for key, value in opts.items():
+        args += [f"--{key.replace('_', '-')}", value]
+    return args
+
+
+def _copy_dataset(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src / "train", dst / "train")
+    return dst
+
+
+@pytest.mark.parametrize("case", ["missing", "empty", "corrupt", "truncated", "missing_file",
+                                  "wrong_size"])
+def test_bad_data_is_one_line_exit_2(case: str, dataset: Path, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    import cv2
+
+    root = _copy_dataset(dataset, tmp_path / "data")
+    sample = sorted((root / "train").glob("*_rgb.png"))[3]
+    prefix = sample.name[: -len("_rgb.png")]
+    folder, needle = "train", sample.name
+    if case == "missing":
+        folder, needle = "nope", "nope"
+    elif case == "empty":
+        (root / "empty").mkdir()
+        folder, needle = "empty", "empty"
+    elif case == "corrupt":
+        sample.write_bytes(b"this is not a png")
+    elif case == "truncated":
+        data = sample.read_bytes()
+        sample.write_bytes(data[: len(data) // 2])
+    elif case == "missing_file":
+        (root / "train" / f"{prefix}_normals_y.png").unlink()
+        needle = f"{prefix}_normals_y.png"
+    else:
+        cv2.imwrite(str(sample), np.zeros((16, 16, 3), np.uint8))
+    out = tmp_path / "run"
+    _expect_error(_train_argv(root, out, folder), capsys, needle)
+    assert not out.exists()
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_unknown_method_and_modality(dataset: Path, tmp_path: Path,
+                                     capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(_train_argv(dataset, tmp_path / "a", method="nvp-magic"), capsys, "nvp-magic")
+    _expect_error(_train_argv(dataset, tmp_path / "b", modalities="RGB+IR"), capsys, "IR")
+    assert not (tmp_path / "a").exists() and not (tmp_path / "b").exists()
+
+
+@pytest.mark.parametrize("damage", ["json", "tensors", "missing"])
+def test_damaged_model_folder(damage: str, run_dir: Path, dataset: Path, tmp_path: Path,
+                              capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    if damage == "json":
+        target = run / "model.json"
+        target.write_text(target.read_text()[:40])
+    elif damage == "tensors":
+        target = run / "model.safetensors"
+        target.write_bytes(target.read_bytes()[:100])
+    else:
+        target = run / "model.safetensors"
+        target.unlink()
+    out = tmp_path / "res.json"
+    _expect_error(["evaluate", str(run), str(dataset), "--pos", "val/sun_pos", "--neg",
+                   "val/sun_neg", "--json", str(out)], capsys, target.name)
+    assert not out.exists()
+
+
+def test_model_refuses_other_modalities(run_dir: Path) -> None:
+    from anomalynav.detector import Detector
+    from anomalynav.errors import InputError
+
+    det = Detector.load(run_dir)
+    rgb_only = make_patches(4, "flat", seed=5).with_modalities("RGB")
+    with pytest.raises(InputError, match="RGB"):
+        det.score(rgb_only)
+    with pytest.raises(InputError, match="channel"):
+        det.score(rgb_only.x)
