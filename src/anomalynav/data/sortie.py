@@ -25,7 +25,9 @@ import contextlib
 import csv
 import functools
 import json
+from collections import deque
 from collections.abc import Sequence
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import IntEnum
 from pathlib import Path
@@ -425,12 +427,19 @@ class SortieWriter:
         camera: extra camera fields for sortie.json (model, name, baseline, range, ...).
         meta: extra top-level fields for sortie.json (source, world, condition, seed, robot).
         depth_scale: metres per unit of the 16-bit depth PNGs (0.001: millimetres).
+        workers: threads that encode and write the PNGs (1: in ``add_frame`` itself). With
+            more, ``add_frame`` returns once the frame is queued (frame numbers still follow
+            the calls), its arrays must not be changed afterwards, and a write error is
+            raised by a later ``add_frame`` or at the end of the ``with`` block.
     """
 
     def __init__(self, root: str | Path, *, K: np.ndarray, width: int, height: int,
                  camera: dict[str, Any] | None = None, meta: dict[str, Any] | None = None,
-                 depth_scale: float = 0.001) -> None:
+                 depth_scale: float = 0.001, workers: int = 1) -> None:
         self.root = Path(root)
+        self.workers = max(1, int(workers))
+        self._pool: ThreadPoolExecutor | None = None
+        self._pending: deque[Future[None]] = deque()
         self.K = np.asarray(K, dtype=np.float64)
         self.width, self.height = int(width), int(height)
         self.camera = dict(camera or {})
@@ -445,13 +454,28 @@ class SortieWriter:
     def __enter__(self) -> SortieWriter:
         self._tmp = self._stack.enter_context(atomic_dir(self.root))
         (self._tmp / "frames").mkdir()
+        if self.workers > 1:
+            self._pool = ThreadPoolExecutor(self.workers, thread_name_prefix="sortie-png")
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  tb: TracebackType | None) -> bool | None:
+        try:
+            while self._pending:  # wait for every frame; re-raise a write error
+                self._pending.popleft().result()
+        except BaseException:
+            if exc_type is None:
+                self._shutdown()
+                raise
+        self._shutdown()
         if exc_type is None:
             self._finish()
         return self._stack.__exit__(exc_type, exc, tb)
+
+    def _shutdown(self) -> None:
+        if self._pool is not None:
+            self._pool.shutdown(wait=True, cancel_futures=True)
+            self._pool = None
 
     @property
     def folder(self) -> Path:
@@ -478,27 +502,40 @@ class SortieWriter:
         rgb = np.asarray(rgb)
         if rgb.shape != (*shape, 3) or rgb.dtype != np.uint8:
             raise ValueError(f"rgb must be uint8 {(*shape, 3)}, got {rgb.dtype} {rgb.shape}")
-        depth = np.asarray(depth, dtype=np.float64)
+        depth = np.asarray(depth)
         if depth.shape != shape:
             raise ValueError(f"depth must have shape {shape}, got {depth.shape}")
-        units = np.where(np.isfinite(depth) & (depth > 0), depth / self.depth_scale, 0.0)
-        units = np.rint(units)
-        units[units > np.iinfo(np.uint16).max] = 0
-        self._write_png(f"{i:06d}_rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-        self._write_png(f"{i:06d}_depth.png", units.astype(np.uint16))
+        extra: dict[str, np.ndarray] = {}
         for kind, img in (("label", label), ("hazard", hazard)):
             if img is None:
                 continue
             img = np.asarray(img)
             if img.shape != shape or img.dtype != np.uint8:
                 raise ValueError(f"{kind} must be uint8 {shape}")
-            self._write_png(f"{i:06d}_{kind}.png", img)
+            extra[kind] = img
             self._has[kind] = True
         T = np.asarray(T_world_camera, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_world_camera must be a finite 4x4 matrix")
         self._poses.append((float(stamp), T))
+        if self._pool is None:
+            self._write_frame(i, rgb, depth, extra)
+        else:
+            self._pending.append(self._pool.submit(self._write_frame, i, rgb, depth, extra))
+            while len(self._pending) > 2 * self.workers:  # bound memory; surface errors
+                self._pending.popleft().result()
         return i
+
+    def _write_frame(self, i: int, rgb: np.ndarray, depth: np.ndarray,
+                     extra: dict[str, np.ndarray]) -> None:
+        depth = np.asarray(depth, dtype=np.float64)
+        units = np.where(np.isfinite(depth) & (depth > 0), depth / self.depth_scale, 0.0)
+        units = np.rint(units)
+        units[units > np.iinfo(np.uint16).max] = 0
+        self._write_png(f"{i:06d}_rgb.png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+        self._write_png(f"{i:06d}_depth.png", units.astype(np.uint16))
+        for kind, img in extra.items():
+            self._write_png(f"{i:06d}_{kind}.png", img)
 
     def set_footholds(self, stamp: Sequence[float] | np.ndarray, foot: Sequence[str],
                       xyz: np.ndarray) -> None:

@@ -1,0 +1,881 @@
+"""Robot logs to sorties: read a ROS1 / ROS2 / MCAP bag and write a sortie folder.
+
+``ingest_bag(bag, config, out)`` reads the topics that a YAML file names (``docs/ros.md``,
+``examples/topics_*.yaml``): colour and aligned depth images, CameraInfo, the camera pose
+(from /tf + /tf_static, or from an Odometry / PoseStamped topic plus a fixed extrinsic) and
+the footholds (PointStamped topics, or foot frames in TF plus contact topics). It pairs
+colour and depth by header stamp, looks up ``T_odom_camera`` at each colour stamp
+(interpolated: linear translation, slerp rotation), and writes the sortie with
+``SortieWriter``. Message decoding is ``anomalynav.data.rosbag``'s; this module sees arrays.
+
+Two passes over the bag: the first reads stamps, poses, calibration and footholds (images
+are deserialised, which is a zero-copy view, but not decoded); the second decodes and
+writes only the frames kept, with PNG writing on a background thread.
+"""
+
+from __future__ import annotations
+
+import array
+import math
+import os
+import queue
+import threading
+import time
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+from scipy.spatial.transform import Rotation
+from tqdm import tqdm
+
+from anomalynav import camera
+from anomalynav.data import rosbag
+from anomalynav.data.sortie import SortieWriter
+from anomalynav.errors import InputError
+
+NS = 1_000_000_000
+
+# --------------------------------------------------------------------------- config
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Where camera poses come from.
+
+    Attributes:
+        source: ``"tf"`` (chain odom_frame -> camera_frame in /tf + /tf_static) or ``"topic"``
+            (an Odometry / PoseStamped / PoseWithCovarianceStamped / TransformStamped topic
+            giving T_odom_body, times ``extrinsic``).
+        topic: the pose topic (source ``topic``).
+        extrinsic: (4, 4) T_body_camera (camera optical frame in the pose's body frame), or
+            None to look it up in TF (body = the Odometry's child_frame_id).
+        max_gap: seconds; a stamp whose bracketing samples are further apart is a TF gap.
+    """
+
+    source: str = "tf"
+    topic: str | None = None
+    extrinsic: np.ndarray | None = None
+    max_gap: float = 0.1
+
+
+@dataclass(frozen=True)
+class FootholdConfig:
+    """Where footholds come from.
+
+    Attributes:
+        source: ``"points"`` (one geometry_msgs/PointStamped per touchdown, one topic per
+            foot), ``"contacts"`` (foot frames in TF, contact topics per foot) or ``"none"``.
+        topics: foot name -> PointStamped topic (source ``points``).
+        frames: foot name -> TF frame of the foot (source ``contacts``).
+        contacts: foot name -> contact topic: std_msgs/Bool, or std_msgs/Float32 / Float64 /
+            geometry_msgs/WrenchStamped compared with ``force_threshold``.
+        force_threshold: newtons; a force above it is contact.
+        foot_radius: metres; the contact point is this far below the foot frame (world z).
+    """
+
+    source: str = "none"
+    topics: dict[str, str] = field(default_factory=dict)
+    frames: dict[str, str] = field(default_factory=dict)
+    contacts: dict[str, str] = field(default_factory=dict)
+    force_threshold: float | None = None
+    foot_radius: float = 0.0
+
+
+@dataclass(frozen=True)
+class IngestConfig:
+    """A parsed topics YAML (``load_config``); see ``docs/ros.md`` for the file."""
+
+    colour_topic: str
+    depth_topic: str
+    camera_info_topic: str
+    odom_frame: str
+    camera_frame: str | None = None
+    depth_scale: float = 0.001
+    depth_max_range: float | None = None
+    pair_tolerance: float = 0.005
+    tf_topics: tuple[str, ...] = ("/tf",)
+    tf_static_topics: tuple[str, ...] = ("/tf_static",)
+    poses: PoseConfig = field(default_factory=PoseConfig)
+    footholds: FootholdConfig = field(default_factory=FootholdConfig)
+    robot: dict[str, Any] = field(default_factory=dict)
+
+
+_TOP_KEYS = {"colour", "color", "depth", "camera_info", "odom_frame", "camera_frame",
+             "pair_tolerance", "tf_topics", "tf_static_topics", "poses", "footholds", "robot"}
+
+
+class _Cfg:
+    """Typed access to a YAML mapping with errors naming the file and the key."""
+
+    def __init__(self, data: Any, path: Path, where: str, keys: Iterable[str]) -> None:
+        if not isinstance(data, dict):
+            raise InputError(f"{where or 'the file'} must be a mapping", path)
+        unknown = sorted(set(map(str, data)) - set(keys))
+        if unknown:
+            raise InputError(f"unknown key {unknown[0]!r} in {where or 'the top level'} "
+                             f"(known: {', '.join(sorted(keys))})", path)
+        self.data, self.path, self.where = data, path, where
+
+    def _name(self, key: str) -> str:
+        return f"{self.where}.{key}" if self.where else key
+
+    def has(self, key: str) -> bool:
+        return self.data.get(key) is not None
+
+    def get(self, key: str, kind: type | tuple[type, ...], default: Any = None,
+            required: bool = False) -> Any:
+        value = self.data.get(key)
+        if value is None:
+            if required:
+                raise InputError(f"missing {self._name(key)}", self.path)
+            return default
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            value = float(value)
+        if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
+            names = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__
+                                                                         for k in kind)
+            raise InputError(f"{self._name(key)} must be a {names}, not {value!r}", self.path)
+        if isinstance(value, float) and not math.isfinite(value):
+            raise InputError(f"{self._name(key)} must be finite", self.path)
+        return value
+
+    def positive(self, key: str, default: float | None) -> float | None:
+        value = self.get(key, float, default)
+        if value is not None and value <= 0:
+            raise InputError(f"{self._name(key)} must be > 0", self.path)
+        return value
+
+    def topic(self, key: str, required: bool = True) -> str | None:
+        """A topic given as ``key: /name`` or ``key: {topic: /name}``."""
+        value = self.data.get(key)
+        if isinstance(value, dict):
+            value = _Cfg(value, self.path, self._name(key), {"topic"}).get("topic", str,
+                                                                            required=True)
+        if value is None and not required:
+            return None
+        if not isinstance(value, str) or not value.strip():
+            raise InputError(f"{self._name(key)} must be a topic name", self.path)
+        return value.strip()
+
+    def names(self, key: str) -> dict[str, str]:
+        """A mapping foot name -> topic / frame."""
+        value = self.get(key, dict, {})
+        out = {}
+        for k, v in value.items():
+            if not isinstance(v, str) or not v.strip() or "," in str(k) or "\n" in str(k):
+                raise InputError(f"{self._name(key)}.{k} must map a foot name (no commas) "
+                                 "to a name", self.path)
+            out[str(k)] = v.strip()
+        return out
+
+    def section(self, key: str, keys: Iterable[str]) -> _Cfg:
+        return _Cfg(self.data.get(key) or {}, self.path, self._name(key), keys)
+
+
+def _vector(value: Any, n: int, name: str, path: Path) -> np.ndarray:
+    try:
+        arr = np.asarray(value, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        arr = np.zeros(0)
+    if arr.size != n or not np.isfinite(arr).all():
+        raise InputError(f"{name} must be a list of {n} numbers", path)
+    return arr
+
+
+def _extrinsic(cfg: _Cfg) -> np.ndarray:
+    """T_body_camera from ``translation`` and ``quaternion`` (x, y, z, w) or ``rpy_deg``
+    (roll, pitch, yaw about fixed x, y, z); ``optical: true`` appends the REP 103
+    link -> optical rotation (the rotation was given for an x-forward camera link)."""
+    T = np.eye(4)
+    T[:3, 3] = _vector(cfg.get("translation", list, [0, 0, 0]), 3,
+                       cfg._name("translation"), cfg.path)
+    if cfg.has("quaternion") and cfg.has("rpy_deg"):
+        raise InputError(f"{cfg.where}: give quaternion or rpy_deg, not both", cfg.path)
+    if cfg.has("quaternion"):
+        q = _vector(cfg.get("quaternion", list), 4, cfg._name("quaternion"), cfg.path)
+        if np.linalg.norm(q) < 1e-9:
+            raise InputError(f"{cfg._name('quaternion')} is zero", cfg.path)
+        T[:3, :3] = Rotation.from_quat(q).as_matrix()
+    elif cfg.has("rpy_deg"):
+        rpy = _vector(cfg.get("rpy_deg", list), 3, cfg._name("rpy_deg"), cfg.path)
+        T[:3, :3] = Rotation.from_euler("xyz", rpy, degrees=True).as_matrix()
+    if cfg.get("optical", bool, False):
+        T[:3, :3] = T[:3, :3] @ camera.R_LINK_OPTICAL
+    return T
+
+
+def load_config(path: str | Path) -> IngestConfig:
+    """Parse a topics YAML file; InputError naming the file (and key) when it is bad."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError("no such config file", path)
+    try:
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
+        problem = str(exc).replace("\n", " ")
+        raise InputError(f"not valid YAML ({problem})", path) from None
+    top = _Cfg(data, path, "", _TOP_KEYS)
+    if top.has("colour") and top.has("color"):
+        raise InputError("give colour or color, not both", path)
+    colour_key = "color" if top.has("color") else "colour"
+    depth = top.data.get("depth")
+    if isinstance(depth, dict):
+        dcfg = top.section("depth", {"topic", "scale", "max_range"})
+        depth_topic = dcfg.get("topic", str, required=True).strip()
+        scale = dcfg.positive("scale", 0.001)
+        max_range = dcfg.positive("max_range", None)
+    else:
+        depth_topic, scale, max_range = top.topic("depth"), 0.001, None
+
+    pcfg = top.section("poses", {"source", "topic", "extrinsic", "max_gap"})
+    source = pcfg.get("source", str, "tf")
+    if source not in ("tf", "topic"):
+        raise InputError(f"poses.source must be tf or topic, not {source!r}", path)
+    extrinsic = None
+    if pcfg.has("extrinsic"):
+        extrinsic = _extrinsic(pcfg.section("extrinsic",
+                                            {"translation", "quaternion", "rpy_deg", "optical"}))
+    poses = PoseConfig(source=source,
+                       topic=pcfg.topic("topic", required=source == "topic"),
+                       extrinsic=extrinsic, max_gap=pcfg.positive("max_gap", 0.1) or 0.1)
+    if source == "tf" and extrinsic is not None:
+        raise InputError("poses.extrinsic is for poses.source: topic", path)
+
+    fcfg = top.section("footholds", {"source", "topics", "frames", "contacts",
+                                     "force_threshold", "foot_radius"})
+    fsource = fcfg.get("source", str, "none")
+    if fsource not in ("points", "contacts", "none"):
+        raise InputError(f"footholds.source must be points, contacts or none, not {fsource!r}",
+                         path)
+    feet = FootholdConfig(source=fsource, topics=fcfg.names("topics"),
+                          frames=fcfg.names("frames"), contacts=fcfg.names("contacts"),
+                          force_threshold=fcfg.positive("force_threshold", None),
+                          foot_radius=fcfg.get("foot_radius", float, 0.0))
+    if fsource == "points" and not feet.topics:
+        raise InputError("footholds.topics must name a PointStamped topic per foot", path)
+    if fsource == "contacts" and (not feet.frames or set(feet.frames) != set(feet.contacts)):
+        raise InputError("footholds.frames and footholds.contacts must name the same feet", path)
+
+    def topics(key: str, default: tuple[str, ...]) -> tuple[str, ...]:
+        value = top.get(key, list, list(default))
+        if not all(isinstance(v, str) and v.strip() for v in value):
+            raise InputError(f"{key} must be a list of topic names", path)
+        return tuple(v.strip() for v in value)
+
+    camera_frame = top.get("camera_frame", str, None)
+    colour_topic, camera_info_topic = top.topic(colour_key), top.topic("camera_info")
+    if len({colour_topic, depth_topic, camera_info_topic}) < 3:
+        raise InputError("colour, depth and camera_info must be three different topics", path)
+    return IngestConfig(
+        colour_topic=colour_topic or "", depth_topic=depth_topic or "",
+        camera_info_topic=camera_info_topic or "",
+        odom_frame=rosbag.frame_id(top.get("odom_frame", str, required=True)),
+        camera_frame=rosbag.frame_id(camera_frame) if camera_frame else None,
+        depth_scale=scale or 0.001, depth_max_range=max_range,
+        pair_tolerance=top.positive("pair_tolerance", 0.005) or 0.005,
+        tf_topics=topics("tf_topics", ("/tf",)),
+        tf_static_topics=topics("tf_static_topics", ("/tf_static",)),
+        poses=poses, footholds=feet, robot=top.get("robot", dict, {}))
+
+
+# --------------------------------------------------------------------------- geometry
+
+
+def pose_matrices(t: np.ndarray, q: np.ndarray) -> np.ndarray:
+    """(N, 3) translations and (N, 4) quaternions (x, y, z, w) -> (N, 4, 4) float64."""
+    t = np.asarray(t, dtype=np.float64).reshape(-1, 3)
+    out = np.tile(np.eye(4), (len(t), 1, 1))
+    if len(t):
+        out[:, :3, :3] = Rotation.from_quat(np.asarray(q, dtype=np.float64).reshape(-1, 4)
+                                            ).as_matrix()
+        out[:, :3, 3] = t
+    return out
+
+
+def interpolate_poses(times: np.ndarray, t: np.ndarray, q: np.ndarray, query: np.ndarray,
+                      max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """Poses at ``query`` stamps from samples: linear translation, slerp rotation.
+
+    Args:
+        times: (N,) int64 sample stamps (ns), strictly increasing.
+        t: (N, 3) translations (m); q: (N, 4) unit quaternions x, y, z, w.
+        query: (M,) int64 stamps (ns).
+        max_gap_ns: a query between two samples further apart than this is invalid (a gap);
+            a query that hits a sample exactly is always valid; no extrapolation.
+    Returns:
+        (M, 4, 4) float64 poses (identity where invalid) and (M,) bool valid.
+    """
+    query = np.asarray(query, dtype=np.int64)
+    m, n = len(query), len(times)
+    out = np.tile(np.eye(4), (m, 1, 1))
+    if n == 0 or m == 0:
+        return out, np.zeros(m, dtype=bool)
+    idx = np.searchsorted(times, query, side="left")
+    i1 = np.clip(idx, 0, n - 1)
+    i0 = np.clip(idx - 1, 0, n - 1)
+    exact = times[i1] == query
+    inside = (idx > 0) & (idx < n)
+    valid = exact | (inside & (times[i1] - times[i0] <= max_gap_ns))
+    i0 = np.where(exact, i1, i0)
+    span = (times[i1] - times[i0]).astype(np.float64)
+    w = np.where(span > 0, (query - times[i0]) / np.where(span > 0, span, 1.0), 0.0)
+    w = np.where(valid, w, 0.0)
+    out[:, :3, 3] = t[i0] + w[:, None] * (t[i1] - t[i0])
+    r0 = Rotation.from_quat(q[i0])
+    rel = r0.inv() * Rotation.from_quat(q[i1])
+    out[:, :3, :3] = (r0 * Rotation.from_rotvec(rel.as_rotvec() * w[:, None])).as_matrix()
+    out[~valid] = np.eye(4)
+    return out, valid
+
+
+def _invert_all(T: np.ndarray) -> np.ndarray:
+    out = np.tile(np.eye(4), (len(T), 1, 1))
+    R = T[:, :3, :3].transpose(0, 2, 1)
+    out[:, :3, :3] = R
+    out[:, :3, 3] = -np.einsum("nij,nj->ni", R, T[:, :3, 3])
+    return out
+
+
+class _Samples:
+    """Stamped poses of one frame pair (a TF edge or a pose topic), collected compactly
+    (8 numbers per sample) then sorted."""
+
+    def __init__(self) -> None:
+        self.stamps = array.array("q")
+        self.values = array.array("d")  # t x, y, z, q x, y, z, w per sample
+        self._arrays: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+
+    def __len__(self) -> int:
+        return len(self.stamps)
+
+    def add(self, stamp: int, t: np.ndarray, q: np.ndarray) -> None:
+        self.stamps.append(int(stamp))
+        self.values.extend((float(t[0]), float(t[1]), float(t[2]), float(q[0]), float(q[1]),
+                            float(q[2]), float(q[3])))
+        self._arrays = None
+
+    def arrays(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Sorted (N,) stamps, (N, 3), (N, 4); a repeated stamp keeps its last sample."""
+        if self._arrays is None:
+            s = np.frombuffer(self.stamps, dtype=np.int64) if len(self) else np.zeros(0, np.int64)
+            v = np.frombuffer(self.values, dtype=np.float64).reshape(-1, 7) if len(self) \
+                else np.zeros((0, 7))
+            order = np.argsort(s, kind="stable")
+            s, v = s[order], v[order]
+            keep = np.ones(len(s), dtype=bool)
+            keep[:-1] = s[1:] != s[:-1]
+            s, v = s[keep], v[keep]
+            if len(v) and (np.linalg.norm(v[:, 3:], axis=1) < 1e-9).any():
+                raise ValueError("a zero quaternion")
+            self._arrays = (s, v[:, :3].copy(), v[:, 3:].copy())
+        return self._arrays
+
+    def at(self, query: np.ndarray, max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
+        s, t, q = self.arrays()
+        return interpolate_poses(s, t, q, query, max_gap_ns)
+
+
+class TfBuffer:
+    """A TF tree from /tf and /tf_static: chain lookups at many stamps at once.
+
+    Each child frame has one parent. Dynamic edges are interpolated (``interpolate_poses``);
+    static edges hold at every stamp.
+    """
+
+    def __init__(self, bag: Path) -> None:
+        self.bag = bag
+        self.parent: dict[str, str] = {}
+        self.dynamic: dict[str, _Samples] = {}
+        self.static: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+
+    def add(self, tf: rosbag.Transform, static: bool) -> None:
+        """Add one transform T_parent_child."""
+        if not tf.child or not tf.parent or tf.child == tf.parent:
+            return
+        old = self.parent.setdefault(tf.child, tf.parent)
+        if old != tf.parent:
+            raise InputError(f"TF frame {tf.child!r} has two parents ({old!r}, {tf.parent!r})",
+                             self.bag)
+        if static:
+            self.static[tf.child] = (tf.t, tf.q)
+        else:
+            self.dynamic.setdefault(tf.child, _Samples()).add(tf.stamp, tf.t, tf.q)
+
+    @property
+    def frames(self) -> set[str]:
+        return set(self.parent) | set(self.parent.values())
+
+    def _chain(self, frame: str) -> list[str]:
+        chain = [frame]
+        while chain[-1] in self.parent:
+            chain.append(self.parent[chain[-1]])
+            if len(chain) > 1000:
+                raise InputError("TF tree has a loop", self.bag)
+        return chain
+
+    def _edge(self, child: str, stamps: np.ndarray, max_gap_ns: int
+              ) -> tuple[np.ndarray, np.ndarray]:
+        if child in self.dynamic:
+            try:
+                return self.dynamic[child].at(stamps, max_gap_ns)
+            except ValueError as exc:
+                raise InputError(f"TF {self.parent[child]} -> {child}: {exc}", self.bag) from None
+        t, q = self.static[child]
+        T = pose_matrices(t[None], q[None])[0]
+        return np.broadcast_to(T, (len(stamps), 4, 4)).copy(), np.ones(len(stamps), bool)
+
+    def lookup(self, target: str, source: str, stamps: np.ndarray, max_gap: float
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """T_target_source at each stamp.
+
+        Args:
+            target, source: frame ids (e.g. odom, camera optical frame).
+            stamps: (M,) int64 ns.
+            max_gap: seconds (see ``interpolate_poses``).
+        Returns:
+            (M, 4, 4) float64 transforms mapping source points into the target frame, and
+            (M,) bool valid (False where any dynamic edge of the chain has a gap).
+        Raises InputError (naming the bag) when a frame is unknown or not connected.
+        """
+        stamps = np.asarray(stamps, dtype=np.int64)
+        known = self.frames
+        for f in (target, source):
+            if f not in known:
+                listing = ", ".join(sorted(known)) or "none"
+                raise InputError(f"frame {f!r} is not in TF (frames: {listing})", self.bag)
+        up_s, up_t = self._chain(source), self._chain(target)
+        common = next((f for f in up_s if f in set(up_t)), None)
+        if common is None:
+            raise InputError(f"no TF path between {target!r} and {source!r}", self.bag)
+        gap_ns = round(max_gap * NS)
+        valid = np.ones(len(stamps), dtype=bool)
+
+        def to_common(chain: list[str]) -> np.ndarray:
+            nonlocal valid
+            T = np.tile(np.eye(4), (len(stamps), 1, 1))
+            for child in chain[: chain.index(common)]:
+                E, ok = self._edge(child, stamps, gap_ns)
+                T = E @ T
+                valid &= ok
+            return T
+
+        T_common_source = to_common(up_s)
+        T_common_target = to_common(up_t)
+        return _invert_all(T_common_target) @ T_common_source, valid
+
+
+# --------------------------------------------------------------------------- pairing
+
+
+def pair_stamps(colour: np.ndarray, depth: np.ndarray, tolerance_ns: int
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """One-to-one pairs of colour and depth messages whose stamps differ by <= tolerance.
+
+    Closest pairs are taken first; each message is used at most once.
+
+    Args:
+        colour: (N,) int64 stamps (ns); depth: (M,) int64 stamps (ns).
+    Returns:
+        (P,) indices into ``colour`` and (P,) into ``depth``, sorted by colour stamp.
+    """
+    colour = np.asarray(colour, dtype=np.int64)
+    depth = np.asarray(depth, dtype=np.int64)
+    if not len(colour) or not len(depth):
+        return np.zeros(0, np.intp), np.zeros(0, np.intp)
+    d_order = np.argsort(depth, kind="stable")
+    d_sorted = depth[d_order]
+    pos = np.searchsorted(d_sorted, colour)
+    cand_c, cand_d, cand_dist = [], [], []
+    for off in (-1, 0):  # the neighbours on either side of each colour stamp
+        j = pos + off
+        ok = (j >= 0) & (j < len(d_sorted))
+        jc = np.clip(j, 0, len(d_sorted) - 1)
+        dist = np.abs(d_sorted[jc] - colour)
+        ok &= dist <= tolerance_ns
+        cand_c.append(np.flatnonzero(ok))
+        cand_d.append(d_order[jc[ok]])
+        cand_dist.append(dist[ok])
+    ci, di, dist = (np.concatenate(a) for a in (cand_c, cand_d, cand_dist))
+    order = np.lexsort((ci, dist))
+    used_c, used_d = set(), set()
+    pairs = []
+    for k in order:
+        c, d = int(ci[k]), int(di[k])
+        if c in used_c or d in used_d:
+            continue
+        used_c.add(c)
+        used_d.add(d)
+        pairs.append((c, d))
+    pairs.sort(key=lambda p: (colour[p[0]], p[0]))
+    arr = np.asarray(pairs, dtype=np.intp).reshape(-1, 2)
+    return arr[:, 0], arr[:, 1]
+
+
+# --------------------------------------------------------------------------- pipeline
+
+
+@dataclass
+class _Pass1:
+    """What the first pass over the bag collects."""
+
+    colour_stamps: list[int] = field(default_factory=list)
+    depth_stamps: list[int] = field(default_factory=list)
+    colour_frame: str = ""
+    info: rosbag.CameraInfo | None = None
+    poses: _Samples = field(default_factory=_Samples)
+    pose_frames: tuple[str, str] | None = None
+    points: dict[str, list[tuple[int, str, np.ndarray]]] = field(default_factory=dict)
+    contacts: dict[str, list[tuple[int, float]]] = field(default_factory=dict)
+
+
+def _check_encoding(msg: Any, msgtype: str, table: dict[str, Any], topic: str,
+                    bag: Path) -> None:
+    if msgtype == rosbag.IMAGE and str(msg.encoding) not in table:
+        raise InputError(f"topic {topic}: unknown image encoding {msg.encoding!r} "
+                         f"(supported: {', '.join(table)})", bag)
+
+
+def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
+                tf: TfBuffer, topics: dict[str, str]) -> _Pass1:
+    p = _Pass1()
+    feet_by_topic = {}
+    if cfg.footholds.source == "points":
+        feet_by_topic = {t: f for f, t in cfg.footholds.topics.items()}
+    elif cfg.footholds.source == "contacts":
+        feet_by_topic = {t: f for f, t in cfg.footholds.contacts.items()}
+    tf_dynamic = {t for t in cfg.tf_topics if t in topics}
+    tf_static = {t for t in cfg.tf_static_topics if t in topics}
+    wanted = {cfg.colour_topic, cfg.depth_topic, cfg.camera_info_topic, *tf_dynamic,
+              *tf_static, *feet_by_topic}
+    if cfg.poses.topic:
+        wanted.add(cfg.poses.topic)
+    for topic, msgtype, log_ns, msg in reader.messages(wanted):
+        if topic == cfg.colour_topic:
+            _check_encoding(msg, msgtype, rosbag.COLOUR_ENCODINGS, topic, bag)
+            p.colour_stamps.append(rosbag.header_stamp(msg))
+            p.colour_frame = p.colour_frame or rosbag.frame_id(msg.header.frame_id)
+        if topic == cfg.depth_topic:
+            _check_encoding(msg, msgtype, rosbag.DEPTH_ENCODINGS, topic, bag)
+            p.depth_stamps.append(rosbag.header_stamp(msg))
+        if topic == cfg.camera_info_topic and p.info is None:
+            try:
+                p.info = rosbag.camera_info(msg)
+            except rosbag.DecodeError as exc:
+                raise InputError(f"topic {topic}: {exc}", bag) from None
+        if topic in tf_dynamic or topic in tf_static:
+            for t in rosbag.tf_transforms(msg):
+                tf.add(t, static=topic in tf_static)
+        if topic == cfg.poses.topic:
+            pose = rosbag.pose_of(msg, msgtype)
+            if pose.parent != cfg.odom_frame:
+                raise InputError(f"pose topic {topic} is in frame {pose.parent!r}, but "
+                                 f"odom_frame is {cfg.odom_frame!r}", bag)
+            p.poses.add(pose.stamp, pose.t, pose.q)
+            p.pose_frames = p.pose_frames or (pose.parent, pose.child)
+        if topic in feet_by_topic:
+            foot = feet_by_topic[topic]
+            if cfg.footholds.source == "points":
+                p.points.setdefault(foot, []).append(rosbag.point_of(msg))
+            else:
+                stamp, value = rosbag.contact_value(msg, msgtype)
+                p.contacts.setdefault(foot, []).append((log_ns if stamp is None else stamp,
+                                                        value))
+    return p
+
+
+def _check_topics(reader: rosbag.BagReader, cfg: IngestConfig) -> dict[str, str]:
+    """Check that every configured topic is in the bag with a usable type."""
+    reader.require(cfg.colour_topic, rosbag.COLOUR_TYPES, "colour")
+    reader.require(cfg.depth_topic, rosbag.DEPTH_TYPES, "depth")
+    reader.require(cfg.camera_info_topic, (rosbag.CAMERA_INFO,), "camera_info")
+    topics = reader.topics
+    tf_present = [t for t in (*cfg.tf_topics, *cfg.tf_static_topics) if t in topics]
+    for t in tf_present:
+        reader.require(t, rosbag.TF_TYPES, "TF")
+    needs_tf = (cfg.poses.source == "tf" or cfg.footholds.source == "contacts"
+                or (cfg.poses.source == "topic" and cfg.poses.extrinsic is None))
+    if needs_tf and not tf_present:
+        listing = ", ".join((*cfg.tf_topics, *cfg.tf_static_topics))
+        raise InputError(f"TF topic {listing} is not in the bag (topics: "
+                         f"{', '.join(sorted(topics))})", reader.path)
+    if cfg.poses.topic:
+        reader.require(cfg.poses.topic, rosbag.POSE_TYPES, "pose")
+    for foot, topic in cfg.footholds.topics.items():
+        if cfg.footholds.source == "points":
+            reader.require(topic, (rosbag.POINT_STAMPED,), f"foothold ({foot})")
+    for foot, topic in cfg.footholds.contacts.items():
+        if cfg.footholds.source == "contacts":
+            kind = reader.require(topic, rosbag.CONTACT_TYPES, f"contact ({foot})")
+            if kind != rosbag.BOOL and cfg.footholds.force_threshold is None:
+                raise InputError(f"contact topic {topic} is {kind}: set "
+                                 "footholds.force_threshold (N)", reader.path)
+    return topics
+
+
+def _camera_poses(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, camera_frame: str,
+                  stamps: np.ndarray, bag: Path) -> tuple[np.ndarray, np.ndarray]:
+    """T_odom_camera (M, 4, 4) and valid (M,) at the colour stamps."""
+    if cfg.poses.source == "tf":
+        return tf.lookup(cfg.odom_frame, camera_frame, stamps, cfg.poses.max_gap)
+    if not len(p.poses):
+        raise InputError(f"pose topic {cfg.poses.topic} has no messages", bag)
+    try:
+        T_odom_body, valid = p.poses.at(stamps, round(cfg.poses.max_gap * NS))
+    except ValueError as exc:
+        raise InputError(f"pose topic {cfg.poses.topic}: {exc}", bag) from None
+    if cfg.poses.extrinsic is not None:
+        return T_odom_body @ cfg.poses.extrinsic, valid
+    body = p.pose_frames[1] if p.pose_frames else ""
+    if not body:
+        raise InputError(f"pose topic {cfg.poses.topic} has no child frame: set "
+                         "poses.extrinsic", bag)
+    T_body_cam, ok = tf.lookup(body, camera_frame, stamps, cfg.poses.max_gap)
+    return T_odom_body @ T_body_cam, valid & ok
+
+
+def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, bag: Path
+               ) -> tuple[np.ndarray, list[str], np.ndarray, int]:
+    """(K,) stamps s, K foot names, (K, 3) odom-frame points, number skipped for TF gaps."""
+    fc = cfg.footholds
+    stamps: list[np.ndarray] = []
+    names: list[str] = []
+    xyz: list[np.ndarray] = []
+    skipped = 0
+    if fc.source == "points":
+        for foot, rows in p.points.items():
+            for frame in sorted({r[1] or cfg.odom_frame for r in rows}):
+                sel = [r for r in rows if (r[1] or cfg.odom_frame) == frame]
+                s = np.array([r[0] for r in sel], dtype=np.int64)
+                pts = np.array([r[2] for r in sel], dtype=np.float64).reshape(-1, 3)
+                if frame != cfg.odom_frame:
+                    T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
+                    pts = np.einsum("nij,nj->ni", T[:, :3, :3], pts) + T[:, :3, 3]
+                    skipped += int((~ok).sum())
+                    s, pts = s[ok], pts[ok]
+                stamps.append(s)
+                names += [foot] * len(s)
+                xyz.append(pts)
+    elif fc.source == "contacts":
+        for foot, frame in fc.frames.items():
+            rows = sorted(p.contacts.get(foot, []), key=lambda r: r[0])
+            if not rows:
+                continue
+            s = np.array([r[0] for r in rows], dtype=np.int64)
+            v = np.array([r[1] for r in rows], dtype=np.float64)
+            threshold = 0.5 if fc.force_threshold is None else fc.force_threshold
+            on = v > threshold
+            down = on & ~np.concatenate([[False], on[:-1]])  # touchdowns: rising edges
+            s = s[down]
+            if not len(s):
+                continue
+            T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
+            pts = T[:, :3, 3].copy()
+            pts[:, 2] -= fc.foot_radius
+            skipped += int((~ok).sum())
+            stamps.append(s[ok])
+            names += [foot] * int(ok.sum())
+            xyz.append(pts[ok])
+    if not names:
+        return np.zeros(0), [], np.zeros((0, 3)), skipped
+    s_all = np.concatenate(stamps)
+    p_all = np.concatenate(xyz)
+    order = sorted(range(len(names)), key=lambda k: (int(s_all[k]), names[k]))
+    return (s_all[order] / NS, [names[k] for k in order], p_all[order], skipped)
+
+
+class _FrameSink:
+    """SortieWriter.add_frame on a background thread, fed through a bounded queue, so that
+    PNG encoding (cv2 releases the GIL) overlaps reading and decoding the bag."""
+
+    def __init__(self, writer: SortieWriter, bar: tqdm) -> None:
+        self.writer, self.bar = writer, bar
+        self.q: queue.Queue[tuple | None] = queue.Queue(maxsize=8)
+        self.error: BaseException | None = None
+        self.thread = threading.Thread(target=self._run, name="sortie-writer", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while (item := self.q.get()) is not None:
+            if self.error is None:
+                try:
+                    self.writer.add_frame(*item)
+                    self.bar.update(1)
+                except BaseException as exc:  # re-raised in the caller's thread
+                    self.error = exc
+
+    def put(self, stamp: float, rgb: np.ndarray, depth: np.ndarray, T: np.ndarray) -> None:
+        if self.error is not None:
+            raise self.error
+        self.q.put((stamp, rgb, depth, T))
+
+    def close(self) -> None:
+        self.q.put(None)
+        self.thread.join()
+        if self.error is not None:
+            raise self.error
+
+
+def _check_out(out: Path, bag: Path) -> None:
+    if out.resolve() == bag.resolve() or bag.resolve() in out.resolve().parents:
+        raise InputError("the output sortie must not be the bag or inside it", out)
+    if out.exists() and (not out.is_dir()
+                         or (any(out.iterdir()) and not (out / "sortie.json").exists())):
+        raise InputError("exists and is not a sortie; refusing to replace it", out)
+
+
+def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
+               max_frames: int | None = None, progress: bool = True) -> dict[str, Any]:
+    """Convert a ROS1 ``.bag``, ROS2 sqlite3 or MCAP bag into a sortie folder.
+
+    Args:
+        bag: the bag (ROS1 file, ROS2 folder, ``.db3`` or ``.mcap`` file).
+        config: the topics YAML (``docs/ros.md``).
+        out: the sortie folder to write (atomically; an old sortie there is replaced).
+        every: keep every N-th frame (of the frames that have a colour/depth pair and a
+            pose), starting with the first.
+        max_frames: keep at most this many frames (after ``every``).
+        progress: show a tqdm progress bar.
+    Returns:
+        A summary: ``frames`` written; ``colour_messages``, ``depth_messages``, ``paired``,
+        ``unpaired_colour``, ``unpaired_depth``; ``tf_gap_skipped`` (paired frames without a
+        pose at their stamp); ``footholds`` written and ``foothold_tf_gap_skipped``;
+        ``camera_frame``, ``seconds``, ``frames_per_second``, ``warnings``.
+    Raises:
+        InputError naming the file (and topic): a bad YAML, a missing topic, an unknown
+        encoding, a bag that is not a bag, ends early or is damaged, no usable frame.
+    """
+    t_start = time.perf_counter()
+    bag, config, out = Path(bag), Path(config), Path(out)
+    if not isinstance(every, int) or every < 1:
+        raise InputError(f"every must be an integer >= 1, not {every!r}")
+    if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 1):
+        raise InputError(f"max_frames must be an integer >= 1, not {max_frames!r}")
+    cfg = load_config(config)
+    _check_out(out, bag)
+    warnings: list[str] = []
+    with rosbag.BagReader(bag) as reader:
+        topics = _check_topics(reader, cfg)
+        tf = TfBuffer(bag)
+        p = _first_pass(reader, cfg, bag, tf, topics)
+        if p.info is None:
+            raise InputError(f"camera_info topic {cfg.camera_info_topic} has no messages", bag)
+        camera_frame = cfg.camera_frame or p.info.frame_id or p.colour_frame
+        if not camera_frame:
+            raise InputError("the images name no frame: set camera_frame in the config", config)
+        colour = np.asarray(p.colour_stamps, dtype=np.int64)
+        depth = np.asarray(p.depth_stamps, dtype=np.int64)
+        ci, di = pair_stamps(colour, depth, round(cfg.pair_tolerance * NS))
+        T_all, valid = _camera_poses(p, cfg, tf, camera_frame, colour[ci], bag)
+        keep = np.flatnonzero(valid)[::every]
+        if max_frames is not None:
+            keep = keep[:max_frames]
+        f_stamps, f_names, f_xyz, f_skipped = _footholds(p, cfg, tf, bag)
+        summary: dict[str, Any] = {
+            "bag": str(bag), "out": str(out), "frames": len(keep),
+            "colour_messages": len(colour), "depth_messages": len(depth),
+            "paired": len(ci), "unpaired_colour": len(colour) - len(ci),
+            "unpaired_depth": len(depth) - len(di),
+            "tf_gap_skipped": int((~valid).sum()), "footholds": len(f_names),
+            "foothold_tf_gap_skipped": f_skipped, "camera_frame": camera_frame,
+            "odom_frame": cfg.odom_frame, "every": every, "max_frames": max_frames,
+        }
+        if not len(keep):
+            raise InputError(
+                f"no frame to write: {len(colour)} colour and {len(depth)} depth messages, "
+                f"{len(ci)} paired within {cfg.pair_tolerance} s, {summary['tf_gap_skipped']} "
+                f"without a pose ({cfg.odom_frame} -> {camera_frame})", bag)
+        for name, stamps in (("colour", colour), ("depth", depth)):
+            repeated = len(stamps) - len(np.unique(stamps))
+            if repeated:
+                warnings.append(f"{repeated} {name} messages repeat another's header stamp "
+                                "(does the driver stamp its images?)")
+        fc = cfg.footholds
+        for foot in (fc.topics if fc.source == "points" else fc.frames
+                     if fc.source == "contacts" else {}):
+            if foot not in f_names:
+                warnings.append(f"no footholds for foot {foot!r}")
+        if p.info.D.size and np.abs(p.info.D).max() > 0:
+            warnings.append("camera_info has non-zero distortion; anomalynav assumes "
+                            "rectified images (record the image_rect topics)")
+        _write(reader, cfg, bag, out, p, camera_frame, colour, depth, ci[keep], di[keep],
+               T_all[keep], f_stamps, f_names, f_xyz, summary, warnings, progress)
+    seconds = time.perf_counter() - t_start
+    summary.update(seconds=round(seconds, 3),
+                   frames_per_second=round(summary["frames"] / max(seconds, 1e-9), 1),
+                   warnings=warnings)
+    return summary
+
+
+def _write(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path, p: _Pass1,
+           camera_frame: str, colour: np.ndarray, depth: np.ndarray, ci: np.ndarray,
+           di: np.ndarray, poses: np.ndarray, f_stamps: np.ndarray, f_names: Sequence[str],
+           f_xyz: np.ndarray, summary: dict[str, Any], warnings: list[str],
+           progress: bool) -> None:
+    """Second pass: decode the kept frames in stamp order and write the sortie."""
+    info = p.info
+    assert info is not None
+    slot_of_colour = {int(c): k for k, c in enumerate(ci)}
+    slot_of_depth = {int(d): k for k, d in enumerate(di)}
+    n = len(ci)
+    rgbs: dict[int, np.ndarray] = {}
+    depths: dict[int, np.ndarray] = {}
+    distortion = ({"model": "none", "coeffs": []} if not (info.D.size and np.abs(info.D).max())
+                  else {"model": info.distortion_model, "coeffs": info.D.tolist()})
+    meta = {"source": "rosbag", "bag": str(bag), "odom_frame": cfg.odom_frame,
+            "topics": {"colour": cfg.colour_topic, "depth": cfg.depth_topic,
+                       "camera_info": cfg.camera_info_topic, "poses": cfg.poses.source
+                       if cfg.poses.source == "tf" else cfg.poses.topic},
+            "robot": cfg.robot,
+            "ingest": {k: summary[k] for k in ("colour_messages", "depth_messages", "paired",
+                                               "unpaired_colour", "unpaired_depth",
+                                               "tf_gap_skipped", "foothold_tf_gap_skipped",
+                                               "every", "max_frames")}}
+    cam = {"frame_id": camera_frame, "distortion": distortion}
+    counters = {cfg.colour_topic: -1, cfg.depth_topic: -1}
+    nxt = 0
+    bar = tqdm(total=n, disable=not progress, unit="frame", desc="ingest", dynamic_ncols=True)
+    try:
+        with SortieWriter(out, K=info.K, width=info.width, height=info.height, camera=cam,
+                          meta=meta, workers=max(1, min(4, os.cpu_count() or 1))) as w:
+            sink = _FrameSink(w, bar)
+            try:
+                for topic, msgtype, _, msg in reader.messages(counters):
+                    counters[topic] += 1
+                    k = counters[topic]
+                    try:
+                        if topic == cfg.colour_topic and k in slot_of_colour:
+                            img = rosbag.colour_to_rgb(msg, msgtype)
+                            _check_size(img, info, topic, bag)
+                            rgbs[slot_of_colour[k]] = img
+                        elif topic == cfg.depth_topic and k in slot_of_depth:
+                            d = rosbag.depth_to_metres(msg, msgtype, cfg.depth_scale)
+                            _check_size(d, info, topic, bag)
+                            if cfg.depth_max_range is not None:
+                                d[d > cfg.depth_max_range] = 0
+                            depths[slot_of_depth[k]] = d
+                        else:
+                            continue
+                    except rosbag.DecodeError as exc:
+                        raise InputError(f"topic {topic}: {exc}", bag) from None
+                    while nxt in rgbs and nxt in depths:
+                        sink.put(int(colour[ci[nxt]]) / NS, rgbs.pop(nxt), depths.pop(nxt),
+                                 poses[nxt])
+                        nxt += 1
+            finally:
+                sink.close()
+            if nxt < n:
+                raise InputError(f"bag ends early: {n - nxt} of {n} frames were not found "
+                                 "again on the second read", bag)
+            w.set_footholds(f_stamps, list(f_names), f_xyz)
+    finally:
+        bar.close()
+
+
+def _check_size(img: np.ndarray, info: rosbag.CameraInfo, topic: str, bag: Path) -> None:
+    if img.shape[:2] != (info.height, info.width):
+        raise InputError(f"topic {topic}: image is {img.shape[1]}x{img.shape[0]}, camera_info "
+                         f"says {info.width}x{info.height} (use the depth aligned to colour "
+                         "and the colour camera_info)", bag)

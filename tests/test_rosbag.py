@@ -1,0 +1,533 @@
+"""ROS bags in and out: bags of all three kinds written from a simulated sortie with the
+rosbags writers, ingested back into sorties; results exported to bags and read back."""
+
+from __future__ import annotations
+
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from types import SimpleNamespace
+
+import cv2
+import numpy as np
+import pytest
+import yaml
+from scipy.spatial.transform import Rotation
+
+from anomalynav import camera
+from anomalynav.data import rosbag
+from anomalynav.data.rosbag import BagReader, BagWriter, Transform
+from anomalynav.data.sortie import Sortie, read_sortie
+from anomalynav.errors import InputError
+from anomalynav.export import export_results, occupancy_from_probability
+from anomalynav.extract import extract_sortie
+from anomalynav.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
+from anomalynav.sim import simulate_sortie
+
+NS = 1_000_000_000
+CAM = "camera_color_optical_frame"
+FEET = ("LF", "RF", "LH", "RH")
+GAP_FRAME = 3
+# The camera link on the body: 0.3 m ahead, 0.2 m up, pitched 15 deg down (REP 103).
+T_BASE_LINK = np.eye(4)
+T_BASE_LINK[:3, :3] = Rotation.from_euler("y", 15, degrees=True).as_matrix()
+T_BASE_LINK[:3, 3] = (0.3, 0.0, 0.2)
+T_LINK_OPTICAL = np.eye(4)
+T_LINK_OPTICAL[:3, :3] = camera.R_LINK_OPTICAL
+T_BASE_CAM = T_BASE_LINK @ T_LINK_OPTICAL
+
+
+@pytest.fixture(scope="module")
+def source(tmp_path_factory: pytest.TempPathFactory) -> Sortie:
+    root = tmp_path_factory.mktemp("sim") / "sortie"
+    simulate_sortie(root, world="site", condition="sun", frames=8, seed=0,
+                    resolution=(160, 120), progress=False)
+    return read_sortie(root)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """How to write a test bag."""
+
+    fmt: str = "ros2"
+    colour: str = "rgb8"  # rgb8 | bgr8_padded | png | an unknown encoding name
+    depth: str = "16UC1"  # 16UC1 | 32FC1 | compressedDepth
+    poses: str = "tf"  # tf | odom
+    feet: str = "points"  # points | bool | wrench
+    gap_frame: int | None = GAP_FRAME
+    unpaired: bool = True
+    depth_offset_ns: int = 1_000_000  # depth stamp = colour stamp + 1 ms
+    foot_radius: float = 0.0
+
+
+def _ns(s: float) -> int:
+    return round(float(s) * NS)
+
+
+def _tf(parent: str, child: str, stamp: int, T: np.ndarray) -> Transform:
+    return Transform(parent, child, stamp, T[:3, 3].copy(),
+                     Rotation.from_matrix(T[:3, :3]).as_quat())
+
+
+def _body_pose(T_wc: np.ndarray, tau: float) -> np.ndarray:
+    """T_odom_base at tau seconds from a frame: constant velocity (odom frame) and constant
+    yaw rate (body frame), so linear + slerp interpolation recovers the frame's pose."""
+    T = T_wc @ camera.invert(T_BASE_CAM)
+    out = T.copy()
+    out[:3, :3] = T[:3, :3] @ Rotation.from_rotvec([0.0, 0.0, 0.5 * tau]).as_matrix()
+    out[:3, 3] = T[:3, 3] + np.array([0.6, 0.1, 0.02]) * tau
+    return out
+
+
+def _padded_bgr8(ts: object, stamp: int, rgb: np.ndarray) -> object:
+    h, w, _ = rgb.shape
+    step = w * 3 + 8
+    buf = np.full((h, step), 0xAB, np.uint8)
+    buf[:, : w * 3] = rgb[..., ::-1].reshape(h, w * 3)
+    return ts.types[rosbag.IMAGE](header=rosbag.header(ts, stamp, CAM), height=h, width=w,
+                                  encoding="bgr8", is_bigendian=0, step=step,
+                                  data=buf.reshape(-1))
+
+
+def _colour_msg(ts: object, spec: Spec, stamp: int, rgb: np.ndarray) -> object:
+    if spec.colour == "rgb8":
+        return rosbag.image_msg(ts, stamp, CAM, rgb, "rgb8")
+    if spec.colour == "bgr8_padded":
+        return _padded_bgr8(ts, stamp, rgb)
+    if spec.colour == "png":
+        return rosbag.compressed_image_msg(ts, stamp, CAM, rgb, fmt="png")
+    msg = rosbag.image_msg(ts, stamp, CAM, rgb, "rgb8")
+    msg.encoding = spec.colour
+    return msg
+
+
+def _depth_msg(ts: object, spec: Spec, stamp: int, mm: np.ndarray) -> object:
+    if spec.depth == "16UC1":
+        return rosbag.image_msg(ts, stamp, CAM, mm, "16UC1")
+    if spec.depth == "32FC1":
+        m = (mm.astype(np.float64) / 1000).astype(np.float32)
+        invalid = np.flatnonzero(mm.reshape(-1) == 0)
+        m.reshape(-1)[invalid[::2]] = np.nan
+        m.reshape(-1)[invalid[1::2]] = np.inf
+        return rosbag.image_msg(ts, stamp, CAM, m, "32FC1")
+    # compressed_depth_image_transport: 12-byte ConfigHeader then a 16-bit PNG
+    ok, png = cv2.imencode(".png", mm)
+    assert ok
+    data = np.frombuffer(struct.pack("<iff", 0, 0.0, 0.0) + png.tobytes(), np.uint8)
+    return ts.types[rosbag.COMPRESSED_IMAGE](header=rosbag.header(ts, stamp, CAM),
+                                             format="16UC1; compressedDepth png", data=data)
+
+
+def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
+    """A bag of the sortie: images, depth, CameraInfo, TF (or odometry) and footholds."""
+    with BagWriter(path, spec.fmt) as bag:
+        ts = bag.ts
+        t0 = _ns(sortie.stamps[0])
+        static = [_tf("base_link", "camera_link", t0, T_BASE_LINK),
+                  _tf("camera_link", CAM, t0, T_LINK_OPTICAL)]
+        bag.write("/tf_static", 0, rosbag.tf_msg(ts, static))
+        for i in range(len(sortie)):
+            f = sortie.frame(i)
+            stamp = _ns(f.stamp)
+            mm = np.rint(f.depth.astype(np.float64) * 1000).astype(np.uint16)
+            bag.write("/camera/color/camera_info", stamp, rosbag.camera_info_msg(
+                ts, stamp, CAM, sortie.K, sortie.width, sortie.height))
+            bag.write("/camera/color/image_raw", stamp, _colour_msg(ts, spec, stamp, f.rgb))
+            ds = stamp + spec.depth_offset_ns
+            bag.write("/camera/depth/image_raw", ds, _depth_msg(ts, spec, ds, mm))
+            taus = (-0.3, 0.3) if i == spec.gap_frame else (-0.007, 0.013)
+            for tau in taus:
+                s = stamp + _ns(tau)
+                T = _body_pose(f.T_world_camera, tau)
+                if spec.poses == "tf":
+                    bag.write("/tf", s, rosbag.tf_msg(ts, [_tf("odom", "base_link", s, T)]))
+                else:
+                    bag.write("/odom", s, rosbag.odometry_msg(ts, _tf("odom", "base_link", s,
+                                                                       T)))
+            if spec.unpaired and i == 0:  # a colour without depth, a depth without colour
+                s = stamp + NS // 2
+                bag.write("/camera/color/image_raw", s, _colour_msg(ts, spec, s, f.rgb))
+            if spec.unpaired and i == 1:
+                s = stamp + NS // 2
+                bag.write("/camera/depth/image_raw", s, _depth_msg(ts, spec, s, mm))
+        _write_feet(bag, sortie, spec)
+    return path
+
+
+def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
+    ts, fh = bag.ts, sortie.footholds
+    for foot in FEET:
+        sel = np.flatnonzero(fh.foot == foot)
+        stamps = [_ns(s) for s in fh.stamp[sel]]
+        for k, (s, p) in enumerate(zip(stamps, fh.xyz[sel], strict=True)):
+            if spec.feet == "points":
+                bag.write(f"/footholds/{foot}", s,
+                          rosbag.point_stamped_msg(ts, s, "odom", p))
+                continue
+            T = np.eye(4)
+            T[:3, 3] = p + np.array([0.0, 0.0, spec.foot_radius])
+            bag.write("/tf", s, rosbag.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", s, T)]))
+            lift = (s + stamps[k + 1]) // 2 if k + 1 < len(stamps) else s + NS // 10
+            topic = f"/contact/{foot}"
+            if spec.feet == "bool":
+                bag.write(topic, s, rosbag.bool_msg(ts, True))
+                bag.write(topic, lift, rosbag.bool_msg(ts, False))
+            else:
+                bag.write(topic, s, rosbag.wrench_stamped_msg(ts, s, foot, np.array(
+                    [5.0, 0.0, 120.0])))
+                bag.write(topic, lift, rosbag.wrench_stamped_msg(ts, lift, foot,
+                                                                 np.zeros(3)))
+
+
+def write_config(path: Path, spec: Spec, **overrides: object) -> Path:
+    cfg: dict[str, object] = {
+        "colour": {"topic": "/camera/color/image_raw"},
+        "depth": {"topic": "/camera/depth/image_raw"},
+        "camera_info": {"topic": "/camera/color/camera_info"},
+        "odom_frame": "odom", "camera_frame": CAM, "pair_tolerance": 0.005,
+        "robot": {"name": "test"},
+    }
+    if spec.poses == "tf":
+        cfg["poses"] = {"source": "tf", "max_gap": 0.1}
+    else:
+        cfg["poses"] = {"source": "topic", "topic": "/odom", "max_gap": 0.1,
+                        "extrinsic": {"translation": [0.3, 0.0, 0.2], "rpy_deg": [0, 15, 0],
+                                      "optical": True}}
+    if spec.feet == "points":
+        cfg["footholds"] = {"source": "points",
+                            "topics": {f: f"/footholds/{f}" for f in FEET}}
+    else:
+        cfg["footholds"] = {"source": "contacts", "frames": {f: f"{f}_FOOT" for f in FEET},
+                            "contacts": {f: f"/contact/{f}" for f in FEET},
+                            "foot_radius": spec.foot_radius}
+        if spec.feet == "wrench":
+            cfg["footholds"]["force_threshold"] = 50.0  # type: ignore[index]
+    cfg.update(overrides)
+    path.write_text(yaml.safe_dump(cfg), encoding="utf-8")
+    return path
+
+
+def _rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
+    R = A[:3, :3].T @ B[:3, :3]
+    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1) / 2, -1, 1))))
+
+
+def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool = True,
+                  foot_atol: float = 0.0) -> Sortie:
+    s = read_sortie(out)
+    assert len(s) == len(kept)
+    assert np.array_equal(s.K, src.K) and (s.width, s.height) == (src.width, src.height)
+    assert s.meta["source"] == "rosbag" and s.meta["robot"] == {"name": "test"}
+    for j, i in enumerate(kept):
+        a, b = s.frame(j), src.frame(i)
+        assert abs(a.stamp - b.stamp) < 1e-9
+        if exact_colour:
+            assert np.array_equal(a.rgb, b.rgb), f"frame {i}: colour differs"
+        assert np.array_equal(a.depth, b.depth), f"frame {i}: depth differs"
+        dt = np.linalg.norm(a.T_world_camera[:3, 3] - b.T_world_camera[:3, 3])
+        assert dt < 1e-3, f"frame {i}: position off by {dt} m"
+        assert _rotation_deg(a.T_world_camera, b.T_world_camera) < 0.01
+    fa, fb = s.footholds, src.footholds
+    order_b = np.lexsort((fb.foot, fb.stamp))
+    assert len(fa) == len(fb)
+    assert np.allclose(fa.stamp, fb.stamp[order_b], rtol=0, atol=1e-9)
+    assert list(fa.foot) == list(fb.foot[order_b])
+    if foot_atol:
+        assert np.allclose(fa.xyz, fb.xyz[order_b], rtol=0, atol=foot_atol)
+    else:
+        assert np.array_equal(fa.xyz, fb.xyz[order_b]), "footholds differ"
+    return s
+
+
+ROUND_TRIPS = [
+    Spec(fmt="ros1", colour="bgr8_padded", depth="16UC1", feet="bool"),
+    Spec(fmt="ros2", colour="rgb8", depth="32FC1", feet="points"),
+    Spec(fmt="mcap", colour="png", depth="compressedDepth", feet="points"),
+]
+
+
+@pytest.mark.parametrize("spec", ROUND_TRIPS, ids=lambda s: f"{s.fmt}-{s.colour}-{s.depth}")
+def test_ingest_round_trip(spec: Spec, source: Sortie, tmp_path: Path) -> None:
+    suffix = ".bag" if spec.fmt == "ros1" else ""
+    bag = write_bag(tmp_path / f"log{suffix}", source, spec)
+    cfg = write_config(tmp_path / "topics.yaml", spec)
+    summary = ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    kept = [i for i in range(len(source)) if i != GAP_FRAME]
+    assert summary["frames"] == len(kept)
+    assert summary["colour_messages"] == len(source) + 1
+    assert summary["depth_messages"] == len(source) + 1
+    assert (summary["unpaired_colour"], summary["unpaired_depth"]) == (1, 1)
+    assert summary["tf_gap_skipped"] == 1
+    assert summary["footholds"] == len(source.footholds)
+    _check_sortie(tmp_path / "out", source, kept)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp files left"
+    if spec.fmt == "mcap":  # the bare .mcap file inside the ROS2 folder reads the same
+        s2 = ingest_bag(bag / "log.mcap", cfg, tmp_path / "out2", progress=False)
+        assert s2["frames"] == len(kept)
+
+
+def test_ingest_odometry_topic_and_force_contacts(source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt="ros2", poses="odom", feet="wrench", foot_radius=0.025)
+    bag = write_bag(tmp_path / "log", source, spec)
+    cfg = write_config(tmp_path / "topics.yaml", spec)
+    summary = ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    assert summary["tf_gap_skipped"] == 1
+    _check_sortie(tmp_path / "out", source, [i for i in range(len(source)) if i != GAP_FRAME],
+                  foot_atol=1e-12)
+
+
+def test_ingested_sortie_feeds_extract(source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt="ros2", gap_frame=None, unpaired=False)
+    bag = write_bag(tmp_path / "log", source, spec)
+    ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "in", progress=False)
+    a = extract_sortie(tmp_path / "in", tmp_path / "pa", seed=0, progress=False)
+    b = extract_sortie(source.root, tmp_path / "pb", seed=0, progress=False)
+    assert a["counts"]["pos"] == b["counts"]["pos"] > 0
+
+
+def test_every_and_max_frames(source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt="ros2")
+    bag = write_bag(tmp_path / "log", source, spec)
+    cfg = write_config(tmp_path / "topics.yaml", spec)
+    summary = ingest_bag(bag, cfg, tmp_path / "out", every=2, max_frames=3, progress=False)
+    kept = [i for i in range(len(source)) if i != GAP_FRAME][::2][:3]
+    assert summary["frames"] == 3
+    s = read_sortie(tmp_path / "out")
+    assert np.allclose(s.stamps, source.stamps[kept], atol=1e-9)
+    with pytest.raises(InputError, match="every"):
+        ingest_bag(bag, cfg, tmp_path / "o2", every=0, progress=False)
+
+
+def test_pairing_tolerance(source: Sortie, tmp_path: Path) -> None:
+    c = np.array([100, 200, 300, 400, 1000], dtype=np.int64)
+    d = np.array([203, 99, 305, 306, 2000], dtype=np.int64)
+    ci, di = pair_stamps(c, d, 5)
+    assert ci.tolist() == [0, 1, 2] and di.tolist() == [1, 0, 2]  # 306 loses to 305
+    ci, di = pair_stamps(c, d, 3)
+    assert ci.tolist() == [0, 1] and di.tolist() == [1, 0]
+    # depth 1 ms after colour, tolerance 0.5 ms: nothing pairs, and the error says so
+    spec = Spec(fmt="ros2")
+    bag = write_bag(tmp_path / "log", source, spec)
+    cfg = write_config(tmp_path / "topics.yaml", spec, pair_tolerance=0.0005)
+    with pytest.raises(InputError, match="0 paired") as e:
+        ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    assert str(bag) in str(e.value)
+    assert not (tmp_path / "out").exists()
+
+
+def test_interpolation_and_gaps() -> None:
+    times = np.array([0, 100, 250, 1000], dtype=np.int64)
+    rot = Rotation.from_rotvec(np.outer([0.0, 1.0, 2.0, 3.0], [0.1, 0.2, 0.3]) / 1.0)
+    t = np.array([[0, 0, 0], [1, 0, 0], [1, 3, 0], [0, 0, 0]], dtype=np.float64)
+    T, ok = interpolate_poses(times, t, rot.as_quat(), np.array([40, 100, 175, 600, -1, 1001]),
+                              max_gap_ns=200)
+    assert ok.tolist() == [True, True, True, False, False, False]
+    assert np.allclose(T[0, :3, 3], [0.4, 0, 0]) and np.allclose(T[2, :3, 3], [1, 1.5, 0])
+    expect = Rotation.from_rotvec(np.array([0.1, 0.2, 0.3]) * 0.4).as_matrix()
+    assert np.allclose(T[0, :3, :3], expect, atol=1e-12)
+    assert np.allclose(T[1, :3, :3], rot[1].as_matrix(), atol=1e-12)
+    assert np.allclose(T[3], np.eye(4))
+
+
+def test_decoders() -> None:
+    ts = rosbag.typestore("ros2")
+    mm = np.array([[0, 1, 65535], [1000, 2, 3]], dtype=np.uint16)
+    big = ts.types[rosbag.IMAGE](header=rosbag.header(ts, 0, "c"), height=2, width=3,
+                                 encoding="16UC1", is_bigendian=1, step=8,
+                                 data=np.pad(mm.astype(">u2").view(np.uint8), ((0, 0), (0, 2))
+                                             ).reshape(-1))
+    assert np.array_equal(rosbag.image_to_depth(big), mm.astype(np.float32) * np.float32(0.001))
+    grey = rosbag.image_to_rgb(rosbag.image_msg(ts, 0, "c", np.array([[7, 9]], np.uint8),
+                                                "mono8"))
+    assert grey.shape == (1, 2, 3) and grey[0, 1].tolist() == [9, 9, 9]
+    # 32FC1 compressedDepth: quantised inverse depth, depth = a / (v - b), v = 0 invalid
+    a, b = 100.0 * 101.0, 1.0 - 100.0 * 101.0 / 10.0
+    depth = np.array([[0.5, 2.0, 0.0]], dtype=np.float32)
+    v = np.where(depth > 0, np.rint(a / np.maximum(depth, 1e-6) + b), 0).astype(np.uint16)
+    _, png = cv2.imencode(".png", v)
+    msg = ts.types[rosbag.COMPRESSED_IMAGE](
+        header=rosbag.header(ts, 0, "c"), format="32FC1; compressedDepth png",
+        data=np.frombuffer(struct.pack("<iff", 0, a, b) + png.tobytes(), np.uint8))
+    got = rosbag.compressed_to_depth(msg)
+    assert got[0, 2] == 0 and np.allclose(got[0, :2], depth[0, :2], rtol=2e-2)
+    rgb = np.zeros((24, 32, 3), np.uint8)
+    rgb[:, :16] = (200, 30, 10)  # red left half: a channel swap would show
+    jpeg = rosbag.compressed_to_rgb(rosbag.compressed_image_msg(ts, 0, "c", rgb, "jpeg"))
+    assert np.abs(jpeg.astype(int) - rgb).mean() < 4 and jpeg[12, 4, 0] > 150
+    with pytest.raises(rosbag.DecodeError, match="RVL"):
+        rosbag.compressed_to_depth(ts.types[rosbag.COMPRESSED_IMAGE](
+            header=rosbag.header(ts, 0, "c"), format="16UC1; compressedDepth rvl",
+            data=np.zeros(40, np.uint8)))
+    info = rosbag.camera_info(rosbag.camera_info_msg(rosbag.typestore("ros1"), 0, "/c",
+                                                     np.diag([5.0, 6.0, 1.0]), 4, 3))
+    assert info.K[1, 1] == 6.0 and info.frame_id == "c"
+
+
+# --------------------------------------------------------------------------- bad input
+
+
+def test_missing_topic_and_unknown_encoding(source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt="ros2")
+    bag = write_bag(tmp_path / "log", source, spec)
+    cfg = write_config(tmp_path / "a.yaml", spec, colour="/nope/image")
+    with pytest.raises(InputError, match="/nope/image") as e:
+        ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    assert str(bag) in str(e.value) and "\n" not in str(e.value)
+    cfg = write_config(tmp_path / "b.yaml", spec, camera_frame="no_such_frame")
+    with pytest.raises(InputError, match="no_such_frame") as e:
+        ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    assert str(bag) in str(e.value)
+    odd = write_bag(tmp_path / "odd.bag", source, Spec(fmt="ros1", colour="yuv422"))
+    with pytest.raises(InputError, match="yuv422") as e:
+        ingest_bag(odd, write_config(tmp_path / "c.yaml", spec), tmp_path / "out",
+                   progress=False)
+    assert str(odd) in str(e.value) and "/camera/color/image_raw" in str(e.value)
+    assert not (tmp_path / "out").exists()
+
+
+def _truncate(path: Path, keep: float) -> None:
+    data = path.read_bytes()
+    path.write_bytes(data[: int(len(data) * keep)])
+
+
+@pytest.mark.parametrize("fmt", ["ros1", "ros2", "mcap"])
+def test_truncated_and_not_a_bag(fmt: str, source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt=fmt)
+    cfg = write_config(tmp_path / "t.yaml", spec)
+    bag = write_bag(tmp_path / ("log.bag" if fmt == "ros1" else "log"), source, spec)
+    target = bag if fmt == "ros1" else bag / ("log.db3" if fmt == "ros2" else "log.mcap")
+    _truncate(target, 0.6)
+    with pytest.raises(InputError) as e:
+        ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    assert str(bag) in str(e.value) and "\n" not in str(e.value)
+    if fmt != "ros1":  # a recording cut off before metadata.yaml was written
+        (bag / "metadata.yaml").unlink()
+        with pytest.raises(InputError, match=r"metadata\.yaml"):
+            ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+    fake = tmp_path / ("fake.bag" if fmt == "ros1" else "fake.mcap")
+    fake.write_text("not a bag\n")
+    with pytest.raises(InputError, match="not a readable bag") as e:
+        ingest_bag(fake, cfg, tmp_path / "out", progress=False)
+    assert str(fake) in str(e.value)
+    with pytest.raises(InputError, match="no such bag"):
+        ingest_bag(tmp_path / "missing.bag", cfg, tmp_path / "out", progress=False)
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("text, match", [
+    ("colour: [unclosed\n", "not valid YAML"),
+    ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\nspeed: 3\n", "unknown key"),
+    ("colour: /a\ndepth: /b\ncamera_info: /c\n", "missing odom_frame"),
+    ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\npair_tolerance: soon\n",
+     "pair_tolerance must be a float"),
+    ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\nposes: {source: gps}\n",
+     "poses.source"),
+    ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\n"
+     "footholds: {source: contacts, frames: {LF: LF_FOOT}}\n", "same feet"),
+    ("- just\n- a list\n", "mapping"),
+])
+def test_bad_config(text: str, match: str, source: Sortie, tmp_path: Path) -> None:
+    cfg = tmp_path / "bad.yaml"
+    cfg.write_text(text)
+    with pytest.raises(InputError, match=match) as e:
+        ingest_bag(tmp_path / "any.bag", cfg, tmp_path / "out", progress=False)
+    assert str(cfg) in str(e.value) and "\n" not in str(e.value)
+
+
+def test_refuses_to_replace_a_non_sortie(source: Sortie, tmp_path: Path) -> None:
+    spec = Spec(fmt="ros2")
+    bag = write_bag(tmp_path / "log", source, spec)
+    out = tmp_path / "precious"
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    with pytest.raises(InputError, match="not a sortie"):
+        ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), out, progress=False)
+    assert (out / "notes.txt").read_text() == "keep me"
+
+
+# --------------------------------------------------------------------------- export
+
+
+def _read_back(path: Path) -> dict[str, list[tuple[int, object]]]:
+    got: dict[str, list[tuple[int, object]]] = {}
+    with BagReader(path) as bag:
+        for topic, _, log_ns, msg in bag.messages(bag.topics):
+            got.setdefault(topic, []).append((log_ns, msg))
+    return got
+
+
+@pytest.mark.parametrize("fmt, name", [("ros1", "res.bag"), ("ros2", "res"), ("mcap", "res"),
+                                       ("mcap", "res.mcap")])
+def test_export_reads_back(fmt: str, name: str, tmp_path: Path) -> None:
+    rng = np.random.default_rng(1)
+    stamps = [1_700_000_000_123_456_789 + k * 33_000_000 for k in range(3)]
+    masks = [rng.normal(size=(12, 16)).astype(np.float32) for _ in stamps]
+    masks[1][2:4, 5] = np.nan
+    overlays = [rng.integers(0, 256, (12, 16, 3), dtype=np.uint8) for _ in stamps]
+    prob = rng.random((5, 7)).astype(np.float32)
+    prob[0, 1] = prob[3, 2] = np.nan
+    count = rng.integers(0, 9, (5, 7))
+    count[np.isnan(prob)] = 0
+    grid = {"prob": prob, "count": count, "resolution": 0.1, "origin": (-1.5, 2.0),
+            "frame_id": "odom", "stamp_ns": stamps[-1]}
+    out = export_results(tmp_path / name, fmt=fmt, frame_id=CAM,
+                         masks=list(zip(stamps, masks, strict=True)),
+                         overlays=list(zip(stamps, overlays, strict=True)), grid=grid)
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp files left"
+    got = _read_back(out)
+    for topic, expect in (("/anomalynav/anomaly_score", masks),
+                          ("/anomalynav/overlay", overlays)):
+        assert [s for s, _ in got[topic]] == stamps
+        for (_, msg), e in zip(got[topic], expect, strict=True):
+            assert rosbag.header_stamp(msg) in stamps and msg.header.frame_id == CAM
+            assert np.array_equal(rosbag.image_to_array(msg), e, equal_nan=True)
+    (_, occ_msg), = got["/anomalynav/traversability_grid"]
+    occ, res, origin = rosbag.occupancy_grid_to_arrays(occ_msg)
+    expect_occ = occupancy_from_probability(prob, count)
+    assert np.array_equal(occ, expect_occ) and np.isclose(res, 0.1) and origin == (-1.5, 2.0)
+    assert int(occ_msg.data[0]) == expect_occ[0, 0]  # row-major from cell (0, 0) at origin
+    assert occ[0, 1] == -1 and expect_occ[2, 3] == round(100 * (1 - float(prob[2, 3])))
+    (_, gm), = got["/anomalynav/grid_map"]
+    layers, res, origin = rosbag.grid_map_to_arrays(gm)
+    assert res == 0.1 and np.allclose(origin, (-1.5, 2.0))
+    assert np.array_equal(layers["traversability"], prob, equal_nan=True)
+    assert np.array_equal(layers["observation_count"], count.astype(np.float32))
+    # grid_map conventions checked on the raw message: column-major, index (0, 0) at
+    # max x / max y, pose = map centre
+    data = np.asarray(gm.data[0].data)
+    assert gm.data[0].layout.dim[0].label == "column_index"
+    assert data[0] == prob[4, 6] and data[1] == prob[4, 5] and data[7] == prob[3, 6]
+    assert np.isclose(gm.info.pose.position.x, -1.5 + 0.35)
+    assert np.isclose(gm.info.pose.position.y, 2.0 + 0.25)
+    frame = gm.info.header.frame_id if fmt == "ros1" else gm.header.frame_id
+    assert frame == "odom"
+    with pytest.raises(InputError, match="exists"):
+        export_results(out, fmt=fmt, frame_id=CAM, masks=[(stamps[0], masks[0])])
+
+
+def test_example_configs_parse() -> None:
+    root = Path(__file__).resolve().parents[1] / "examples"
+    anymal = load_config(root / "topics_anymal.yaml")
+    assert anymal.poses.source == "tf" and anymal.footholds.source == "contacts"
+    assert set(anymal.footholds.frames) == {"LF", "RF", "LH", "RH"}
+    rs = load_config(root / "topics_realsense.yaml")
+    assert rs.poses.source == "topic" and rs.poses.extrinsic is not None
+    # the optical axis (z) of the mounted camera looks forward and 20 deg down
+    z = rs.poses.extrinsic[:3, 2]
+    assert np.allclose(z, [np.cos(np.radians(20)), 0, -np.sin(np.radians(20))])
+
+
+def test_export_accepts_a_map_object_without_stamp(tmp_path: Path) -> None:
+    prob = np.array([[0.0, 1.0, np.nan], [0.25, 0.5, 0.75]], dtype=np.float32)
+    tmap = SimpleNamespace(prob=prob, count=np.array([[1, 2, 0], [3, 4, 5]], np.int32),
+                           resolution=0.05, origin=np.array([1.0, -2.0]), frame_id="odom")
+    mask = (7_000_000_123, np.zeros((4, 5), np.float32))
+    out = export_results(tmp_path / "r.bag", fmt="ros1", frame_id=CAM, masks=[mask],
+                         grid=tmap)
+    (stamp, occ_msg), = _read_back(out)["/anomalynav/traversability_grid"]
+    assert stamp == mask[0] == rosbag.header_stamp(occ_msg)
+    occ, _, _ = rosbag.occupancy_grid_to_arrays(occ_msg)
+    assert occ.tolist() == [[100, 0, -1], [75, 50, 25]]
+    with pytest.raises(ValueError, match="stamp"):
+        export_results(tmp_path / "r2.bag", fmt="ros1", frame_id=CAM, grid=tmap)
+    assert not (tmp_path / "r2.bag").exists()
