@@ -1,0 +1,62 @@
+"""The demo report is one self-contained HTML file that a browser renders with its images."""
+
+from __future__ import annotations
+
+import base64
+import re
+from pathlib import Path
+
+import cv2
+import numpy as np
+from browser import render
+from synthetic import make_patches
+
+from anomalynav.demo import DemoConfig
+from anomalynav.demo_report import write_demo_report
+from anomalynav.report import auroc_color
+
+
+def _fake_inputs(tmp: Path) -> dict:
+    rng = np.random.default_rng(0)
+    conditions = ["sun", "rain"]
+    models = ["nvp-fixed RGB+G+N", "nvp-fixed RGB"]
+    scores, results = {}, []
+    for c in conditions:
+        scores[c] = {}
+        for k, m in enumerate(models):
+            pos, neg = rng.normal(0, 1, 40), rng.normal(2 - k, 1, 40)
+            scores[c][m] = (pos, neg)
+            results.append({"model": m, "condition": c, "auroc": 0.9 - 0.2 * k,
+                            "tpr_at_5fpr": 0.5 - 0.2 * k, "n_pos": 40, "n_neg": 40})
+    test = (make_patches(40, "flat", seed=1), make_patches(40, "wall", seed=2))
+    sheet = tmp / "sheet.png"
+    cv2.imwrite(str(sheet), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    return {"results": results, "scores": scores,
+            "test_sets": dict.fromkeys(conditions, test), "sheets": {"site_sun": sheet},
+            "timings": {"simulate": 1.0, "train": 2.0}, "config": DemoConfig()}
+
+
+def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
+    path = write_demo_report(tmp_path / "report.html", **_fake_inputs(tmp_path))
+    html = path.read_text()
+    assert "src=\"http" not in html and "href=\"http" not in html, "external resource"
+    images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
+    assert len(images) == 2 + 2 + 1  # ROC per condition, two patch grids, one sheet
+    for data in images:
+        img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
+        assert img is not None and img.size > 0
+
+    dom, shot = render(path, tmp_path)
+    assert '<table id="results">' in dom
+    assert "0.900 / 0.500" in dom and "0.700 / 0.300" in dom
+    assert dom.count("<img") == len(images)
+    screenshot = cv2.imread(str(shot))
+    assert screenshot is not None and screenshot.std() > 5, "blank page"
+
+
+def test_gradient_matches_the_papers_table() -> None:
+    # (AUROC, the paper's \\cellcolor[rgb]) pairs from Table I
+    for auroc, paper in [(0.9514, (0.10, 0.70, 0.10)), (0.1855, (1.00, 0.69, 0.69)),
+                         (0.4972, (1.00, 1.00, 1.00)), (0.7352, (0.53, 0.84, 0.53))]:
+        ours = [int(v) for v in auroc_color(auroc)[4:-1].split(",")]
+        assert np.allclose(ours, np.array(paper) * 255, atol=6), (auroc, ours)
