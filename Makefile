@@ -15,10 +15,10 @@ test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
 	$(PY) -m pytest -q
 
-# The main job (simulate -> extract -> train -> report) arrives with issue 4.
+# The main job: simulate sorties, extract foothold patches, train three models, evaluate them
+# on five conditions and write demo-output/report.html (about 15 minutes on 2 cores).
 demo: $(STAMP)
-	@echo "make demo: the end-to-end demo arrives with issue 4 (foothold labels from sorties)."
-	@echo "Until then: make test, and .venv/bin/anomalynav --help for train and evaluate."
+	$(VENV)/bin/anomalynav demo --out demo-output
 
 lint: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks

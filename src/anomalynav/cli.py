@@ -13,6 +13,7 @@ from typing import Annotated
 
 import typer
 
+from anomalynav.cli_study import study_app
 from anomalynav.errors import InputError
 
 app = typer.Typer(
@@ -21,6 +22,8 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
     help="Learn safe terrain from a legged robot's footsteps; flag everything else as anomalous.",
 )
+
+app.add_typer(study_app, name="study")
 
 METHODS = ("ae", "svdd-soft", "svdd-hard", "svdd-soft-pre", "svdd-hard-pre", "nvp", "nvp-pre",
            "nvp-fixed")
@@ -218,6 +221,30 @@ def extract(
                              window=window, seed=seed, progress=progress, max_views=max_views)
     counts = summary.get("counts", summary)
     typer.echo(f"patches written to {out}: {json.dumps(counts)}")
+
+
+@app.command()
+def ingest(
+    bag: Annotated[Path, typer.Argument(help="ROS1 .bag, ROS2 bag folder or .mcap file.")],
+    config: Annotated[Path, typer.Option(help="topics.yaml naming topics and frames "
+                                              "(see examples/).")],
+    out: Annotated[Path, typer.Option("--out", help="Sortie folder to write.")],
+    every: Annotated[int, typer.Option(help="Keep every N-th paired frame.")] = 1,
+    max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")
+                          ] = None,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Turn a robot's bag into a sortie: paired colour+depth, poses from TF, footholds."""
+    if every < 1:
+        raise InputError(f"--every must be at least 1, got {every}")
+    from anomalynav.ingest import ingest_bag
+
+    summary = ingest_bag(bag, config, out, every=every, max_frames=max_frames,
+                         progress=progress)
+    typer.echo(f"sortie written to {out}: {summary['frames']} frames, "
+               f"{summary['footholds']} footholds; unpaired colour "
+               f"{summary['unpaired_colour']}, depth {summary['unpaired_depth']}; "
+               f"skipped at TF gaps {summary['tf_gap_skipped']}")
 
 
 @app.command()

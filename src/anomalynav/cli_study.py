@@ -1,0 +1,130 @@
+"""``anomalynav study ...``: the paper's Table I, incremental study and inference timing."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+
+from anomalynav.errors import InputError
+
+study_app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
+                        help="Reproduce the paper's study: Table I, incremental, timing.")
+
+Backend = Annotated[str, typer.Option(help="local (process pool) or ray (Ray core tasks).")]
+
+
+def _backend(value: str) -> str:
+    if value not in ("local", "ray"):
+        raise InputError(f"unknown backend {value!r}; choose local or ray")
+    return value
+
+
+def _resumable(fn: Callable[..., Path], /, **kwargs: Any) -> Path:
+    """Run a study; Ctrl-C leaves finished runs in the database and says how to resume."""
+    try:
+        return fn(**kwargs)
+    except KeyboardInterrupt:
+        raise InputError("interrupted; finished runs are saved, rerun the same command to "
+                         "resume", kwargs.get("out")) from None
+
+
+@study_app.command("table")
+def table(
+    data_root: Annotated[Path, typer.Argument(help="Root of an ANNA-layout patch dataset.")],
+    train: Annotated[list[str], typer.Option(help="Training folder (repeatable).")],
+    pos: Annotated[str, typer.Option(help="Traversable test folder.")],
+    neg: Annotated[str, typer.Option(help="Untraversable test folder.")],
+    out: Annotated[Path, typer.Option(help="Study folder (results.sqlite inside).")],
+    methods: Annotated[str, typer.Option(help="all, or comma-separated method names.")
+                       ] = "all",
+    modalities: Annotated[str, typer.Option(
+        help="table1 (the paper's 13 sets in its order) or comma-separated sets.")
+                          ] = "table1",
+    runs: Annotated[int, typer.Option(help="Runs per cell (the paper: 10).")] = 10,
+    backend: Backend = "local",
+    jobs: Annotated[int, typer.Option(help="Local worker processes.")] = 1,
+    address: Annotated[str | None, typer.Option(help="Ray cluster address.")] = None,
+    epochs: Annotated[int | None, typer.Option(help="Main-stage epochs.")] = None,
+    ae_epochs: Annotated[int | None, typer.Option(help="Autoencoder epochs.")] = None,
+    train_limit: Annotated[int | None, typer.Option(
+        help="Train on a seeded subsample of this many patches.")] = None,
+    threads: Annotated[int | None, typer.Option(
+        help="Torch threads per run (default: CPUs // jobs).")] = None,
+    preset: Annotated[str, typer.Option(help="fast or paper.")] = "fast",
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    seed: Annotated[int, typer.Option(help="Study seed.")] = 0,
+    progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
+) -> None:
+    """Train and evaluate every cell of Table I; rerunning resumes where it stopped."""
+    from anomalynav.experiments import run_table
+
+    path = _resumable(run_table, data_root=data_root, train=train, pos=pos, neg=neg,
+                      methods=methods, modalities=modalities, runs=runs, out=out,
+                      backend=_backend(backend), jobs=jobs, address=address, epochs=epochs,
+                      ae_epochs=ae_epochs, train_limit=train_limit, seed=seed,
+                      progress=progress, preset=preset, device=device, threads=threads)
+    typer.echo(f"study in {path}; render it with: anomalynav study report {path}")
+
+
+@study_app.command("report")
+def report(
+    study: Annotated[Path, typer.Argument(help="Study folder.")],
+    fmt: Annotated[str, typer.Option("--format", help="md, latex or html.")] = "md",
+    out: Annotated[Path | None, typer.Option(help="Write here instead of printing.")] = None,
+) -> None:
+    """Render Table I (mean ± std, best in bold, AUROC gradient) and TPR@5%FPR."""
+    from anomalynav.experiments import render_report
+
+    if fmt not in ("md", "latex", "html"):
+        raise InputError(f"unknown format {fmt!r}; choose md, latex or html")
+    text = render_report(study, fmt, out)  # type: ignore[arg-type]
+    typer.echo(f"written to {out}" if out is not None else text)
+
+
+@study_app.command("incremental")
+def incremental(
+    data_root: Annotated[Path, typer.Argument(help="Root of the patch folders.")],
+    base: Annotated[str, typer.Option(help="Base training folder.")],
+    add: Annotated[list[str], typer.Option(help="Folder added in turn (repeatable).")],
+    test: Annotated[list[str], typer.Option(
+        help="COND=POS,NEG or COND=FOLDER (an extracted sortie with pos/ and neg/).")],
+    out: Annotated[Path, typer.Option(help="Study folder.")],
+    method: Annotated[str, typer.Option(help="Detection method.")] = "nvp-fixed",
+    modalities: Annotated[str, typer.Option(help="Modality set.")] = "RGB+G+N",
+    runs: Annotated[int, typer.Option(help="Runs per training set.")] = 1,
+    backend: Backend = "local",
+    jobs: Annotated[int, typer.Option(help="Local worker processes.")] = 1,
+    epochs: Annotated[int | None, typer.Option(help="Main-stage epochs.")] = None,
+    ae_epochs: Annotated[int | None, typer.Option(help="Autoencoder epochs.")] = None,
+    train_limit: Annotated[int | None, typer.Option(help="Training subsample size.")] = None,
+    seed: Annotated[int, typer.Option(help="Study seed.")] = 0,
+    progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
+) -> None:
+    """The paper's incremental study: base, then base + each added set; ROC per condition."""
+    from anomalynav.experiments import parse_test_specs, run_incremental
+
+    path = _resumable(run_incremental, data_root=data_root, base=base, add=add,
+                      test=parse_test_specs(test), out=out, method=method,
+                      modalities=modalities, runs=runs, backend=_backend(backend), jobs=jobs,
+                      epochs=epochs, ae_epochs=ae_epochs, train_limit=train_limit, seed=seed,
+                      progress=progress)
+    typer.echo(f"incremental study in {path}; anomalynav study report {path} --format html")
+
+
+@study_app.command("timing")
+def timing(
+    methods: Annotated[str, typer.Option(help="Comma-separated methods, or all.")
+                       ] = "ae,svdd-hard,nvp-fixed",
+    modalities: Annotated[str, typer.Option(help="Modality set.")] = "RGB+G+N",
+    device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
+    repeats: Annotated[int, typer.Option(help="Timed calls per method.")] = 20,
+) -> None:
+    """Table III: dense inference time (ms, Hz) per method at 848x480."""
+    from anomalynav.experiments import run_timing
+
+    names = methods if methods == "all" else [m.strip() for m in methods.split(",")]
+    typer.echo(str(run_timing(methods=names, modalities=modalities, device=device,
+                              repeats=repeats)))

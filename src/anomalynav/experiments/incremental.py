@@ -1,0 +1,309 @@
+"""The paper's incremental study (Section IV-D, Fig. 5): more training data, condition by condition.
+
+Step 0 trains on the base set; step k on the base set plus the first k added sets
+(cumulative). Every step is tested on every test condition. The report has one ROC figure
+per condition (one curve per step, the dashed 5 % FPR line, as Fig. 5) and AUROC and
+TPR@5%FPR tables (rows: steps, columns: conditions).
+
+Works on ANNA's ``data/incremental`` layout as it is::
+
+    run_incremental("data/incremental", base="train/base",
+                    add=["train/wangen_sun_1_pos", "train/wangen_twilight_2_pos",
+                         "train/wangen_rain_2_pos"],
+                    test={"sun": ("val/wangen_sun_3_pos", "val/wangen_sun_3_neg"), ...},
+                    out="study-incremental", epochs=10, ae_epochs=10)
+
+and on sorties extracted by this package (``extract_sortie`` writes ``<out>/pos`` and
+``<out>/neg``): a training folder with ``pos/`` and ``neg/`` stands for its ``pos/``, and a
+test condition may be given as one extracted folder (``parse_test_specs(["sun=site_sun"])``).
+
+The paper used RGB+D with nvp-fixed for this study, ~500 patches per set and 10 epochs;
+``modalities`` defaults to RGB+G+N (the best set of Table I).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+
+from anomalynav import __version__
+from anomalynav.atomic import atomic_file
+from anomalynav.errors import InputError
+from anomalynav.experiments.backends import make_backend
+from anomalynav.experiments.db import ResultsDB, open_study_db
+from anomalynav.experiments.grid import RunKey, derive_seed, parse_methods
+from anomalynav.experiments.runner import (
+    DataSpec,
+    RunTask,
+    TestSpec,
+    TrainConfig,
+    check_folders,
+    load_data,
+    training_folder,
+)
+from anomalynav.experiments.study import _report_summary, run_grid
+from anomalynav.metrics import FPR_TARGET
+from anomalynav.modalities import ModalitySet
+
+STUDY = "incremental"
+COMPARE = ("kind", "base", "test", "preset", "epochs", "ae_epochs", "train_limit", "seed")
+
+
+def parse_test_specs(specs: Sequence[str]) -> dict[str, tuple[str, str]]:
+    """``COND=POS,NEG`` (two folders) or ``COND=FOLDER`` (``FOLDER/pos``, ``FOLDER/neg``).
+
+    Returns {condition: (pos folder, neg folder)} in the given order; InputError on a
+    malformed or repeated condition.
+    """
+    out: dict[str, tuple[str, str]] = {}
+    for spec in specs:
+        cond, sep, rest = spec.partition("=")
+        cond = cond.strip()
+        parts = [p.strip() for p in rest.split(",") if p.strip()]
+        if not sep or not cond or len(parts) not in (1, 2):
+            raise InputError(f"--test {spec!r}: expected COND=POS,NEG or COND=FOLDER "
+                             "(an extracted sortie with pos/ and neg/)")
+        if cond in out:
+            raise InputError(f"--test: condition {cond!r} given twice")
+        if len(parts) == 1:
+            parts = [f"{parts[0].rstrip('/')}/pos", f"{parts[0].rstrip('/')}/neg"]
+        out[cond] = (parts[0], parts[1])
+    if not out:
+        raise InputError("no test condition given (--test COND=POS,NEG)")
+    return out
+
+
+def _variant(step: int, folders: Sequence[str]) -> str:
+    return f"{step:02d}:" + "+".join(folders)
+
+
+def _step_label(variant: str) -> str:
+    """``00:train/base`` -> ``base``; ``02:a+b+c`` -> ``+ c`` (the set added at this step)."""
+    step, _, folders = variant.partition(":")
+    names = [f[: -len("/pos")] if f.endswith("/pos") else f for f in folders.split("+")]
+    last = names[-1].rstrip("/").rsplit("/", 1)[-1]
+    return f"base ({last})" if int(step) == 0 else f"+ {last}"
+
+
+def run_incremental(data_root: str | Path, *, base: str, add: Sequence[str],
+                    test: Mapping[str, tuple[str, str]], out: str | Path,
+                    method: str = "nvp-fixed", modalities: str = "RGB+G+N", runs: int = 1,
+                    backend: Literal["local", "ray"] = "local", jobs: int = 1,
+                    address: str | None = None, epochs: int | None = None,
+                    ae_epochs: int | None = None, train_limit: int | None = None,
+                    seed: int = 0, progress: bool = True, preset: str = "fast",
+                    device: str = "auto", threads: int | None = None,
+                    cpus_per_task: int = 1,
+                    ray_num_cpus: int | None = None, ray_temp_dir: str | None = None) -> Path:
+    """Train on ``base``, then on base + each set of ``add`` cumulatively; test on every condition.
+
+    Args:
+        data_root: root of the patch folders (ANNA ``data/incremental``, or the ``patches``
+            folder of extracted sorties).
+        base: the base training folder.
+        add: folders added one by one (cumulative: step k trains on base + add[:k]).
+        test: {condition: (positive folder, negative folder)}; see ``parse_test_specs``.
+        out: the study folder (results.sqlite, incremental.md / .html, figures/).
+        method, modalities: the detector (paper: nvp-fixed, RGB+D).
+        runs: runs per step (the table gives mean ± std; figures show run 0).
+        train_limit: at most this many patches *per training folder* (seeded; the paper
+            used ~500 per set).
+        Other arguments as for ``run_table``.
+    Returns:
+        The study folder.
+    """
+    root = Path(data_root).resolve()
+    test = dict(test)
+    if not test:
+        raise InputError("no test condition given (--test COND=POS,NEG)")
+    check_folders(root, [base, *add, *(f for pair in test.values() for f in pair)])
+    ms = str(ModalitySet.parse(modalities))
+    method = parse_methods([method])[0]
+    if runs < 1:
+        raise InputError(f"runs must be at least 1, got {runs}")
+    if train_limit is not None and train_limit < 2:
+        raise InputError(f"--train-limit must be at least 2, got {train_limit}")
+    folders = [training_folder(root, f) for f in [base, *add]]
+    tests = tuple(TestSpec(c, p, n) for c, (p, n) in test.items())
+    out = Path(out)
+    settings = {"kind": STUDY, "data_root": str(root), "base": folders[0],
+                "add": folders[1:], "test": {c: list(v) for c, v in test.items()},
+                "preset": preset, "epochs": epochs, "ae_epochs": ae_epochs,
+                "train_limit": train_limit, "seed": int(seed), "version": __version__}
+    db = open_study_db(out)
+    try:
+        db.ensure_study(STUDY, settings, COMPARE)
+        db.set_meta(f"request:{STUDY}", json.dumps(
+            {"method": method, "modalities": ms, "runs": runs, "add": folders[1:]}))
+        specs = []
+        for k in range(len(folders)):
+            spec = DataSpec(root=str(root), train=tuple(folders[: k + 1]), tests=tests,
+                            train_limit=train_limit, limit_per_folder=True,
+                            limit_seed=int(seed))
+            load_data(spec)  # fail on bad files before any worker starts
+            specs.append(spec)
+        be = make_backend(backend, jobs=jobs, address=address, threads=threads,
+                          **({"cpus_per_task": cpus_per_task, "num_cpus": ray_num_cpus,
+                              "temp_dir": ray_temp_dir} if backend == "ray" else {}))
+        config = TrainConfig(preset=preset, epochs=epochs, ae_epochs=ae_epochs, device=device,
+                             threads=be.threads)
+        tasks = []
+        for r in range(runs):
+            for k, spec in enumerate(specs):
+                variant = _variant(k, spec.train)
+                key = RunKey(STUDY, variant, method, ms, r)
+                tasks.append(RunTask(key=key, seed=derive_seed(seed, method, ms, r, variant),
+                                     data=spec, config=config))
+        summary = run_grid(db, tasks, be, progress=progress, desc="incremental")
+        render_incremental(db, "md", out / "incremental.md", out)
+        render_incremental(db, "html", out / "incremental.html", out)
+    finally:
+        db.close()
+    if progress:
+        _report_summary(summary, out)
+        print(f"report: {out / 'incremental.html'}", file=sys.stderr)
+    return out
+
+
+# ---------------------------------------------------------------------- report
+def _collect(db: ResultsDB) -> dict[str, Any]:
+    results = db.results(STUDY, scores=True)
+    if not results:
+        raise InputError("the incremental study has no finished runs yet", db.path)
+    settings = db.study_settings(STUDY) or {}
+    conds = list(settings.get("test", {})) or list(dict.fromkeys(r["test"] for r in results))
+    models = list(dict.fromkeys((r["method"], r["modalities"]) for r in results))
+    steps = sorted({r["variant"] for r in results})
+    cells: dict[tuple[tuple[str, str], str, str], list[dict[str, Any]]] = {}
+    for r in results:
+        cells.setdefault(((r["method"], r["modalities"]), r["variant"], r["test"]), []).append(r)
+    return {"settings": settings, "conds": conds, "models": models, "steps": steps,
+            "cells": cells}
+
+
+def _stat(rows: list[dict[str, Any]] | None, metric: str) -> tuple[float, float, int] | None:
+    if not rows:
+        return None
+    v = np.array([r[metric] for r in rows], dtype=np.float64)
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size)
+
+
+def _text(st: tuple[float, float, int] | None) -> str:
+    if st is None:
+        return "–"
+    return f"{100 * st[0]:.2f}" if st[2] == 1 else f"{100 * st[0]:.2f} ± {100 * st[1]:.2f}"
+
+
+def _row_label(model: tuple[str, str], step: str, several: bool) -> str:
+    return f"{model[0]} {model[1]}: {_step_label(step)}" if several else _step_label(step)
+
+
+def _figures(c: dict[str, Any], folder: Path) -> dict[str, Path]:
+    """One ROC PNG per condition (run 0 of each step), written to ``folder``."""
+    from anomalynav.report import roc_figure
+
+    paths = {}
+    several = len(c["models"]) > 1
+    for cond in c["conds"]:
+        curves = {}
+        for model in c["models"]:
+            for step in c["steps"]:
+                rows = sorted(c["cells"].get((model, step, cond), []), key=lambda r: r["run"])
+                if rows:
+                    st = _stat(rows, "auroc")
+                    assert st is not None
+                    name = (f"{_row_label(model, step, several)} (AUROC {100 * st[0]:.1f}, "
+                            f"run {rows[0]['run']})")
+                    curves[name] = (rows[0]["scores_pos"], rows[0]["scores_neg"])
+        if not curves:
+            continue
+        png = roc_figure(curves, f"{cond}: ROC by training set")
+        path = folder / f"roc_{''.join(ch if ch.isalnum() else '_' for ch in cond)}.png"
+        with atomic_file(path) as tmp:
+            tmp.write_bytes(png)
+        paths[cond] = path
+    return paths
+
+
+def render_incremental(db: ResultsDB, fmt: str, out: Path | None, study_dir: Path) -> str:
+    """The incremental study's tables and ROC figures (written to ``study_dir/figures``)."""
+    from anomalynav.report import Cell, Figure, Section, Table
+
+    c = _collect(db)
+    figs = _figures(c, study_dir / "figures")
+    several = len(c["models"]) > 1
+    s = c["settings"]
+    rows = [(m, st) for m in c["models"] for st in c["steps"]]
+
+    def stats(metric: str) -> list[list[tuple[float, float, int] | None]]:
+        return [[_stat(c["cells"].get((m, st, cond)), metric) for cond in c["conds"]]
+                for m, st in rows]
+
+    auroc, tpr = stats("auroc"), stats("tpr_at_5fpr")
+    labels = [_row_label(m, st, several) for m, st in rows]
+    model = ", ".join(f"{m} {ms}" for m, ms in c["models"])
+    info = (f"{model}; trained on {s.get('base')} then adding "
+            f"{', '.join(s.get('add', [])) or 'nothing'} cumulatively; preset {s.get('preset')}, "
+            f"epochs {s.get('epochs') or 'preset'}, autoencoder epochs "
+            f"{s.get('ae_epochs') or 'preset'}, train limit per folder "
+            f"{s.get('train_limit') or 'none'}, seed {s.get('seed')}.")
+    if fmt == "html":
+        from anomalynav.experiments.table import css_color
+
+        def table(st: list[list[tuple[float, float, int] | None]], color: bool) -> Table:
+            return Table(header=["training set", *c["conds"]], rows=[
+                [Cell(lab), *(Cell(_text(x), color=css_color(x[0]) if color and x else None)
+                              for x in row)] for lab, row in zip(labels, st, strict=True)])
+
+        sections = [
+            Section("AUROC (%) by training set and test condition", text=[info],
+                    table=table(auroc, True), table_id="incremental-auroc"),
+            Section(f"TPR at {100 * FPR_TARGET:.0f} % FPR (%)", table=table(tpr, False),
+                    table_id="incremental-tpr"),
+            Section("ROC curves (as the paper's Fig. 5)", figures=[
+                Figure(p.read_bytes(), f"{cond}: one curve per training set; dashed: 5 % FPR")
+                for cond, p in figs.items()]),
+        ]
+        from anomalynav.experiments.table import _write_or_render_html
+
+        return _write_or_render_html("anomalynav study: incremental learning", sections, out,
+                                     [])
+    if fmt == "latex":
+        def tab(st: list[list[tuple[float, float, int] | None]]) -> str:
+            body = [f"{lab} & " + " & ".join(_text(x).replace(" ± ", "$\\pm$") for x in row)
+                    + " \\\\" for lab, row in zip(labels, st, strict=True)]
+            return "\n".join([f"\\begin{{tabular}}{{l|{'c' * len(c['conds'])}}}",
+                              "training set & " + " & ".join(c["conds"]) + " \\\\ \\hline",
+                              *body, "\\end{tabular}"])
+        text = "\n".join(["% Generated by anomalynav study report.", "% AUROC (%)", tab(auroc),
+                          "", "% TPR at 5 % FPR (%)", tab(tpr), ""])
+    else:
+        base = out.parent if out is not None else study_dir
+
+        def rel(p: Path) -> str:
+            try:
+                return p.resolve().relative_to(base.resolve()).as_posix()
+            except ValueError:
+                return str(p.resolve())
+
+        def tab(st: list[list[tuple[float, float, int] | None]]) -> list[str]:
+            return ["| training set | " + " | ".join(c["conds"]) + " |",
+                    "|---" * (len(c["conds"]) + 1) + "|",
+                    *(f"| {lab} | " + " | ".join(_text(x) for x in row) + " |"
+                      for lab, row in zip(labels, st, strict=True))]
+        text = "\n".join([
+            "# Incremental learning", "", info, "", "## AUROC (%)", "", *tab(auroc), "",
+            "## TPR at 5 % FPR (%)", "", *tab(tpr), "", "## ROC curves", "",
+            *(f"![{cond}]({rel(p)})" for cond, p in figs.items()), ""])
+    if out is not None:
+        with atomic_file(out) as tmp:
+            tmp.write_text(text, encoding="utf-8")
+    return text
+
+
+__all__ = ["parse_test_specs", "render_incremental", "run_incremental"]
