@@ -27,6 +27,9 @@ bench: $(STAMP)
 	$(PY) benchmarks/bench_modalities.py
 	$(PY) benchmarks/bench_train.py
 	$(PY) benchmarks/bench_sim.py
+	$(PY) benchmarks/bench_extract.py
+	$(PY) benchmarks/bench_inference.py
+	$(PY) benchmarks/bench_pixel_auroc.py
 
 clean:
 	rm -rf $(VENV) demo-output .pytest_cache

@@ -14,9 +14,10 @@ A saved model is a folder with ``model.safetensors`` (tensors only) and ``model.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -297,11 +298,13 @@ class Detector:
             "rule": ("quantile of held-out training (positive) scores" if len(val_idx)
                      else "quantile of training scores (val_fraction=0: nothing held out)"),
             "quantile": float(self.threshold_quantile), "n_scores": len(scores),
-            "val_fraction": float(self.val_fraction), "split_seed": int(self.seed)}
+            "val_fraction": float(self.val_fraction), "split_seed": int(self.seed),
+            "score_quantiles": _score_quantiles(scores)}
         self.train_summary_ = {
             "n_patches": len(train), "n_train": len(train_idx),
             "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
-            "modalities": str(modalities)}
+            "modalities": str(modalities),
+            "centre_depth_m": _centre_depth_quantiles(train)}
         return self
 
     # ------------------------------------------------------------------ scoring
@@ -324,6 +327,51 @@ class Detector:
     def predict(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """(N,) bool: True = anomalous (score above ``threshold_``)."""
         return self.score(x) > self.threshold_
+
+    def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+        """Dense per-pixel anomaly map of one frame, aligned with the input.
+
+        The networks are fully convolutional: one pass gives a score per 32x32 receptive
+        field at a stride of 4 px (output stride 4), identical to ``score`` of the patch
+        cut at that centre. Cell (i, j) is placed at pixel (u, v) = (4j + 16, 4i + 16), the
+        centre pixel of its patch as ``anomalynav.extract.cut_patches`` cuts patches, and
+        the cells are upsampled bilinearly to pixels (``anomalynav.dense``). Pixels without
+        a full 32x32 patch around them (the image border: 16 px top/left, 15 px bottom/
+        right, up to 3 px more if H or W is not a multiple of 4) are NaN = unknown, and so
+        are the pixels where ``valid`` is False (pass the depth mask: invalid depth is
+        unknown, never traversable). Runs under ``torch.inference_mode``, channels-last, on
+        the fast dense paths of ``anomalynav.dense.score_cells``.
+
+        Args:
+            stack: (C, H, W) float32 frame stack with this model's modalities
+                (``anomalynav.modalities.frame_stack``), finite, H and W >= 32.
+            valid: optional (H, W) bool mask; False pixels become NaN.
+        Returns:
+            (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
+        """
+        from anomalynav.dense import cells_to_pixels, score_cells
+
+        self._check_fitted()
+        ms: ModalitySet = self.modalities_
+        arr = np.asarray(stack, dtype=np.float32)
+        if arr.ndim != 3 or arr.shape[0] != ms.n_channels:
+            raise InputError(f"model expects a ({ms.n_channels}, H, W) stack of {ms}, got "
+                             f"shape {arr.shape}")
+        _, height, width = arr.shape
+        if height < PATCH_SIZE or width < PATCH_SIZE:
+            raise InputError(f"frame of {width}x{height} px is smaller than one "
+                             f"{PATCH_SIZE}x{PATCH_SIZE} patch")
+        if valid is not None and np.shape(valid) != (height, width):
+            raise InputError(f"valid mask has shape {np.shape(valid)}, expected "
+                             f"{(height, width)}")
+        if not np.isfinite(arr).all():
+            raise InputError("stack contains NaN or infinite values (invalid pixels must be 0)")
+        x = _as_model_input(arr[None], self.device_)
+        cells = score_cells(self.model_, x)[0].float().cpu().numpy()
+        out = cells_to_pixels(cells, height, width)
+        if valid is not None:
+            out[~np.asarray(valid, dtype=bool)] = np.nan
+        return out
 
     # ------------------------------------------------------------------ persistence
     def _description(self) -> dict[str, Any]:
@@ -407,6 +455,29 @@ class Detector:
         det.history_ = desc.get("history", [])
         det.train_summary_ = desc.get("training_data", {})
         return det
+
+
+#: Quantiles of the held-out scores recorded in ``threshold_info_`` (their spread sets the
+#: probability ramp of anomalynav.mapping).
+SCORE_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
+
+
+def _score_quantiles(scores: np.ndarray) -> dict[str, float]:
+    """{"q05": ..., "q50": ...} of the held-out scores used for the threshold."""
+    values = np.quantile(scores, SCORE_QUANTILES)
+    return {f"q{round(100 * q):02d}": float(v) for q, v in zip(SCORE_QUANTILES, values,
+                                                                 strict=True)}
+
+
+def _centre_depth_quantiles(train: PatchSet) -> dict[str, float] | None:
+    """Quantiles of the training patches' centre depth (m): the range the model knows."""
+    z = train.depth[:, PATCH_SIZE // 2, PATCH_SIZE // 2]
+    z = z[np.isfinite(z) & (z > 0)]
+    if z.size == 0:
+        return None
+    qs = (0.01, 0.5, 0.95, 0.99)
+    return {f"q{round(100 * q):02d}": float(v) for q, v in zip(qs, np.quantile(z, qs),
+                                                                 strict=True)}
 
 
 def _read_description(path: Path) -> dict[str, Any]:
@@ -505,9 +576,27 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings,
             model.svdd.update_radius(model.svdd.distance(y))
         return loss
 
-    return _stage(f"{spec.name} main", "main", lambda b: per_sample(model.head_loss(embed(b))),
-                  lambda b: per_sample(model.head_score(embed(b))), loss_fn,
-                  model.parameters(), x_train, x_val, monitor, settings.main, **common)
+    with _single_thread(spec.frozen and x_train.device.type == "cpu"):
+        return _stage(f"{spec.name} main", "main",
+                      lambda b: per_sample(model.head_loss(embed(b))),
+                      lambda b: per_sample(model.head_score(embed(b))), loss_fn,
+                      model.parameters(), x_train, x_val, monitor, settings.main, **common)
+
+
+@contextlib.contextmanager
+def _single_thread(enabled: bool) -> Iterator[None]:
+    """One intra-op thread while training a head on cached (N, 128) features.
+
+    Those GEMMs are too small to gain from threads, and on a busy machine OpenMP's
+    barriers between two threads made this stage over 10x slower (measured here).
+    """
+    before = torch.get_num_threads()
+    if enabled:
+        torch.set_num_threads(1)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 __all__ = ["METHODS", "Detector", "Method"]

@@ -1,0 +1,264 @@
+"""Dense scoring: alignment of the score map with the image, borders, invalid depth, fast
+paths equal to patch scores, the infer stage and pixel-level metrics."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from anomalynav.data.sortie import Hazard
+from anomalynav.dense import (
+    PixelEvaluation,
+    cell_centres,
+    cells_to_pixels,
+    infer_frames,
+    infer_sortie,
+    score_cells,
+)
+from anomalynav.detector import METHODS, Detector
+from anomalynav.errors import InputError
+from anomalynav.modalities import ModalitySet
+from anomalynav.models import AnomalyModel
+from anomalynav.models.encoder import feature_map_size
+
+MODS = "RGB+G+N"
+#: Channel of N_horz in an RGB+G+N stack: 0 on level ground, 1 on a vertical wall.
+N_HORZ = ModalitySet.parse(MODS).channel_names.index("n_horz")
+
+
+def wrap(model: AnomalyModel, method: str, modalities: str = MODS,
+         threshold: float = 1.0) -> Detector:
+    """A Detector around given weights, as if fitted."""
+    det = Detector(method, modalities, device="cpu")
+    det.model_ = model.eval().to(memory_format=torch.channels_last)
+    det.method_ = METHODS[method]
+    det.modalities_ = ModalitySet.parse(modalities)
+    det.device_ = torch.device("cpu")
+    det.threshold_ = threshold
+    det.threshold_info_ = {"score_quantiles": {"q50": 0.0, "q95": threshold}}
+    return det
+
+
+def random_model(head: str, channels: int = 7, seed: int = 0) -> AnomalyModel:
+    torch.manual_seed(seed)
+    m = AnomalyModel(channels, head, n_couplings=3)
+    with torch.no_grad():
+        for p in m.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+        if m.flow is not None:
+            m.flow.mean.normal_()
+            m.flow.std.uniform_(0.5, 2.0)
+        if m.svdd is not None:
+            m.svdd.center.normal_()
+    return m
+
+
+def wall_detector() -> Detector:
+    """A linear 'wall detector': SVDD-hard whose embedding is the (pooled) mean of N_horz.
+
+    Leaky ReLU slope 1 makes the encoder linear (up to the max-pools); the first embedding
+    component is a positively weighted average of the N_horz channel over the 32x32
+    receptive field, all others 0, and the centre is 0, so score = y0^2.
+    """
+    m = AnomalyModel(7, "svdd", negative_slope=1.0)
+    net = m.encoder.net
+    with torch.no_grad():
+        for layer in (net[0], net[3], net[6], net[8]):
+            layer.weight.zero_()
+        net[0].weight[0, N_HORZ] = 1.0 / 25
+        net[3].weight[0, 0] = 1.0 / 25
+        net[6].weight[0, 0] = 1.0 / 25
+        net[8].weight[0, 0] = 1.0
+        m.svdd.center.zero_()
+    return wrap(m, "svdd-hard", threshold=0.25)
+
+
+def test_cells_to_pixels_puts_cells_at_their_patch_centres() -> None:
+    rng = np.random.default_rng(0)
+    for H, W in ((96, 128), (101, 77), (32, 32)):
+        h, w = feature_map_size(H, W)
+        cells = rng.normal(size=(h, w)).astype(np.float32)
+        px = cells_to_pixels(cells, H, W)
+        assert px.shape == (H, W) and px.dtype == np.float32
+        rows, cols = cell_centres(H, W)
+        np.testing.assert_allclose(px[np.ix_(rows, cols)], cells, rtol=1e-6, atol=1e-6)
+        # Full 32x32 patch around (u, v) <=> 16 <= v <= H - 16: finite there, NaN outside.
+        finite = np.isfinite(px)
+        vv, uu = np.nonzero(finite)
+        assert vv.min() == 16 and uu.min() == 16
+        assert vv.max() <= H - 16 and uu.max() <= W - 16
+        assert vv.max() >= H - 16 - 3 and uu.max() >= W - 16 - 3
+        assert finite[16:vv.max() + 1, 16:uu.max() + 1].all()
+        # Bilinear between centres: midway between two cells is their mean.
+        if h > 1:
+            np.testing.assert_allclose(px[18, 16], cells[:2, 0].mean(), rtol=1e-5)
+
+
+@pytest.mark.parametrize("head, method", [("nvp", "nvp-fixed"), ("svdd", "svdd-soft"),
+                                          ("ae", "ae")])
+def test_dense_map_equals_patch_scores_at_cell_centres(head: str, method: str) -> None:
+    model = random_model(head)
+    if head == "svdd":
+        model.svdd.soft = True
+        model.svdd.radius.fill_(0.3)
+    det = wrap(model, method)
+    rng = np.random.default_rng(1)
+    H, W = 53, 69  # odd: the ae path crops to the cells' extent
+    stack = rng.uniform(0, 1, (7, H, W)).astype(np.float32)
+    dense = det.score_image(stack)
+    rows, cols = cell_centres(H, W)
+    vs, us = np.meshgrid(rows, cols, indexing="ij")
+    patches = np.stack([stack[:, v - 16:v + 16, u - 16:u + 16]
+                        for v, u in zip(vs.ravel(), us.ravel(), strict=True)])
+    expected = det.score(patches)
+    np.testing.assert_allclose(dense[vs.ravel(), us.ravel()], expected, rtol=2e-4,
+                               atol=1e-5 * np.abs(expected).max())
+    # The fast path equals the model's own (slow) score map for svdd / nvp.
+    if head != "ae":
+        x = torch.from_numpy(stack[None])
+        with torch.inference_mode():
+            ref = model.score_map(x)
+        torch.testing.assert_close(score_cells(model, x), ref, rtol=2e-4, atol=1e-3)
+
+
+def test_wall_edge_lies_at_its_true_column() -> None:
+    det = wall_detector()
+    H, W = 96, 160
+    for edge in (61, 80, 99):  # first wall column
+        stack = np.zeros((7, H, W), dtype=np.float32)
+        stack[N_HORZ, :, edge:] = 1.0                      # right part: vertical surface
+        stack[N_HORZ + 1, :, :edge] = 1.0                  # left part: level ground (n_vert)
+        score = det.score_image(stack)
+        row = np.sqrt(score[H // 2])                       # = the wall share of the patch
+        finite = np.flatnonzero(np.isfinite(row))
+        assert row[finite[0]] < 0.01 and row[finite[-1]] > 0.99
+        crossing = finite[np.argmax(row[finite] >= 0.5)]
+        # Half the patch on the wall <=> the patch centre (u) is the first wall column;
+        # max-pooling may widen the bright side by up to 3 px.
+        assert abs(int(crossing) - edge) <= 3, (crossing, edge)
+        anomalous = np.isfinite(row) & (score[H // 2] > det.threshold_)
+        assert abs(int(np.argmax(anomalous)) - edge) <= 3
+
+
+def test_borders_and_invalid_depth_are_unknown() -> None:
+    det = wrap(random_model("nvp"), "nvp-fixed")
+    rng = np.random.default_rng(2)
+    H, W = 81, 99
+    stack = rng.uniform(0, 1, (7, H, W)).astype(np.float32)
+    valid = np.ones((H, W), bool)
+    valid[30:40, 50:60] = False
+    out = det.score_image(stack, valid)
+    assert out.shape == (H, W) and out.dtype == np.float32
+    assert np.isnan(out[:16]).all() and np.isnan(out[:, :16]).all()
+    assert np.isnan(out[H - 15:]).all() and np.isnan(out[:, W - 15:]).all()
+    assert np.isnan(out[30:40, 50:60]).all()
+    inner = np.ones((H, W), bool)
+    inner[:16] = inner[:, :16] = inner[H - 16 - 3:] = inner[:, W - 16 - 3:] = False
+    inner &= valid
+    assert np.isfinite(out[inner]).all()
+
+
+def test_score_image_validates_input() -> None:
+    det = wrap(random_model("svdd"), "svdd-hard")
+    with pytest.raises(InputError, match="7, H, W"):
+        det.score_image(np.zeros((3, 64, 64), np.float32))
+    with pytest.raises(InputError, match="smaller"):
+        det.score_image(np.zeros((7, 20, 64), np.float32))
+    bad = np.zeros((7, 64, 64), np.float32)
+    bad[0, 5, 5] = np.nan
+    with pytest.raises(InputError, match="NaN"):
+        det.score_image(bad)
+    with pytest.raises(InputError, match="valid mask"):
+        det.score_image(np.zeros((7, 64, 64), np.float32), np.ones((64, 63), bool))
+
+
+def test_pixel_evaluation_per_class() -> None:
+    label = np.ones((40, 40), np.uint8)
+    hazard = np.zeros((40, 40), np.uint8)
+    label[:, 20:] = 2
+    hazard[:, 20:30] = Hazard.WALL
+    hazard[:, 30:] = Hazard.WATER
+    label[:5] = 0
+    hazard[:5] = Hazard.NO_RETURN
+    scores = np.where(label == 2, 1.0, 0.0).astype(np.float32)
+    scores[:, 30:] = 0.0  # water looks traversable: AUROC 0.5 for it
+    scores[10:12] = np.nan
+    ev = PixelEvaluation(stride=1)
+    ev.add(scores, label, hazard)
+    r = ev.result()
+    assert r["per_class"]["wall/building"]["auroc"] == pytest.approx(1.0)
+    assert r["per_class"]["water"]["auroc"] == pytest.approx(0.5)
+    assert r["overall"]["n_pos"] == 20 * 33 and r["overall"]["n_neg"] == 20 * 33
+    assert r["coverage"]["none"] == pytest.approx(33 / 35)
+    assert "no return" not in r["coverage"]
+
+
+def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 64) -> Path:
+    """A small sortie of a camera 0.6 m above level ground, pitched 25 deg down.
+
+    Pixels above the horizon (and a hole) have no depth; the right third is labelled as a
+    wall, the rest traversable.
+    """
+    from anomalynav.camera import R_LINK_OPTICAL, intrinsics, pixel_rays
+    from anomalynav.data.sortie import SortieWriter
+
+    K = intrinsics(60.0, 60.0, (width - 1) / 2, (height - 1) / 2)
+    pitch = np.radians(25.0)
+    R_pitch = np.array([[np.cos(pitch), 0, np.sin(pitch)], [0, 1, 0],
+                        [-np.sin(pitch), 0, np.cos(pitch)]])
+    R = R_pitch @ R_LINK_OPTICAL
+    rays = pixel_rays(K, height, width) @ R.T
+    with np.errstate(divide="ignore"):
+        depth = np.where(rays[..., 2] < -1e-3, -0.6 / rays[..., 2], 0.0)
+    depth[depth > 8] = 0
+    depth[40:44, 10:20] = 0
+    rng = np.random.default_rng(0)
+    label = np.where(depth > 0, 1, 0).astype(np.uint8)
+    label[:, 2 * width // 3:][depth[:, 2 * width // 3:] > 0] = 2
+    hazard = np.where(label == 2, Hazard.WALL, np.where(label == 1, 0, 255)).astype(np.uint8)
+    with SortieWriter(root, K=K, width=width, height=height) as w:
+        for i in range(n_frames):
+            T = np.eye(4)
+            T[:3, :3] = R
+            T[:3, 3] = [0.5 * i, 0.0, 0.6]
+            rgb = rng.integers(60, 200, (height, width, 3), dtype=np.uint8)
+            w.add_frame(float(i), rgb, depth.astype(np.float32), T, label=label,
+                        hazard=hazard)
+    return root
+
+
+def test_infer_sortie_writes_maps_and_overlays(tmp_path: Path) -> None:
+    from anomalynav.data.sortie import read_sortie
+
+    fitted = wrap(random_model("nvp"), "nvp-fixed")
+    tiny_sortie = write_sortie(tmp_path / "sortie")
+    out = tmp_path / "infer"
+    summary = infer_sortie(fitted, tiny_sortie, out, progress=False)
+    sortie = read_sortie(tiny_sortie)
+    assert summary["threshold"]["value"] == pytest.approx(fitted.threshold_)
+    assert summary["pixel_metrics"]["overall"]["n_neg"] > 0
+    assert summary["threshold"]["source"] == "model"
+    assert json.loads((out / "infer.json").read_text())["format"] == "anomalynav.infer"
+    for i in range(len(sortie)):
+        frame = sortie.frame(i)
+        scores = np.load(out / "scores" / f"{i:06d}.npy", allow_pickle=False)
+        assert scores.dtype == np.float32 and scores.shape == frame.depth.shape
+        assert np.isnan(scores[frame.depth == 0]).all()
+        assert (out / "overlays" / f"{i:06d}.png").is_file()
+        # Identical to the in-memory path.
+        _, _, mem = next(infer_frames(fitted, sortie, frames=[i]))
+        np.testing.assert_array_equal(mem, scores)
+    assert summary["pixel_metrics"]["n_frames"] == len(sortie)
+    # A user threshold is recorded; a foreign folder is never replaced.
+    assert infer_sortie(fitted, tiny_sortie, out, threshold=3.0,
+                        progress=False)["threshold"] == {"value": 3.0, "source": "user"}
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "keep.txt").write_text("x")
+    with pytest.raises(InputError, match="refusing"):
+        infer_sortie(fitted, tiny_sortie, foreign, progress=False)
+    assert (foreign / "keep.txt").exists()

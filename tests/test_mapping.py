@@ -1,0 +1,252 @@
+"""Projection of per-pixel scores into the grid, fusion, unknown cells, the map files and the
+nav2 / map_server round trip with the documented YAML semantics."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from anomalynav.camera import intrinsics
+from anomalynav.errors import InputError
+from anomalynav.mapping import (
+    FusionParams,
+    ScoreRamp,
+    TraversabilityMap,
+    fuse_observations,
+    load_map,
+    map_figure,
+    save_map,
+)
+from anomalynav.navmap import OccupancyGrid, read_nav2_map, write_nav2_map
+
+K = intrinsics(50.0, 50.0, 31.5, 23.5)
+H, W = 48, 64
+
+
+def looking_down(x: float, y: float, z: float) -> np.ndarray:
+    """T_world_camera of a camera at (x, y, z) looking straight down, image x along world -y.
+
+    Optical z (forward) = world -z; optical x (right) = world -y; optical y (down) = -x.
+    """
+    T = np.eye(4)
+    T[:3, :3] = np.array([[0.0, -1.0, 0.0], [-1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+    T[:3, 3] = [x, y, z]
+    return T
+
+
+def test_projection_puts_cells_where_they_belong() -> None:
+    T = looking_down(2.0, 1.0, 3.0)
+    depth = np.zeros((H, W), np.float32)
+    logit = np.full((H, W), np.nan, np.float32)
+    # Three pixels on the ground (z-depth 3 m): world x = 2 - 3 (v - cy)/fy, y = 1 - 3 (u - cx)/fx
+    pix = [(10, 5, 3.0), (50, 40, -3.0), (31, 23, 2.0)]  # (u, v, logit)
+    for u, v, lg in pix:
+        depth[v, u] = 3.0
+        logit[v, u] = lg
+    params = FusionParams(min_pixels=1, weight=1.0, max_range_m=10)
+    tmap = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params)
+    assert tmap.known.sum() == 3
+    for u, v, lg in pix:
+        x = 2.0 - 3.0 * (v - K[1, 2]) / K[1, 1]
+        y = 1.0 - 3.0 * (u - K[0, 2]) / K[0, 0]
+        j, i, inside = tmap.cell_of(np.array([[x, y]]))
+        assert inside[0] and tmap.count[j[0], i[0]] == 1
+        expected = 1 / (1 + np.exp(-np.clip(lg, params.clamp_min, params.clamp_max)))
+        assert tmap.prob[j[0], i[0]] == pytest.approx(expected, rel=1e-5)
+        # Cell (j, i) covers [origin + i res, origin + (i + 1) res): x, y inside it.
+        x0, y0 = tmap.origin + np.array([i[0], j[0]]) * tmap.resolution
+        assert x0 <= x < x0 + 0.1 and y0 <= y < y0 + 0.1
+    # Edges on multiples of the resolution.
+    np.testing.assert_allclose(tmap.origin / 0.1, np.round(tmap.origin / 0.1), atol=1e-9)
+
+
+def test_unknown_stays_unknown_and_fusion_is_clamped() -> None:
+    T = looking_down(0.0, 0.0, 2.0)
+    depth = np.full((H, W), 2.0, np.float32)
+    depth[:, :10] = 0.0                          # no depth: never projected
+    logit = np.full((H, W), 4.0, np.float32)
+    logit[:, W // 2:] = -4.0
+    logit[:20, 20:30] = np.nan                   # unknown score: never projected
+    bounds = (-3.0, -3.0, 3.0, 3.0)
+    params = FusionParams(weight=0.5, min_pixels=1)
+    one = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params,
+                            bounds=bounds)
+    many = fuse_observations([(depth, logit, T)] * 10, K, resolution=0.1, params=params,
+                             bounds=bounds)
+    assert one.shape == (60, 60) and np.allclose(one.origin, [-3.0, -3.0])
+    unseen = ~one.known
+    assert unseen.any() and np.isnan(one.prob[unseen]).all() and (one.count[unseen] == 0).all()
+    # The footprint of the image: x in 2 (+-23.5/50) = +-0.94 m, y in +-1.26 m.
+    assert not one.known[one.cell_of(np.array([[1.5, 0.0]]))[:2]].any()
+    assert not one.known[one.cell_of(np.array([[0.0, 1.2]]))[:2]].any()  # u < 10: no depth
+    assert not one.known[one.cell_of(np.array([[0.5, 0.25]]))[:2]].any()  # NaN scores
+    trav = one.cell_of(np.array([[0.0, 0.6]]))[:2]
+    anom = one.cell_of(np.array([[0.0, -0.6]]))[:2]
+    assert one.prob[trav] == pytest.approx(1 / (1 + np.exp(-2.0)))      # one update: 0.5 * 4
+    assert many.prob[trav] == pytest.approx(1 / (1 + np.exp(-params.clamp_max)))
+    assert many.prob[anom] == pytest.approx(1 / (1 + np.exp(-params.clamp_min)))
+    assert many.count[trav] == 10
+    np.testing.assert_array_equal(many.known, one.known)
+
+
+def test_ramp_from_threshold_and_heldout_spread() -> None:
+    ramp = ScoreRamp(threshold=10.0, scale=2.0)
+    p = ramp.prob(np.array([10.0, 0.0, 20.0, np.nan]))
+    assert p[0] == pytest.approx(0.5) and p[1] > 0.99 and p[2] < 0.01 and np.isnan(p[3])
+
+    class Fake:
+        def __init__(self, info: dict) -> None:
+            self.threshold_ = 10.0
+            self.threshold_info_ = info
+
+    r = ScoreRamp.from_detector(Fake({"score_quantiles": {"q50": 4.0, "q95": 10.0}}))
+    assert r.prob(np.array([4.0]))[0] == pytest.approx(0.95)            # median positive
+    with pytest.raises(InputError, match="quantiles"):
+        ScoreRamp.from_detector(Fake({}))
+    assert ScoreRamp.from_detector(Fake({}), scale=1.0).scale == 1.0
+    # Older models: spread from a frame's scores below the threshold.
+    r = ScoreRamp.from_detector(Fake({}), fallback_scores=np.array([2.0, 6.0, 50.0, np.nan]))
+    assert r.scale == pytest.approx((10.0 - 4.0) / np.log(19.0))
+
+
+def example_map() -> TraversabilityMap:
+    rng = np.random.default_rng(0)
+    prob = rng.uniform(0, 1, (30, 40)).astype(np.float32)
+    count = rng.integers(0, 4, (30, 40)).astype(np.int32)
+    prob[count == 0] = np.nan
+    prob[0, 0], count[0, 0] = 0.5, 1          # exactly at the threshold: free
+    return TraversabilityMap(prob=prob, count=count, resolution=0.1,
+                             origin=np.array([-1.2, 3.4]), meta={"note": "test"})
+
+
+def test_save_load_and_nav2_round_trip(tmp_path: Path) -> None:
+    tmap = example_map()
+    out = save_map(tmap, tmp_path / "map")
+    back = load_map(out)
+    np.testing.assert_array_equal(back.prob, tmap.prob)
+    np.testing.assert_array_equal(back.count, tmap.count)
+    assert back.resolution == tmap.resolution and np.array_equal(back.origin, tmap.origin)
+    assert (out / "map.png").stat().st_size > 1000
+
+    occ = tmap.occupancy()
+    nav = read_nav2_map(out / "nav2.yaml")
+    assert nav.resolution == 0.1 and nav.origin == (-1.2, 3.4, 0.0)
+    np.testing.assert_array_equal(nav.free, occ == 0)
+    np.testing.assert_array_equal(nav.occupied, occ == 100)
+    np.testing.assert_array_equal(nav.unknown, ~tmap.known)
+    assert nav.free[0, 0]
+    raw = read_nav2_map(out / "nav2_cost.yaml")
+    np.testing.assert_array_equal(raw.data, tmap.cost_percent())
+    # The image's top row is the largest y: grid row 0 (smallest y) is the last image row.
+    img = cv2.imread(str(out / "nav2.pgm"), cv2.IMREAD_UNCHANGED)
+    assert img.shape == tmap.shape and img.dtype == np.uint8
+    expected_last = np.where(occ[0] == 0, 254, np.where(occ[0] == 100, 0, 205))
+    np.testing.assert_array_equal(img[-1], expected_last)
+    assert set(np.unique(img).tolist()) <= {0, 205, 254}
+    # Replacing an earlier map folder is fine; a foreign folder is refused.
+    save_map(tmap, out)
+    (tmp_path / "other").mkdir()
+    (tmp_path / "other" / "x.txt").write_text("keep")
+    with pytest.raises(InputError, match="refusing"):
+        save_map(tmap, tmp_path / "other")
+
+
+def write_yaml(path: Path, image: str, **keys: object) -> Path:
+    doc = {"image": image, "resolution": 0.05, "origin": "[0.0, 0.0, 0.0]", "negate": 0,
+           "occupied_thresh": 0.65, "free_thresh": 0.196, **keys}
+    path.write_text("".join(f"{k}: {v}\n" for k, v in doc.items()))
+    return path
+
+
+def test_nav2_semantics(tmp_path: Path) -> None:
+    img = np.array([[254, 205, 0], [60, 128, 250]], np.uint8)
+    cv2.imwrite(str(tmp_path / "m.pgm"), img)
+    # trinary, free_thresh 0.196: 205 (occ 0.196078) is unknown.
+    g = read_nav2_map(write_yaml(tmp_path / "a.yaml", "m.pgm"))
+    top = g.data[::-1]                                    # back to image order
+    np.testing.assert_array_equal(top, [[0, -1, 100], [100, -1, 0]])
+    # nav2's default free_thresh 0.25 would make unknown grey free (FACTS.md §6).
+    g = read_nav2_map(write_yaml(tmp_path / "b.yaml", "m.pgm", free_thresh=0.25))
+    assert g.data[::-1][0, 1] == 0
+    # negate: white is occupied.
+    g = read_nav2_map(write_yaml(tmp_path / "c.yaml", "m.pgm", negate=1))
+    np.testing.assert_array_equal(g.data[::-1][0], [100, 100, 0])  # 205: occ 0.80
+    # raw: pixel value 0..100 as is, anything else unknown; negate ignored.
+    g = read_nav2_map(write_yaml(tmp_path / "d.yaml", "m.pgm", mode="raw", negate=1))
+    np.testing.assert_array_equal(g.data[::-1], [[-1, -1, 0], [60, -1, -1]])
+    # scale: linear between the thresholds; transparent pixels unknown.
+    rgba = np.zeros((1, 3, 4), np.uint8)
+    rgba[..., :3] = [[[128] * 3, [128] * 3, [10] * 3]]
+    rgba[..., 3] = [[255, 0, 255]]
+    cv2.imwrite(str(tmp_path / "s.png"), rgba)
+    g = read_nav2_map(write_yaml(tmp_path / "e.yaml", "s.png", mode="scale"))
+    occ = 1 - 128 / 255
+    assert g.data[0, 0] == round((occ - 0.196) / (0.65 - 0.196) * 100)
+    assert g.data[0, 1] == -1 and g.data[0, 2] == 100
+    with pytest.raises(InputError, match="free_thresh"):
+        read_nav2_map(write_yaml(tmp_path / "f.yaml", "m.pgm", free_thresh="null"))
+    with pytest.raises(InputError, match="unreadable"):
+        read_nav2_map(write_yaml(tmp_path / "g.yaml", "missing.pgm"))
+
+
+def test_write_nav2_refuses_values_it_cannot_store(tmp_path: Path) -> None:
+    grid = OccupancyGrid(np.array([[0, 50]], np.int8), 0.1, (0.0, 0.0, 0.0))
+    with pytest.raises(ValueError, match="trinary"):
+        write_nav2_map(tmp_path / "a.yaml", grid)
+    write_nav2_map(tmp_path / "b.yaml", grid, mode="raw")
+    np.testing.assert_array_equal(read_nav2_map(tmp_path / "b.yaml").data, grid.data)
+
+
+def test_map_figure_is_a_png() -> None:
+    png = map_figure(example_map())
+    assert png[:8] == b"\x89PNG\r\n\x1a\n"
+    arr = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR)
+    assert arr is not None and arr.shape[0] > 100
+
+
+def test_build_map_from_a_sortie(tmp_path: Path) -> None:
+    from test_dense import random_model, wrap, write_sortie
+
+    from anomalynav.mapping import build_map
+
+    det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)
+    sortie = write_sortie(tmp_path / "s", n_frames=2)
+    tmap = build_map(det, sortie, resolution=0.2, progress=False)
+    assert tmap.known.any() and (~tmap.known).any()
+    assert np.nanmin(tmap.prob) > 0.5       # everything below the (huge) threshold
+    assert tmap.count.max() == 2            # the two frames overlap
+    assert tmap.meta["ramp"]["threshold"] == 1e9
+    # Everything projected lies on the ground in front of the cameras (x > 0).
+    assert tmap.extent[0] >= 0.0 - 0.2
+    assert tmap.meta["fusion"]["max_range_m"] == FusionParams().max_range_m
+    # The default range is the one the model was trained at, when it records it.
+    det.train_summary_ = {"centre_depth_m": {"q99": 1.5}}
+    near = build_map(det, sortie, resolution=0.2, progress=False)
+    assert near.meta["fusion"]["max_range_m"] == 1.5
+    assert near.known.sum() < tmap.known.sum()
+    # Camera at x = 0.5 (second frame), 0.6 m up: ground within 1.5 m of depth ends
+    # before x = 0.5 + 1.5 / cos(25 deg) + a cell.
+    assert near.extent[1] <= 0.5 + 1.5 / np.cos(np.radians(25)) + 0.4
+
+
+def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
+    """Detector.fit records held-out score quantiles (the ramp) and the training patches'
+    centre depths (the map's default range); both survive save / load."""
+    from synthetic import make_patches
+
+    from anomalynav.detector import Detector
+
+    train = make_patches(60, "flat", seed=0, modalities="D")
+    det = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
+    q = det.threshold_info_["score_quantiles"]
+    assert q["q95"] == pytest.approx(det.threshold_) and q["q50"] <= q["q95"]
+    z = det.train_summary_["centre_depth_m"]
+    assert 0 < z["q01"] <= z["q50"] <= z["q99"] <= float(train.depth.max())
+    back = Detector.load(det.save(tmp_path / "m"))
+    assert back.threshold_info_["score_quantiles"] == q
+    assert back.train_summary_["centre_depth_m"] == z
+    ramp = ScoreRamp.from_detector(back)
+    assert ramp.scale == pytest.approx((q["q95"] - q["q50"]) / np.log(19.0))

@@ -1,0 +1,145 @@
+"""The planner: cost, impassable cells, errors, files, and the issue's acceptance on a
+simulated site sortie (0 hazard cells crossed, at most 1.3x the shortest safe path)."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from anomalynav.data.sortie import Sortie
+from anomalynav.errors import InputError
+from anomalynav.mapping import FusionParams, TraversabilityMap, fuse_observations
+from anomalynav.planning import (
+    cost_grid,
+    hazard_cells_crossed,
+    plan,
+    read_path_csv,
+    save_plan,
+    truth_shortest_path,
+)
+
+
+def corridor_map() -> TraversabilityMap:
+    """10 x 6 m at 0.1 m: traversable, with an anomalous wall across x = 5 m except a gap
+    at y in [4.5, 5.5) and an unknown band at y < 1 m."""
+    prob = np.full((60, 100), 0.9, np.float32)
+    count = np.ones((60, 100), np.int32)
+    prob[:45, 48:52] = 0.05
+    prob[55:, 48:52] = 0.05
+    prob[:10] = np.nan
+    count[:10] = 0
+    return TraversabilityMap(prob=prob, count=count, resolution=0.1, origin=np.zeros(2))
+
+
+def test_path_avoids_anomalous_and_unknown_cells() -> None:
+    tmap = corridor_map()
+    path = plan(tmap, (2.0, 2.0), (8.0, 2.0))
+    rows, cols = path.cells[:, 0], path.cells[:, 1]
+    assert (tmap.prob[rows, cols] > 0.5).all() and tmap.known[rows, cols].all()
+    assert (path.xy[(path.xy[:, 0] > 4.8) & (path.xy[:, 0] < 5.2), 1] >= 4.5).all()
+    # Through the gap: at least 2 x hypot(3, 3) m, far more than the straight 6 m.
+    assert 2 * np.hypot(3.0, 2.5) - 0.3 < path.length < 2 * np.hypot(3.0, 3.0) + 1.0
+    assert path.cost >= path.length * (1 + 4.0 * 0.1) - 1e-6
+    np.testing.assert_allclose(path.xy[0], (2.05, 2.05))
+    np.testing.assert_allclose(path.xy[-1], (8.05, 2.05))
+    # Unknown cells are impassable unless allowed; then the straight line (y < 1) is open
+    # only if the wall leaves it open, which it does not: the cost still routes via the gap.
+    with pytest.raises(InputError, match="unknown"):
+        plan(tmap, (2.0, 0.5), (8.0, 2.0))
+    crossing = plan(tmap, (2.0, 0.5), (8.0, 0.5), allow_unknown=True)
+    assert crossing.length < 6.5                        # straight through the unknown band
+
+
+def test_cost_and_inflation() -> None:
+    tmap = corridor_map()
+    cost = cost_grid(tmap, k=4.0)
+    assert cost[30, 10] == pytest.approx(1 + 4 * 0.1)
+    assert np.isinf(cost[20, 50]) and np.isinf(cost[5, 5])
+    assert np.isfinite(cost_grid(tmap, allow_unknown=True)[5, 5])
+    inflated = cost_grid(tmap, inflate_m=0.3)
+    assert np.isinf(inflated[20, 45]) and np.isfinite(inflated[20, 44])
+    assert np.isinf(inflated[20, 54]) and np.isfinite(inflated[20, 55])
+    with pytest.raises(InputError, match="max_anomaly"):
+        cost_grid(tmap, max_anomaly=2.0)
+
+
+def test_errors_are_input_errors() -> None:
+    tmap = corridor_map()
+    with pytest.raises(InputError, match="outside the map"):
+        plan(tmap, (-1.0, 2.0), (8.0, 2.0))
+    with pytest.raises(InputError, match="outside the map"):
+        plan(tmap, (2.0, 2.0), (8.0, 60.0))
+    with pytest.raises(InputError, match="impassable"):
+        plan(tmap, (5.0, 2.0), (8.0, 2.0))
+    closed = TraversabilityMap(prob=tmap.prob.copy(), count=tmap.count,
+                               resolution=0.1, origin=np.zeros(2))
+    closed.prob[:, 48:52] = 0.05
+    with pytest.raises(InputError, match="no path"):
+        plan(closed, (2.0, 2.0), (8.0, 2.0))
+
+
+def test_save_plan_files(tmp_path: Path) -> None:
+    tmap = corridor_map()
+    path = plan(tmap, (2.0, 2.0), (8.0, 2.0))
+    out = save_plan(path, tmap, tmp_path / "plan")
+    np.testing.assert_allclose(read_path_csv(out / "path.csv"), path.xy)
+    assert (out / "plan.png").read_bytes()[:4] == b"\x89PNG"
+    assert (out / "plan.json").is_file()
+
+
+@pytest.fixture(scope="module")
+def site(tmp_path_factory: pytest.TempPathFactory) -> Sortie:
+    from anomalynav.data.sortie import read_sortie
+    from anomalynav.sim import simulate_sortie
+
+    root = simulate_sortie(tmp_path_factory.mktemp("site") / "sun", world="site", frames=60,
+                           seed=0, resolution=(212, 120), progress=False)
+    return read_sortie(root)
+
+
+def truth_derived_map(sortie: Sortie) -> TraversabilityMap:
+    """Fuse the frames' ground-truth labels (log-odds +-4) as if they were a detector's."""
+    def observations() -> Iterator[tuple[np.ndarray, np.ndarray, np.ndarray]]:
+        for i in range(len(sortie)):
+            f = sortie.frame(i)
+            lg = np.where(f.label == 1, 4.0, np.where(f.label == 2, -4.0, np.nan))
+            yield f.depth, lg.astype(np.float32), f.T_world_camera
+    return fuse_observations(observations(), sortie.K, resolution=0.1, params=FusionParams())
+
+
+@pytest.mark.parametrize("a, b", [(5, 15), (20, 30), (40, 50)])
+def test_site_path_is_safe_and_short(site: Sortie, a: int, b: int) -> None:
+    """Acceptance (issue 5): between two points of the robot's own (safe) route, the path
+    planned on a fused map crosses 0 ground-truth hazard cells and is at most 1.3 times as
+    long as the shortest safe path on the ground-truth map (both by MCP)."""
+    tmap = site_map(site)
+    truth = site.world
+    start, goal = site.poses[a, :2, 3], site.poses[b, :2, 3]
+    best = truth_shortest_path(truth, start, goal)
+    path = plan(tmap, start, goal, inflate_m=0.1)
+    assert hazard_cells_crossed(path.xy, truth) == 0
+    assert path.length <= 1.3 * best.length, (path.length, best.length)
+    assert best.length > 8.0                              # a real stretch of the site
+
+
+_MAPS: dict[int, TraversabilityMap] = {}
+
+
+def site_map(sortie: Sortie) -> TraversabilityMap:
+    key = id(sortie)
+    if key not in _MAPS:
+        _MAPS[key] = truth_derived_map(sortie)
+    return _MAPS[key]
+
+
+def test_hazard_crossing_counter_sees_hazards(site: Sortie) -> None:
+    """The checker must be able to fail: a straight line through the site hits hazards."""
+    truth = site.world
+    jj, ii = np.nonzero(truth.hazard == 1)                 # a wall cell
+    wall = truth.origin + np.array([ii[len(ii) // 2], jj[len(jj) // 2]]) * truth.resolution
+    step = np.array([2.0, 0.0])
+    line = np.array([wall - step, wall + step])
+    assert hazard_cells_crossed(line, truth) > 0
