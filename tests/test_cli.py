@@ -163,3 +163,21 @@ def test_model_refuses_other_modalities(run_dir: Path) -> None:
         det.score(rgb_only)
     with pytest.raises(InputError, match="channel"):
         det.score(rgb_only.x)
+
+
+def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
+    from anomalynav.mapping import load_map
+
+    sortie = tmp_path / "sortie"
+    assert main(["simulate", "--world", "site", "--frames", "3", "--resolution", "160x120",
+                 "--out", str(sortie), "--no-progress"]) == 0
+    assert main(["infer", str(run_dir), str(sortie), "--out", str(tmp_path / "inf"),
+                 "--no-progress"]) == 0
+    maps = sorted((tmp_path / "inf" / "scores").glob("*.npy"))
+    assert len(maps) == 3
+    scores = np.load(maps[0], allow_pickle=False)
+    assert scores.shape == (120, 160) and np.isfinite(scores).any()
+    assert main(["map", str(run_dir), str(sortie), "--out", str(tmp_path / "map"),
+                 "--no-progress"]) == 0
+    tmap = load_map(tmp_path / "map")
+    assert (tmap.count > 0).any() and np.isnan(tmap.prob[tmap.count == 0]).all()

@@ -247,6 +247,88 @@ def ingest(
                f"skipped at TF gaps {summary['tf_gap_skipped']}")
 
 
+def _xy(text: str, what: str) -> tuple[float, float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise InputError(f"{what} {text!r} is not X,Y in metres, e.g. 1.5,-2") from None
+    return x, y
+
+
+@app.command()
+def infer(
+    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    sortie: Annotated[Path, typer.Argument(help="Sortie folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder (scores, overlays).")],
+    threshold: Annotated[float | None, typer.Option(
+        help="Anomaly threshold (default: the model's, from held-out positives).")] = None,
+    every: Annotated[int, typer.Option(help="Score every N-th frame.")] = 1,
+    evaluate: Annotated[bool, typer.Option(
+        help="Also compute per-pixel AUROC against the sortie's ground-truth labels.")
+                        ] = False,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
+    _existing_dir(run_dir, "run")
+    _existing_dir(sortie, "sortie")
+    from anomalynav.dense import evaluate_pixels, infer_sortie
+    from anomalynav.detector import Detector
+
+    det = Detector.load(run_dir)
+    infer_sortie(det, sortie, out, threshold=threshold, every=every, progress=progress)
+    typer.echo(f"score maps and overlays in {out}")
+    if evaluate:
+        res = evaluate_pixels(det, sortie, every=every, progress=progress)
+        typer.echo(json.dumps(res, indent=1))
+
+
+@app.command("map")
+def map_(
+    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    sortie: Annotated[Path, typer.Argument(help="Sortie folder.")],
+    out: Annotated[Path, typer.Option("--out", help="Map folder (PNG, arrays, nav2 map).")],
+    resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 0.1,
+    every: Annotated[int, typer.Option(help="Fuse every N-th frame.")] = 1,
+    frame_id: Annotated[str, typer.Option(help="Map frame id (odometry frame).")] = "odom",
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
+    _existing_dir(run_dir, "run")
+    _existing_dir(sortie, "sortie")
+    if not resolution > 0:
+        raise InputError(f"--resolution must be positive, got {resolution}")
+    from anomalynav.mapping import build_map, save_map
+
+    tmap = build_map(run_dir, sortie, resolution=resolution, every=every, frame_id=frame_id,
+                     progress=progress)
+    typer.echo(f"map written to {save_map(tmap, out)}")
+
+
+@app.command()
+def plan(
+    map_dir: Annotated[Path, typer.Argument(help="Map folder written by 'map'.")],
+    start: Annotated[str, typer.Option(help="Start X,Y in the map frame (metres).")],
+    goal: Annotated[str, typer.Option(help="Goal X,Y in the map frame (metres).")],
+    out: Annotated[Path, typer.Option("--out", help="Folder for path.csv and plan.png.")],
+    allow_unknown: Annotated[bool, typer.Option(help="Let the path cross unknown cells.")
+                             ] = False,
+    max_anomaly: Annotated[float, typer.Option(
+        help="Cells whose traversable probability is below this are impassable.")] = 0.5,
+    inflate: Annotated[float, typer.Option(help="Grow obstacles by this many metres.")
+                       ] = 0.0,
+) -> None:
+    """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
+    from anomalynav.mapping import load_map
+    from anomalynav.planning import plan as plan_path
+    from anomalynav.planning import save_plan
+
+    tmap = load_map(map_dir)
+    path = plan_path(tmap, _xy(start, "--start"), _xy(goal, "--goal"),
+                     allow_unknown=allow_unknown, max_anomaly=max_anomaly, inflate_m=inflate)
+    save_plan(path, tmap, out)
+    typer.echo(f"path of {path.length:.2f} m written to {out}")
+
+
 @app.command()
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("demo-output"),
