@@ -6,6 +6,7 @@ A crash or a bad input therefore never leaves a half-written file or folder behi
 from __future__ import annotations
 
 import contextlib
+import json
 import os
 import shutil
 import tempfile
@@ -55,3 +56,32 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
     finally:
         if tmp.exists():
             shutil.rmtree(tmp, ignore_errors=True)
+
+
+def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
+                      source: str | Path | None = None, source_what: str = "sortie") -> None:
+    """Refuse an output folder that ``atomic_dir`` must not replace.
+
+    ``out`` may be absent, empty, or an earlier output of the same stage: a folder whose
+    JSON file ``marker`` has ``"format": format_name``. ``source`` (the stage's input
+    folder) must be neither ``out`` nor inside it nor hold it.
+    """
+    from anomalynav.errors import InputError
+
+    out = Path(out)
+    if source is not None:
+        o, src = out.resolve(), Path(source).resolve()
+        if o == src or src in o.parents or o in src.parents:
+            raise InputError(f"the output folder must not be the {source_what}, inside it or "
+                             "hold it", out)
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError("exists and is not a folder", out)
+    if any(out.iterdir()):
+        try:
+            fmt = json.loads((out / marker).read_text(encoding="utf-8")).get("format")
+        except (OSError, ValueError, AttributeError):
+            fmt = None
+        if fmt != format_name:
+            raise InputError(f"exists and is not {what}; refusing to replace it", out)

@@ -43,7 +43,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from anomalynav.atomic import atomic_dir
+from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.sortie import (
     HAZARD_NAMES,
     LABEL_TRAVERSABLE,
@@ -500,20 +500,7 @@ def _detector(det: Detector | str | Path) -> Detector:
 
 def _check_out(out: Path, sortie_path: Path) -> None:
     """Refuse to replace anything but an earlier infer output (atomic_dir replaces whole)."""
-    o, srt = out.resolve(), sortie_path.resolve()
-    if o == srt or srt in o.parents or o in srt.parents:
-        raise InputError("the output folder must not be the sortie, inside it or hold it", out)
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError("exists and is not a folder", out)
-    if any(out.iterdir()):
-        try:
-            fmt = json.loads((out / "infer.json").read_text(encoding="utf-8")).get("format")
-        except (OSError, ValueError, AttributeError):
-            fmt = None
-        if fmt != FORMAT_NAME:
-            raise InputError("exists and is not an infer output; refusing to replace it", out)
+    check_replaceable(out, "infer.json", FORMAT_NAME, "an infer output", source=sortie_path)
 
 
 def _write_png(path: Path, rgb: np.ndarray) -> None:

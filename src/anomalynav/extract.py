@@ -32,7 +32,7 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
-from anomalynav.atomic import atomic_dir
+from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.anna import write_anna
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.data.sortie import (
@@ -340,22 +340,7 @@ def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
 
 def _check_out(out: Path, sortie_path: Path) -> None:
     """Refuse to replace anything but an earlier extract output (atomic_dir replaces whole)."""
-    o, srt = out.resolve(), sortie_path.resolve()
-    if o == srt or srt in o.parents or o in srt.parents:
-        raise InputError("the output folder must not be the sortie, inside it or hold it",
-                         out)
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError("exists and is not a folder", out)
-    if any(out.iterdir()):
-        try:
-            fmt = json.loads((out / "summary.json").read_text(encoding="utf-8")).get("format")
-        except (OSError, ValueError, AttributeError):
-            fmt = None
-        if fmt != FORMAT_NAME:
-            raise InputError("exists and is not an extract output; refusing to replace it",
-                             out)
+    check_replaceable(out, "summary.json", FORMAT_NAME, "an extract output", source=sortie_path)
 
 
 def _hazard_name(c: int | None) -> str:

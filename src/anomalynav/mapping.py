@@ -39,7 +39,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from anomalynav.atomic import atomic_dir
+from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.camera import ray_axes
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
@@ -415,17 +415,7 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
 # --------------------------------------------------------------------------------------------
 
 def _check_out(out: Path) -> None:
-    if not out.exists():
-        return
-    if not out.is_dir():
-        raise InputError("exists and is not a folder", out)
-    if any(out.iterdir()):
-        try:
-            fmt = json.loads((out / "map.json").read_text(encoding="utf-8")).get("format")
-        except (OSError, ValueError, AttributeError):
-            fmt = None
-        if fmt != FORMAT_NAME:
-            raise InputError("exists and is not a map folder; refusing to replace it", out)
+    check_replaceable(out, "map.json", FORMAT_NAME, "a map folder")
 
 
 def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.5,
