@@ -58,6 +58,7 @@ class Spec:
     unpaired: bool = True
     depth_offset_ns: int = 1_000_000  # depth stamp = colour stamp + 1 ms
     foot_radius: float = 0.0
+    epoch_ns: int = 0  # added to every stamp: epoch-scale stamps must survive exactly
 
 
 def _ns(s: float) -> int:
@@ -122,13 +123,13 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
     """A bag of the sortie: images, depth, CameraInfo, TF (or odometry) and footholds."""
     with BagWriter(path, spec.fmt) as bag:
         ts = bag.ts
-        t0 = _ns(sortie.stamps[0])
+        t0 = _ns(sortie.stamps[0]) + spec.epoch_ns
         static = [_tf("base_link", "camera_link", t0, T_BASE_LINK),
                   _tf("camera_link", CAM, t0, T_LINK_OPTICAL)]
         bag.write("/tf_static", 0, rosbag.tf_msg(ts, static))
         for i in range(len(sortie)):
             f = sortie.frame(i)
-            stamp = _ns(f.stamp)
+            stamp = _ns(f.stamp) + spec.epoch_ns
             mm = np.rint(f.depth.astype(np.float64) * 1000).astype(np.uint16)
             bag.write("/camera/color/camera_info", stamp, rosbag.camera_info_msg(
                 ts, stamp, CAM, sortie.K, sortie.width, sortie.height))
@@ -158,7 +159,7 @@ def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
     ts, fh = bag.ts, sortie.footholds
     for foot in FEET:
         sel = np.flatnonzero(fh.foot == foot)
-        stamps = [_ns(s) for s in fh.stamp[sel]]
+        stamps = [_ns(s) + spec.epoch_ns for s in fh.stamp[sel]]
         for k, (s, p) in enumerate(zip(stamps, fh.xyz[sel], strict=True)):
             if spec.feet == "points":
                 bag.write(f"/footholds/{foot}", s,
@@ -213,14 +214,15 @@ def _rotation_deg(A: np.ndarray, B: np.ndarray) -> float:
 
 
 def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool = True,
-                  foot_atol: float = 0.0) -> Sortie:
+                  foot_atol: float = 0.0, epoch_ns: int = 0) -> Sortie:
     s = read_sortie(out)
     assert len(s) == len(kept)
     assert np.array_equal(s.K, src.K) and (s.width, s.height) == (src.width, src.height)
     assert s.meta["source"] == "rosbag" and s.meta["robot"] == {"name": "test"}
+    assert s.stamps_ns.tolist() == [_ns(src.stamps[i]) + epoch_ns for i in kept]
     for j, i in enumerate(kept):
         a, b = s.frame(j), src.frame(i)
-        assert abs(a.stamp - b.stamp) < 1e-9
+        assert abs(a.stamp - b.stamp - epoch_ns / NS) < 1e-6
         if exact_colour:
             assert np.array_equal(a.rgb, b.rgb), f"frame {i}: colour differs"
         assert np.array_equal(a.depth, b.depth), f"frame {i}: depth differs"
@@ -230,7 +232,8 @@ def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool
     fa, fb = s.footholds, src.footholds
     order_b = np.lexsort((fb.foot, fb.stamp))
     assert len(fa) == len(fb)
-    assert np.allclose(fa.stamp, fb.stamp[order_b], rtol=0, atol=1e-9)
+    assert np.allclose(fa.stamp - epoch_ns / NS, fb.stamp[order_b], rtol=0,
+                       atol=1e-6 if epoch_ns else 1e-9)
     assert list(fa.foot) == list(fb.foot[order_b])
     if foot_atol:
         assert np.allclose(fa.xyz, fb.xyz[order_b], rtol=0, atol=foot_atol)
@@ -242,7 +245,8 @@ def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool
 ROUND_TRIPS = [
     Spec(fmt="ros1", colour="bgr8_padded", depth="16UC1", feet="bool"),
     Spec(fmt="ros2", colour="rgb8", depth="32FC1", feet="points"),
-    Spec(fmt="mcap", colour="png", depth="compressedDepth", feet="points"),
+    Spec(fmt="mcap", colour="png", depth="compressedDepth", feet="points",
+         epoch_ns=1_700_000_000_123_456_789),
 ]
 
 
@@ -259,7 +263,7 @@ def test_ingest_round_trip(spec: Spec, source: Sortie, tmp_path: Path) -> None:
     assert (summary["unpaired_colour"], summary["unpaired_depth"]) == (1, 1)
     assert summary["tf_gap_skipped"] == 1
     assert summary["footholds"] == len(source.footholds)
-    _check_sortie(tmp_path / "out", source, kept)
+    _check_sortie(tmp_path / "out", source, kept, epoch_ns=spec.epoch_ns)
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp files left"
     if spec.fmt == "mcap":  # the bare .mcap file inside the ROS2 folder reads the same
         s2 = ingest_bag(bag / "log.mcap", cfg, tmp_path / "out2", progress=False)
@@ -531,3 +535,73 @@ def test_export_accepts_a_map_object_without_stamp(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="stamp"):
         export_results(tmp_path / "r2.bag", fmt="ros1", frame_id=CAM, grid=tmap)
     assert not (tmp_path / "r2.bag").exists()
+
+
+def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: Path) -> None:
+    """Acceptance (issue 7): bag -> ingest -> extract -> train -> infer + map -> export, all
+    through the CLI; the exported masks, overlays and map read back identical, stamped with
+    the input images' exact (epoch-scale) header stamps, in the input's frames."""
+    from anomalynav.cli import main
+    from anomalynav.dense import iter_score_maps
+    from anomalynav.mapping import load_map
+
+    spec = Spec(fmt="ros2", gap_frame=None, unpaired=False, epoch_ns=1_700_000_000_987_654_321)
+    bag = write_bag(tmp_path / "log", source, spec)
+    t = tmp_path
+    steps = [["ingest", str(bag), "--config", str(write_config(t / "t.yaml", spec)),
+              "--out", str(t / "in")],
+             ["extract", str(t / "in"), "--out", str(t / "patches")],
+             ["train", str(t / "patches"), "--train", "pos", "--method", "svdd-hard",
+              "--modalities", "D", "--epochs", "1", "--out", str(t / "run")],
+             ["infer", str(t / "run"), str(t / "in"), "--out", str(t / "infer")],
+             ["map", str(t / "run"), str(t / "in"), "--out", str(t / "map")],
+             ["export", str(t / "infer"), str(t / "map"), "--to", str(t / "res.mcap")],
+             ["export", str(t / "map"), "--to", str(t / "map.bag")]]
+    for argv in steps:
+        assert main([*argv, "--no-progress"]) == 0, argv
+    image_stamps = [_ns(s) + spec.epoch_ns for s in source.stamps]
+    scores = dict(iter_score_maps(t / "infer"))
+    tmap = load_map(t / "map")
+    assert tmap.frame_id == "odom" and tmap.known.any()
+    expect_occ = occupancy_from_probability(tmap.prob, tmap.count)
+
+    got = _read_back(t / "res.mcap")
+    masks = got["/anomalynav/anomaly_score"]
+    assert [s for s, _ in masks] == image_stamps
+    for (stamp, msg), (frame, expect) in zip(masks, sorted(scores.items()), strict=True):
+        assert rosbag.header_stamp(msg) == stamp and msg.header.frame_id == CAM
+        assert np.array_equal(rosbag.image_to_array(msg), expect, equal_nan=True), frame
+    overlays = got["/anomalynav/overlay"]
+    assert [s for s, _ in overlays] == image_stamps
+    png = cv2.imread(str(t / "infer" / "overlays" / "000002.png"), cv2.IMREAD_COLOR)
+    assert np.array_equal(rosbag.image_to_array(overlays[2][1]),
+                          cv2.cvtColor(png, cv2.COLOR_BGR2RGB))
+    for bag_path in (t / "res.mcap", t / "map.bag"):  # with the masks, and the map alone
+        grid = _read_back(bag_path)
+        (s_occ, occ_msg), = grid["/anomalynav/traversability_grid"]
+        occ, res, origin = rosbag.occupancy_grid_to_arrays(occ_msg)
+        assert np.array_equal(occ, expect_occ) and np.isclose(res, tmap.resolution)
+        assert np.allclose(origin, tmap.origin)
+        assert s_occ == rosbag.header_stamp(occ_msg) == image_stamps[-1]
+        (_, gm), = grid["/anomalynav/grid_map"]
+        layers, _, _ = rosbag.grid_map_to_arrays(gm)
+        assert np.array_equal(layers["traversability"], tmap.prob, equal_nan=True)
+        assert np.array_equal(layers["observation_count"], tmap.count.astype(np.float32))
+
+
+def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.CaptureFixture
+                           ) -> None:
+    from anomalynav.cli import main
+
+    (tmp_path / "junk").mkdir()
+    cases = [
+        (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a.bag")],
+         "not an infer output"),
+        (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a"), "--format", "ros3"],
+         "unknown --format"),
+    ]
+    for argv, message in cases:
+        assert main(argv) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and message in err[0], err
+        assert not (tmp_path / "a.bag").exists() and not (tmp_path / "a").exists()

@@ -289,7 +289,8 @@ def map_(
     out: Annotated[Path, typer.Option("--out", help="Map folder (PNG, arrays, nav2 map).")],
     resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 0.1,
     every: Annotated[int, typer.Option(help="Fuse every N-th frame.")] = 1,
-    frame_id: Annotated[str, typer.Option(help="Map frame id (odometry frame).")] = "odom",
+    frame_id: Annotated[str | None, typer.Option(
+        help="Map frame id (default: the sortie's odometry frame, else odom).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
@@ -327,6 +328,35 @@ def plan(
                      allow_unknown=allow_unknown, max_anomaly=max_anomaly, inflate_m=inflate)
     save_plan(path, tmap, out)
     typer.echo(f"path of {path.length:.2f} m written to {out}")
+
+
+@app.command()
+def export(
+    inputs: Annotated[list[Path], typer.Argument(
+        help="An 'infer' output folder and/or a 'map' folder.")],
+    to: Annotated[Path, typer.Option("--to", help="Bag to create: NAME.bag (ROS1), "
+                                     "NAME.mcap (MCAP) or a folder (ROS2 sqlite3).")],
+    bag_format: Annotated[str | None, typer.Option(
+        "--format", help="ros1, ros2 or mcap (default: from --to).")] = None,
+    sortie: Annotated[Path | None, typer.Option(
+        help="Sortie the results came from (default: the one the inputs record).")] = None,
+    camera_frame: Annotated[str | None, typer.Option(
+        help="Frame id of the masks (default: the sortie's camera frame).")] = None,
+    overlays: Annotated[bool, typer.Option(help="Also write the colour overlays.")] = True,
+    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+) -> None:
+    """Results back to a bag: score masks and overlays (Image), the map (OccupancyGrid,
+    GridMap), with the input log's frames and stamps, for RViz, Foxglove and nav2."""
+    from anomalynav.data.rosbag import BAG_FORMATS
+    from anomalynav.export import export_folders
+
+    fmt = None if bag_format is None else _choice(bag_format, BAG_FORMATS, "--format")
+    summary = export_folders(inputs, to, fmt=fmt, sortie=sortie, camera_frame=camera_frame,
+                             overlays=overlays, progress=progress)
+    parts = [f"{summary['frames']} masks", f"{summary['overlays']} overlays"]
+    if summary["map"]:
+        parts.append("the map")
+    typer.echo(f"{summary['format']} bag written to {to}: {', '.join(parts)}")
 
 
 @app.command()

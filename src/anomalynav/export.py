@@ -11,20 +11,28 @@ new ROS1 ``.bag``, ROS2 sqlite3 bag or MCAP with:
   ``observation_count``.
 
 Use the frames and stamps of the input log (the sortie keeps both), so the results line up
-with the log when both are played. Message building is ``anomalynav.data.rosbag``'s.
+with the log when both are played. ``export_folders`` (``anomalynav export``) does that for
+an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.data.rosbag``'s.
 """
 
 from __future__ import annotations
 
-from collections.abc import Iterable, Mapping
+import json
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
 from anomalynav.data import rosbag
 from anomalynav.data.rosbag import BagFormat, BagWriter
+from anomalynav.errors import InputError
+
+if TYPE_CHECKING:
+    from anomalynav.data.sortie import Sortie
 
 #: Default topics of ``export_results`` (override with its ``topics`` argument).
 TOPICS: dict[str, str] = {
@@ -111,7 +119,7 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
                    grid: GridResult | Mapping[str, Any] | Any | None = None,
                    grid_stamp_ns: int | None = None,
                    topics: Mapping[str, str] | None = None) -> Path:
-    """Write masks, overlays and a map to a new bag.
+    """Write masks, overlays and a map to a new bag, streaming (one frame in memory at a time).
 
     Args:
         out: the bag to create: a ``.bag`` file (ros1), a folder (ros2; mcap) or a ``.mcap``
@@ -132,10 +140,14 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
     names = {**TOPICS, **(topics or {})}
     frame = rosbag.frame_id(frame_id)
     out = Path(out)
-    masks, overlays = list(masks), list(overlays)
-    if grid_stamp_ns is None and (masks or overlays):
-        grid_stamp_ns = max(int(s) for s, _ in (*masks, *overlays))
-    g = None if grid is None else as_grid(grid, grid_stamp_ns)
+    g = None
+    if grid is not None:
+        try:
+            g = as_grid(grid, grid_stamp_ns)
+        except ValueError:
+            if grid_stamp_ns is not None or not (masks or overlays):
+                raise  # otherwise retried below with the last frame's stamp
+    last_stamp: int | None = None
     with BagWriter(out, fmt) as bag:
         ts = bag.ts
         for stamp, mask in masks:
@@ -144,12 +156,16 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
                 raise ValueError(f"a mask must be (H, W), got {m.shape}")
             bag.write(names["mask"], int(stamp), rosbag.image_msg(ts, int(stamp), frame, m,
                                                                   "32FC1"))
+            last_stamp = max(int(stamp), last_stamp if last_stamp is not None else int(stamp))
         for stamp, overlay in overlays:
             o = np.asarray(overlay)
             if o.ndim != 3 or o.shape[2] != 3 or o.dtype != np.uint8:
                 raise ValueError(f"an overlay must be (H, W, 3) uint8, got {o.dtype} {o.shape}")
             bag.write(names["overlay"], int(stamp), rosbag.image_msg(ts, int(stamp), frame, o,
                                                                      "rgb8"))
+            last_stamp = max(int(stamp), last_stamp if last_stamp is not None else int(stamp))
+        if grid is not None and g is None:
+            g = as_grid(grid, last_stamp)
         if g is not None:
             occ = occupancy_from_probability(g.prob, g.count)
             bag.write(names["occupancy"], g.stamp_ns, rosbag.occupancy_grid_msg(
@@ -160,3 +176,151 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
                 ts, g.stamp_ns, g.frame_id, layers, g.resolution, g.origin,
                 basic_layers=["traversability"]))
     return out
+
+
+# --------------------------------------------------------------------------------------------
+# anomalynav export: infer and map folders -> one bag
+# --------------------------------------------------------------------------------------------
+
+#: The camera frame written when the sortie names none (simulated sorties).
+DEFAULT_CAMERA_FRAME = "camera_color_optical_frame"
+
+
+def bag_format_of(out: Path) -> BagFormat:
+    """The bag kind a path asks for: ``.bag`` -> ros1, ``.mcap`` -> mcap, else a ROS2 folder
+    (sqlite3)."""
+    suffix = Path(out).suffix.lower()
+    return "ros1" if suffix == ".bag" else "mcap" if suffix == ".mcap" else "ros2"
+
+
+def _read_json(path: Path, fmt: str) -> dict[str, Any]:
+    try:
+        info = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable ({exc})", path) from None
+    if not isinstance(info, dict) or info.get("format") != fmt:
+        raise InputError(f"not a {fmt!r} description", path)
+    return info
+
+
+def _classify(inputs: Sequence[Path]) -> tuple[Path | None, Path | None]:
+    """(infer folder, map folder) among ``inputs``; at most one of each."""
+    found: dict[str, Path] = {}
+    for path in inputs:
+        path = Path(path)
+        kind = ("infer" if (path / "infer.json").is_file() else
+                "map" if (path / "map.json").is_file() else None)
+        if kind is None:
+            raise InputError("not an infer output (infer.json) or a map folder (map.json)",
+                             path)
+        if kind in found:
+            raise InputError(f"two {kind} folders given ({found[kind]} and this one); "
+                             "export one of each at most", path)
+        found[kind] = path
+    return found.get("infer"), found.get("map")
+
+
+def _frames(folder: Path, sortie: Sortie) -> list[tuple[int, Path, Path | None]]:
+    """(stamp ns, scores .npy, overlay .png or None) per scored frame of an infer folder."""
+    position = {int(k): i for i, k in enumerate(sortie.indices)}
+    frames = []
+    for npy in sorted((folder / "scores").glob("*.npy")):
+        try:
+            i = position[int(npy.stem)]
+        except (ValueError, KeyError):
+            raise InputError(f"frame {npy.stem} is not in the sortie {sortie.root}", npy
+                             ) from None
+        png = folder / "overlays" / f"{npy.stem}.png"
+        frames.append((int(sortie.stamps_ns[i]), npy, png if png.is_file() else None))
+    if not frames:
+        raise InputError("no score maps (scores/*.npy)", folder)
+    return frames
+
+
+def _load_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    try:
+        m = np.load(path, allow_pickle=False)
+    except (OSError, ValueError) as exc:
+        raise InputError(f"unreadable score map ({exc})", path) from None
+    if m.shape != shape or m.dtype != np.float32:
+        raise InputError(f"expected float32 {shape}, found {m.dtype} {m.shape}", path)
+    return m
+
+
+def _load_overlay(path: Path, shape: tuple[int, int]) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None or bgr.shape[:2] != shape:
+        raise InputError(f"unreadable overlay or not {shape[1]}x{shape[0]}", path)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
+                   fmt: BagFormat | None = None, sortie: str | Path | None = None,
+                   camera_frame: str | None = None, overlays: bool = True,
+                   topics: Mapping[str, str] | None = None, progress: bool = True
+                   ) -> dict[str, Any]:
+    """Export an ``infer`` output and/or a ``map`` folder to one new bag (``anomalynav export``).
+
+    Stamps are the sortie's exact image stamps (``Sortie.stamps_ns``); the masks' frame is
+    the sortie's camera frame (the ingested camera_info's), the map's its own frame_id;
+    the map is stamped with the last exported frame (or the sortie's last frame).
+
+    Args:
+        inputs: one infer folder, one map folder, or one of each.
+        out: the bag to create (``bag_format_of`` picks the kind unless ``fmt`` is given).
+        fmt: ``"ros1"``, ``"ros2"`` or ``"mcap"``.
+        sortie: the sortie the results came from; default: the one infer.json / map.json
+            records.
+        camera_frame: override of the masks' frame id.
+        overlays: also write the overlay images (if the infer folder has them).
+        topics: overrides of ``TOPICS``.
+        progress: tqdm bar over the frames.
+    Returns:
+        A summary: output, format, sortie, frames, overlays written, whether a map was.
+    """
+    from anomalynav.data.sortie import read_sortie
+    from anomalynav.mapping import load_map
+
+    if not inputs:
+        raise InputError("nothing to export: give an infer output and/or a map folder")
+    infer_dir, map_dir = _classify([Path(p) for p in inputs])
+    recorded = (_read_json(infer_dir / "infer.json", "anomalynav.infer")["sortie"]
+                if infer_dir else None)
+    tmap = load_map(map_dir) if map_dir else None
+    if recorded is None and tmap is not None:
+        recorded = tmap.meta.get("sortie")
+    src = Path(sortie) if sortie is not None else Path(recorded) if recorded else None
+    if src is None:
+        raise InputError("the map records no sortie; give --sortie", map_dir)
+    if not (src / "sortie.json").is_file():
+        hint = "" if sortie is not None else " (recorded by the input; give --sortie)"
+        raise InputError(f"no sortie here{hint}", src)
+    s = read_sortie(src)
+    cam = camera_frame or s.meta.get("camera", {}).get("frame_id") or DEFAULT_CAMERA_FRAME
+    frames = _frames(infer_dir, s) if infer_dir else []
+    shape = (s.height, s.width)
+    bar = tqdm(total=len(frames) * (2 if overlays else 1), disable=not progress or not frames,
+               unit="msg", desc="export", dynamic_ncols=True)
+
+    def masks() -> Iterator[tuple[int, np.ndarray]]:
+        for stamp, npy, _ in frames:
+            yield stamp, _load_mask(npy, shape)
+            bar.update(1)
+
+    with_overlay = [(st, png) for st, _, png in frames if png is not None] if overlays else []
+
+    def overlay_images() -> Iterator[tuple[int, np.ndarray]]:
+        for stamp, png in with_overlay:
+            yield stamp, _load_overlay(png, shape)
+            bar.update(1)
+
+    fmt = fmt or bag_format_of(Path(out))
+    try:
+        export_results(Path(out), fmt=fmt, frame_id=cam, masks=masks(),
+                       overlays=overlay_images(), grid=tmap,
+                       grid_stamp_ns=None if frames else int(s.stamps_ns[-1]), topics=topics)
+    finally:
+        bar.close()
+    return {"out": str(out), "format": fmt, "sortie": str(src), "camera_frame": cam,
+            "frames": len(frames), "overlays": len(with_overlay), "map": tmap is not None,
+            "topics": {**TOPICS, **(topics or {})}}

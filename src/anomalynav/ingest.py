@@ -701,15 +701,16 @@ class _FrameSink:
         while (item := self.q.get()) is not None:
             if self.error is None:
                 try:
-                    self.writer.add_frame(*item)
+                    stamp_ns, rgb, depth, T = item
+                    self.writer.add_frame(stamp_ns / NS, rgb, depth, T, stamp_ns=stamp_ns)
                     self.bar.update(1)
                 except BaseException as exc:  # re-raised in the caller's thread
                     self.error = exc
 
-    def put(self, stamp: float, rgb: np.ndarray, depth: np.ndarray, T: np.ndarray) -> None:
+    def put(self, stamp_ns: int, rgb: np.ndarray, depth: np.ndarray, T: np.ndarray) -> None:
         if self.error is not None:
             raise self.error
-        self.q.put((stamp, rgb, depth, T))
+        self.q.put((stamp_ns, rgb, depth, T))
 
     def close(self) -> None:
         self.q.put(None)
@@ -861,7 +862,7 @@ def _write(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path, p:
                     except rosbag.DecodeError as exc:
                         raise InputError(f"topic {topic}: {exc}", bag) from None
                     while nxt in rgbs and nxt in depths:
-                        sink.put(int(colour[ci[nxt]]) / NS, rgbs.pop(nxt), depths.pop(nxt),
+                        sink.put(int(colour[ci[nxt]]), rgbs.pop(nxt), depths.pop(nxt),
                                  poses[nxt])
                         nxt += 1
             finally:

@@ -353,7 +353,7 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
               resolution: float = 0.1, every: int = 1, threshold: float | None = None,
               scale: float | None = None, params: FusionParams | None = None,
               bounds: tuple[float, float, float, float] | None = None,
-              frame_id: str = "odom", progress: bool = True) -> TraversabilityMap:
+              frame_id: str | None = None, progress: bool = True) -> TraversabilityMap:
     """Score a sortie densely and fuse it into a traversability grid (``anomalynav map``).
 
     Args:
@@ -366,7 +366,8 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
             ``max_range_m`` = the 99th percentile of the model's training patches' centre
             depth (recorded by ``Detector.fit``; 4 m for models without it).
         bounds: (xmin, ymin, xmax, ymax) in metres; default: what the frames saw.
-        frame_id: the world frame's name (written to map.json and used by nav2 users).
+        frame_id: the world frame's name (written to map.json and used by nav2 users);
+            default the sortie's odometry frame (ingested logs record it), else "odom".
         progress: tqdm bar.
     Returns:
         The fused ``TraversabilityMap``; ``meta`` records the model, ramp and fusion.
@@ -375,6 +376,7 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
 
     det = _detector(run_dir_or_detector)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
+    frame_id = frame_id or str(sortie.meta.get("odom_frame") or "odom")
     range_source = "given"
     if params is None:
         depth_q = (getattr(det, "train_summary_", None) or {}).get("centre_depth_m") or {}

@@ -29,6 +29,7 @@ from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass, field
+from decimal import Decimal
 from enum import IntEnum
 from pathlib import Path
 from types import TracebackType
@@ -43,6 +44,7 @@ from anomalynav.errors import InputError
 
 FORMAT_NAME = "anomalynav.sortie"
 FORMAT_VERSION = 1
+NS = 1_000_000_000
 
 LABEL_UNKNOWN = 0
 LABEL_TRAVERSABLE = 1
@@ -192,6 +194,9 @@ class Sortie:
         depth_scale: metres per unit of the 16-bit depth PNGs.
         indices: (N,) int frame numbers (file names).
         stamps: (N,) float64 seconds.
+        stamps_ns: (N,) int64 nanoseconds, parsed exactly from the decimal text of
+            poses.csv (float64 seconds lose up to ~0.1 us at epoch-scale stamps; ROS
+            consumers that match stamps exactly need these).
         poses: (N, 4, 4) float64 T_world_camera per frame.
         footholds: every touchdown of the walk.
     """
@@ -204,6 +209,7 @@ class Sortie:
     depth_scale: float
     indices: np.ndarray
     stamps: np.ndarray
+    stamps_ns: np.ndarray
     poses: np.ndarray
     footholds: Footholds
 
@@ -375,6 +381,7 @@ def read_sortie(path: str | Path) -> Sortie:
 
     sortie = Sortie(root=root, meta=meta, K=K, width=width, height=height,
                     depth_scale=depth_scale, indices=indices, stamps=nums[:, 1].copy(),
+                    stamps_ns=np.array([_text_to_ns(r[1]) for r in rows], dtype=np.int64),
                     poses=poses, footholds=footholds)
     for i in range(len(sortie)):
         for kind in ("rgb", "depth"):
@@ -412,6 +419,17 @@ def _fmt(x: float) -> str:
     return repr(float(x))
 
 
+def _ns_to_text(ns: int) -> str:
+    """Exact decimal seconds of an integer nanosecond stamp, e.g. 1700000000.123456789."""
+    sign, ns = ("-", -ns) if ns < 0 else ("", ns)
+    return f"{sign}{ns // NS}.{ns % NS:09d}"
+
+
+def _text_to_ns(text: str) -> int:
+    """Nanoseconds of a decimal seconds text, exactly (rounded half to even below 1 ns)."""
+    return int((Decimal(text.strip()) * NS).to_integral_value())
+
+
 class SortieWriter:
     """Write a sortie folder atomically (it appears only when the ``with`` block succeeds).
 
@@ -445,7 +463,7 @@ class SortieWriter:
         self.camera = dict(camera or {})
         self.meta = dict(meta or {})
         self.depth_scale = float(depth_scale)
-        self._poses: list[tuple[float, np.ndarray]] = []
+        self._poses: list[tuple[str, np.ndarray]] = []
         self._footholds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
         self._has = {"label": False, "hazard": False, "world": False}
         self._stack = contextlib.ExitStack()
@@ -486,11 +504,13 @@ class SortieWriter:
 
     def add_frame(self, stamp: float, rgb: np.ndarray, depth: np.ndarray,
                   T_world_camera: np.ndarray, *, label: np.ndarray | None = None,
-                  hazard: np.ndarray | None = None) -> int:
+                  hazard: np.ndarray | None = None, stamp_ns: int | None = None) -> int:
         """Write one frame now; returns its number.
 
         Args:
             stamp: seconds.
+            stamp_ns: the same stamp as integer nanoseconds (a ROS header stamp), stored
+                exactly; it must agree with ``stamp`` within 1 us.
             rgb: (H, W, 3) uint8 R,G,B.
             depth: (H, W) z-depth in metres; 0, negative or non-finite = invalid. Stored as
                 uint16 units of depth_scale (rounded; beyond the 16-bit range -> invalid).
@@ -517,7 +537,13 @@ class SortieWriter:
         T = np.asarray(T_world_camera, dtype=np.float64)
         if T.shape != (4, 4) or not np.isfinite(T).all():
             raise ValueError("T_world_camera must be a finite 4x4 matrix")
-        self._poses.append((float(stamp), T))
+        if stamp_ns is None:
+            text = _fmt(stamp)
+        else:
+            if abs(int(stamp_ns) / NS - float(stamp)) > 1e-6:
+                raise ValueError(f"stamp {stamp} s and stamp_ns {stamp_ns} disagree")
+            text = _ns_to_text(int(stamp_ns))
+        self._poses.append((text, T))
         if self._pool is None:
             self._write_frame(i, rgb, depth, extra)
         else:
@@ -580,7 +606,7 @@ class SortieWriter:
             w = csv.writer(f, lineterminator="\n")
             w.writerow(_POSE_COLUMNS)
             for i, (stamp, T) in enumerate(self._poses):
-                w.writerow([str(i), _fmt(stamp), *(_fmt(x) for x in T[:3, :].ravel())])
+                w.writerow([str(i), stamp, *(_fmt(x) for x in T[:3, :].ravel())])
         s, names, p = self._footholds or (np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)))
         with (folder / "footholds.csv").open("w", newline="", encoding="utf-8") as f:
             w = csv.writer(f, lineterminator="\n")
