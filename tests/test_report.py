@@ -12,7 +12,7 @@ from browser import render
 from synthetic import make_patches
 
 from anomalynav.demo import DemoConfig
-from anomalynav.demo_report import write_demo_report
+from anomalynav.demo_report import map_section, write_demo_report
 from anomalynav.report import auroc_color
 
 
@@ -31,9 +31,16 @@ def _fake_inputs(tmp: Path) -> dict:
     test = (make_patches(40, "flat", seed=1), make_patches(40, "wall", seed=2))
     sheet = tmp / "sheet.png"
     cv2.imwrite(str(sheet), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
+    route_map = {"map": str(tmp / "map_site_sun"), "cells_known": 50, "cells": 100,
+                 "shown": [15, 45], "figure": sheet.read_bytes(),
+                 "segments": [{"frames": [15, 45], "truth_m": 19.68, "planned_m": 21.06,
+                               "ratio": 1.07, "hazard_cells": 0},
+                              {"frames": [45, 75], "truth_m": 15.3,
+                               "failure": "no path: the goal cannot be reached"}]}
     return {"results": results, "scores": scores,
             "test_sets": dict.fromkeys(conditions, test), "sheets": {"site_sun": sheet},
-            "timings": {"simulate": 1.0, "train": 2.0}, "config": DemoConfig()}
+            "timings": {"simulate": 1.0, "train": 2.0}, "config": DemoConfig(),
+            "extra_sections": [map_section(route_map, models[0])]}
 
 
 def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
@@ -41,7 +48,7 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     html = path.read_text()
     assert "src=\"http" not in html and "href=\"http" not in html, "external resource"
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
-    assert len(images) == 2 + 2 + 1  # ROC per condition, two patch grids, one sheet
+    assert len(images) == 2 + 2 + 1 + 1  # ROC per condition, patch grids, map, one sheet
     for data in images:
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0
@@ -50,6 +57,9 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     assert '<table id="results">' in dom
     assert "0.900 / 0.500" in dom and "0.700 / 0.300" in dom
     assert dom.count("<img") == len(images)
+    assert '<table id="planning">' in dom
+    assert "frame 15 → 45" in dom and "21.1" in dom and "1.07" in dom
+    assert "no path: the goal cannot be reached" in dom
     screenshot = cv2.imread(str(shot))
     assert screenshot is not None and screenshot.std() > 5, "blank page"
 

@@ -3,7 +3,9 @@
 Training data come from ``base`` sorties (park/forest/farm, positives only: footholds);
 test data from one ``site`` sortie per condition (positives from footholds, negatives from
 the simulator's ground truth). Three models are compared: nvp-fixed on RGB+G+N (the
-paper's best), the autoencoder on RGB+G+N, and nvp-fixed on RGB alone.
+paper's best), the autoencoder on RGB+G+N, and nvp-fixed on RGB alone. The first model then
+maps the sunny site sortie and plans along stretches of the robot's route, checked against
+the ground-truth hazard map.
 """
 
 from __future__ import annotations
@@ -14,6 +16,7 @@ from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -25,11 +28,16 @@ CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of the demo; the defaults finish in about 15 minutes on 2 cores."""
+    """Sizes of the demo; the defaults finish in about 15 minutes on 2 cores.
+
+    ``map_frames`` frames are simulated for the sunny site sortie (the one that is mapped),
+    so that consecutive views overlap; the other conditions get ``site_frames``.
+    """
 
     base_sorties: int = 3
     base_frames: int = 60
     site_frames: int = 50
+    map_frames: int = 150
     test_limit: int = 400
     seed: int = 0
     models: tuple[tuple[str, str], ...] = (("nvp-fixed", "RGB+G+N"), ("ae", "RGB+G+N"),
@@ -76,7 +84,8 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
                             frames=config.base_frames, seed=config.seed + i, progress=progress)
         for cond, name in zip(CONDITIONS, site_names, strict=True):
             simulate_sortie(sorties / name, world="site", condition=cond,
-                            frames=config.site_frames, seed=config.seed + 100,
+                            frames=config.map_frames if cond == "sun" else config.site_frames,
+                            seed=config.seed + 100,
                             progress=progress)
     summaries = {}
     with timer.stage("extract"):
@@ -118,15 +127,71 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
                 print(f"  {name:<20} {cond:<9} AUROC {results[-1]['auroc']:.3f}  "
                       f"TPR@5%FPR {results[-1]['tpr_at_5fpr']:.3f}", flush=True)
 
+    first = model_name(*config.models[0])
+    with timer.stage(f"map and plan ({first}, site sun)"):
+        route_map = map_and_plan(out / "runs" / first.replace(" ", "_"),
+                                 sorties / "site_sun", out / "map_site_sun",
+                                 progress=progress)
     payload = {"version": __version__, "config": asdict(config), "results": results,
-               "stage_seconds": timer.seconds, "extraction": summaries}
+               "stage_seconds": timer.seconds, "extraction": summaries,
+               "route_map": {k: v for k, v in route_map.items() if k != "figure"}}
     with atomic_file(out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
-    from anomalynav.demo_report import write_demo_report
+    from anomalynav.demo_report import map_section, write_demo_report
 
     report = write_demo_report(out / "report.html", results=results, scores=scores,
                                test_sets=test_sets, sheets=sheets, timings=timer.seconds,
-                               config=config)
+                               config=config, extra_sections=[map_section(route_map, first)])
     total = sum(timer.seconds.values())
     print(f"demo finished in {total / 60:.1f} min; report: {report.resolve()}")
     return report
+
+
+ROUTE_SEGMENTS = ((0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9))
+"""Stretches of the route to plan along, as fractions of the sortie's frames."""
+
+
+def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
+                 ) -> dict[str, Any]:
+    """Map ``sortie_dir`` with the model in ``run``, plan along ``ROUTE_SEGMENTS``, judge.
+
+    The robot walked the route safely, so two of its poses are joined by a safe path; each
+    plan (unknown and anomalous cells impassable, 0.1 m inflation) is compared with the
+    shortest safe path on the ground-truth map: length ratio and hazard cells crossed. The
+    map goes to ``out`` (``anomalynav map`` files) and the first successful plan beside it.
+    Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
+    """
+    from anomalynav.data.sortie import read_sortie
+    from anomalynav.errors import InputError
+    from anomalynav.mapping import build_map, map_figure, save_map
+    from anomalynav.planning import hazard_cells_crossed, plan, save_plan, truth_shortest_path
+
+    sortie = read_sortie(sortie_dir)
+    tmap = build_map(run, sortie, progress=progress)
+    save_map(tmap, out)
+    segments: list[dict[str, Any]] = []
+    shown = None
+    for fa, fb in ROUTE_SEGMENTS:
+        a, b = int(fa * len(sortie)), int(fb * len(sortie))
+        start, goal = sortie.poses[a, :2, 3], sortie.poses[b, :2, 3]
+        truth = truth_shortest_path(sortie.world, start, goal)
+        seg: dict[str, Any] = {"frames": [a, b], "start_xy": start.round(2).tolist(),
+                               "goal_xy": goal.round(2).tolist(), "truth_m": truth.length}
+        try:
+            path = plan(tmap, start, goal, inflate_m=0.1)
+        except InputError as e:
+            seg["failure"] = e.problem
+        else:
+            seg.update(planned_m=path.length, ratio=path.length / truth.length,
+                       hazard_cells=hazard_cells_crossed(path.xy, sortie.world))
+            if shown is None:
+                shown = (path, truth, seg)
+                save_plan(path, tmap, out.with_name(out.name + "_plan"),
+                          hazard_truth=sortie.world)
+        segments.append(seg)
+    figure = map_figure(tmap, hazard_truth=sortie.world,
+                        path=shown[0] if shown else None, truth_path=shown[1] if shown else None)
+    known = tmap.known
+    return {"map": str(out), "cells_known": int(known.sum()), "cells": int(known.size),
+            "segments": segments, "shown": shown[2]["frames"] if shown else None,
+            "figure": figure}

@@ -97,3 +97,36 @@ def write_demo_report(path: str | Path, *, results: Sequence[Mapping[str, Any]],
                              "(base sorties); patches where its feet landed are the only "
                              "training data. The models then look at a search-and-rescue "
                              "site under five conditions and flag what they have not seen."])
+
+
+def map_section(route_map: Mapping[str, Any], model: str) -> Section:
+    """The map and planning section: the fused map beside the ground truth, and a table of
+    the planned route stretches (length against the shortest safe path, hazards crossed)."""
+    rows = []
+    for seg in route_map["segments"]:
+        a, b = seg["frames"]
+        head = [Cell(f"frame {a} → {b}"), Cell(f"{seg['truth_m']:.1f}")]
+        if "failure" in seg:
+            rows.append([*head, Cell("no path"), Cell("–"), Cell(seg["failure"])])
+            continue
+        ok = seg["hazard_cells"] == 0 and seg["ratio"] <= 1.3
+        rows.append([*head, Cell(f"{seg['planned_m']:.1f}"), Cell(f"{seg['ratio']:.2f}"),
+                     Cell(str(seg["hazard_cells"]), color=auroc_color(1.0 if ok else 0.0))])
+    shown = route_map["shown"]
+    caption = (f"left: ground-truth hazards; right: P(traversable) fused from {model}'s "
+               "score maps (grey: never observed). "
+               + (f"Path: frame {shown[0]} → {shown[1]} (solid: planned on the fused map; "
+                  "dashed: shortest safe path on the ground truth)." if shown else
+                  "No stretch could be planned on this map."))
+    return Section(
+        "From score maps to a map and a path (site, sun)",
+        text=[f"Every frame's dense anomaly scores are projected to 3D with depth and pose "
+              f"and fused per 0.1 m cell (log-odds, see docs/mapping.md); "
+              f"{route_map['cells_known']} of {route_map['cells']} cells were observed. "
+              "Between poses of the robot's own route (which is safe), a least-cost path is "
+              "planned with unknown and anomalous cells impassable and 0.1 m inflation, and "
+              "checked against the ground-truth hazard map. The map (PNG, arrays, nav2 YAML) "
+              f"is in {Path(route_map['map']).name}/, the shown plan beside it."],
+        table=Table(["route stretch", "shortest safe (m)", "planned (m)", "ratio",
+                     "hazard cells crossed"], rows),
+        table_id="planning", figures=[Figure(route_map["figure"], caption)])
