@@ -103,9 +103,10 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
     results: list[dict] = []
     scores: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {c: {} for c in CONDITIONS}
     test_sets = {}
+    runs: dict[str, Path] = {}
     for method, modalities in config.models:
         name = model_name(method, modalities)
-        run = out / "runs" / name.replace(" ", "_")
+        run = runs[name] = out / "runs" / name.replace(" ", "_")
         with timer.stage(f"train {name}"):
             train = load_anna(patches, [f"{b}/pos" for b in base_names], modalities=modalities,
                               progress=progress)
@@ -129,8 +130,7 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
 
     first = model_name(*config.models[0])
     with timer.stage(f"map and plan ({first}, site sun)"):
-        route_map = map_and_plan(out / "runs" / first.replace(" ", "_"),
-                                 sorties / "site_sun", out / "map_site_sun",
+        route_map = map_and_plan(runs[first], sorties / "site_sun", out / "map_site_sun",
                                  progress=progress)
     payload = {"version": __version__, "config": asdict(config), "results": results,
                "stage_seconds": timer.seconds, "extraction": summaries,
