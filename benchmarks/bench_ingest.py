@@ -104,6 +104,9 @@ def main() -> None:
               f"(acceptance >= 50: {verdict}); footholds {summary['footholds']}, "
               f"unpaired {summary['unpaired_colour']}/{summary['unpaired_depth']}, "
               f"TF gaps {summary['tf_gap_skipped']}")
+        written = sum(p.stat().st_size for p in (work / "sortie").rglob("*") if p.is_file())
+        print(f"sortie: {written / 1e9:.2f} GB ({written / summary['frames'] / 1e6:.2f} MB "
+              "per frame)")
         print(f"CPU {1000 * cpu / summary['frames']:.1f} ms/frame over all threads "
               f"(wall/CPU = {secs / cpu:.2f}; on a shared machine compare CPU)")
     finally:
