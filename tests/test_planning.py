@@ -72,8 +72,10 @@ def test_errors_are_input_errors() -> None:
         plan(tmap, (-1.0, 2.0), (8.0, 2.0))
     with pytest.raises(InputError, match="outside the map"):
         plan(tmap, (2.0, 2.0), (8.0, 60.0))
-    with pytest.raises(InputError, match="impassable"):
+    with pytest.raises(InputError, match="impassable: anomalous, P"):
         plan(tmap, (5.0, 2.0), (8.0, 2.0))
+    with pytest.raises(InputError, match=r"within 0.3 m of an anomalous cell \(its own P"):
+        plan(tmap, (4.6, 2.0), (8.0, 2.0), inflate_m=0.3)
     closed = TraversabilityMap(prob=tmap.prob.copy(), count=tmap.count,
                                resolution=0.1, origin=np.zeros(2))
     closed.prob[:, 48:52] = 0.05

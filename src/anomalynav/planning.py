@@ -99,10 +99,15 @@ def _cell(tmap: TraversabilityMap, xy: Any, what: str) -> tuple[int, int]:
     return int(j[0]), int(i[0])
 
 
-def _describe(tmap: TraversabilityMap, cell: tuple[int, int]) -> str:
+def _describe(tmap: TraversabilityMap, cell: tuple[int, int], max_anomaly: float,
+              inflate_m: float) -> str:
+    """Why an impassable cell is impassable: unknown, anomalous, or only inflated."""
     if not tmap.known[cell]:
         return "unknown (never observed; allow_unknown=True to cross unknown cells)"
-    return f"P(traversable) = {float(tmap.prob[cell]):.2f}"
+    p = float(tmap.prob[cell])
+    if 1.0 - p > max_anomaly:
+        return f"anomalous, P(traversable) = {p:.2f} < {1.0 - max_anomaly:.2f}"
+    return f"within {inflate_m:g} m of an anomalous cell (its own P(traversable) = {p:.2f})"
 
 
 def _mcp_path(cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
@@ -142,9 +147,8 @@ def plan(tmap: TraversabilityMap, start_xy: Any, goal_xy: Any, *, allow_unknown:
     goal = _cell(tmap, goal_xy, "goal")
     for what, c in (("start", start), ("goal", goal)):
         if not np.isfinite(cost[c]):
-            raise InputError(f"the {what} cell is impassable: {_describe(tmap, c)}"
-                             + (f" (or within {inflate_m} m of an anomalous cell)"
-                                if inflate_m > 0 else ""))
+            raise InputError(f"the {what} cell is impassable: "
+                             f"{_describe(tmap, c, max_anomaly, inflate_m)}")
     cells, total = _mcp_path(cost, start, goal, tmap.resolution)
     xy = tmap.centre_of(cells[:, 0], cells[:, 1])
     params = {"k": k, "max_anomaly": max_anomaly, "allow_unknown": allow_unknown,
