@@ -433,3 +433,29 @@ def test_timing_table(monkeypatch: pytest.MonkeyPatch) -> None:
     monkeypatch.delattr(Detector, "score_image")
     with pytest.raises(InputError, match="score_image"):
         run_timing(methods=["ae"], size=(64, 48))
+
+
+def test_findings_on_the_papers_numbers_and_on_contrary_ones() -> None:
+    """The findings check reproduces the paper's own conclusions from its Table I, and says
+    'no' where a table contradicts each of them."""
+    from anomalynav.experiments.grid import METHOD_ORDER, TABLE1_MODALITIES
+    from anomalynav.experiments.table import Stats, Table1, findings, paper_table1
+
+    paper = paper_table1()
+
+    def table(auroc: dict[tuple[str, str], float]) -> Table1:
+        cells = {k: Stats(v, 0.0, 1) for k, v in auroc.items()}
+        return Table1(rows=list(TABLE1_MODALITIES), cols=list(METHOD_ORDER), auroc=cells,
+                      tpr=cells, paper=paper, settings={}, request={}, runs=[])
+
+    as_paper = table({k: v[0] / 100 for k, v in paper.items()})
+    for _, on_paper, ours in findings(as_paper):
+        assert on_paper.startswith("yes") and ours == on_paper
+    contrary = {k: v[0] / 100 for k, v in paper.items()}
+    for m in METHOD_ORDER:
+        contrary["RGB", m] = 0.99                       # RGB alone best
+        contrary["RGB+G+N", m] = 0.01                   # RGB+G+N worst
+    for r in TABLE1_MODALITIES:
+        contrary[r, "svdd-soft"] = 0.995                # another method best
+    rows = findings(table(contrary))
+    assert [ours.split(":")[0] for _, _, ours in rows] == ["no", "no", "no"]

@@ -159,9 +159,9 @@ def findings(t: Table1) -> list[tuple[str, str, str]]:
             others = {r: m for r, m in row_mean.items() if r != "RGB"}
             low = min(others, key=lambda r: others[r])
             ok = row_mean["RGB"] < others[low]
-            geo = (f"{'yes' if ok else 'no'}: RGB row mean {row_mean['RGB']:.1f} vs lowest "
-                   f"geometric row {low} {others[low]:.1f}, mean of geometric rows "
-                   f"{_mean(others.values()):.1f}")
+            geo = (f"{'yes' if ok else 'no'}: RGB row mean {row_mean['RGB']:.2f} vs lowest "
+                   f"geometric row {low} {others[low]:.2f}, mean of geometric rows "
+                   f"{_mean(others.values()):.2f}")
         else:
             geo = "n/a (needs the RGB row and a geometric row)"
         if "nvp-fixed" in col_mean and len(col_mean) > 1:
@@ -169,8 +169,8 @@ def findings(t: Table1) -> list[tuple[str, str, str]]:
             best_cell = max(cells, key=lambda k: cells[k])
             ok = best_col == "nvp-fixed"
             nvp = (f"{'yes' if ok else 'no'}: best column mean {best_col} "
-                   f"{col_mean[best_col]:.1f} (nvp-fixed {col_mean['nvp-fixed']:.1f}); best "
-                   f"cell {best_cell[1]} {best_cell[0]} {cells[best_cell]:.1f}")
+                   f"{col_mean[best_col]:.2f} (nvp-fixed {col_mean['nvp-fixed']:.2f}); best "
+                   f"cell {best_cell[1]} {best_cell[0]} {cells[best_cell]:.2f}")
         else:
             nvp = "n/a (needs nvp-fixed and another method)"
         fixed = {r: cells[(r, "nvp-fixed")] for r in rows if (r, "nvp-fixed") in cells}
@@ -178,8 +178,8 @@ def findings(t: Table1) -> list[tuple[str, str, str]]:
             ranked = sorted(fixed, key=lambda r: -fixed[r])
             rank = ranked.index("RGB+G+N") + 1
             rgn = (f"{'yes' if rank <= 3 else 'no'}: RGB+G+N ranks {rank} of {len(ranked)} "
-                   f"with nvp-fixed ({fixed['RGB+G+N']:.1f}; best {ranked[0]} "
-                   f"{fixed[ranked[0]]:.1f})")
+                   f"with nvp-fixed ({fixed['RGB+G+N']:.2f}; best {ranked[0]} "
+                   f"{fixed[ranked[0]]:.2f})")
         else:
             rgn = "n/a (needs RGB+G+N and another set with nvp-fixed)"
         return geo, nvp, rgn
