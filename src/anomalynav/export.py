@@ -299,15 +299,14 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
     cam = camera_frame or s.meta.get("camera", {}).get("frame_id") or DEFAULT_CAMERA_FRAME
     frames = _frames(infer_dir, s) if infer_dir else []
     shape = (s.height, s.width)
-    bar = tqdm(total=len(frames) * (2 if overlays else 1), disable=not progress or not frames,
+    with_overlay = [(st, png) for st, _, png in frames if png is not None] if overlays else []
+    bar = tqdm(total=len(frames) + len(with_overlay), disable=not progress or not frames,
                unit="msg", desc="export", dynamic_ncols=True)
 
     def masks() -> Iterator[tuple[int, np.ndarray]]:
         for stamp, npy, _ in frames:
             yield stamp, _load_mask(npy, shape)
             bar.update(1)
-
-    with_overlay = [(st, png) for st, _, png in frames if png is not None] if overlays else []
 
     def overlay_images() -> Iterator[tuple[int, np.ndarray]]:
         for stamp, png in with_overlay:
