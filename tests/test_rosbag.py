@@ -3,6 +3,7 @@ rosbags writers, ingested back into sorties; results exported to bags and read b
 
 from __future__ import annotations
 
+import json
 import struct
 from dataclasses import dataclass
 from pathlib import Path
@@ -600,6 +601,18 @@ def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.Captur
         (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a"), "--format", "ros3"],
          "unknown --format"),
     ]
+    from anomalynav.mapping import TraversabilityMap, save_map
+
+    infer = tmp_path / "infer"
+    infer.mkdir()
+    (infer / "infer.json").write_text(json.dumps({"format": "anomalynav.infer",
+                                                  "sortie": str(source.root)}))
+    other = TraversabilityMap(prob=np.full((2, 3), 0.5, np.float32),
+                              count=np.ones((2, 3), np.int32), resolution=0.1,
+                              origin=np.zeros(2), meta={"sortie": str(tmp_path / "other")})
+    save_map(other, tmp_path / "map")
+    cases.append((["export", str(infer), str(tmp_path / "map"), "--to", str(tmp_path / "a.bag")],
+                  "export results of one sortie together"))
     for argv, message in cases:
         assert main(argv) == 2
         err = capsys.readouterr().err.strip().splitlines()

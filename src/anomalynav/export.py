@@ -284,11 +284,15 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
     if not inputs:
         raise InputError("nothing to export: give an infer output and/or a map folder")
     infer_dir, map_dir = _classify([Path(p) for p in inputs])
-    recorded = (_read_json(infer_dir / "infer.json", "anomalynav.infer")["sortie"]
+    recorded = (_read_json(infer_dir / "infer.json", "anomalynav.infer").get("sortie")
                 if infer_dir else None)
     tmap = load_map(map_dir) if map_dir else None
-    if recorded is None and tmap is not None:
-        recorded = tmap.meta.get("sortie")
+    map_sortie = tmap.meta.get("sortie") if tmap is not None else None
+    if sortie is None and recorded and map_sortie and (
+            Path(recorded).resolve() != Path(map_sortie).resolve()):
+        raise InputError(f"the map was made from {map_sortie}, the masks from {recorded}; "
+                         "export results of one sortie together", map_dir)
+    recorded = recorded or map_sortie
     src = Path(sortie) if sortie is not None else Path(recorded) if recorded else None
     if src is None:
         raise InputError("the map records no sortie; give --sortie", map_dir)
