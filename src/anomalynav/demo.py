@@ -28,7 +28,7 @@ CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
 
 @dataclass(frozen=True)
 class DemoConfig:
-    """Sizes of the demo; the defaults finish in about 15 minutes on 2 cores.
+    """Sizes of the demo; the defaults take about 9 minutes on 2 cores (15 is the budget).
 
     ``map_frames`` frames are simulated for the sunny site sortie (the one that is mapped),
     so that consecutive views overlap; the other conditions get ``site_frames``.
