@@ -11,7 +11,7 @@ import math
 
 from numba import njit
 
-from anomalynav.sim.raycast import _slab
+from anomalynav.sim.raycast import _slab, ray_direction
 
 FLAME_HEIGHT = 1.8  #: metres, for a pit of radius 1 m
 SMOKE_TOP = 9.0  #: metres above the pit where the plume has thinned out
@@ -75,11 +75,7 @@ def fire_volumes(origin, R, xs, ys, depth, fires, wind, tex, time,
     wx, wy = wind[0], wind[1]
     for v in range(ys.shape[0]):
         for u in range(xs.shape[0]):
-            qx = xs[u]
-            qy = ys[v]
-            dx = R[0, 0] * qx + R[0, 1] * qy + R[0, 2]
-            dy = R[1, 0] * qx + R[1, 1] * qy + R[1, 2]
-            dz = R[2, 0] * qx + R[2, 1] * qy + R[2, 2]
+            dx, dy, dz = ray_direction(R, xs[u], ys[v])
             surface = depth[v, u] if depth[v, u] > 0.0 else 80.0
             a = 0.0
             er = 0.0

@@ -174,6 +174,15 @@ def _cast(h, cmax, bmax, zmax, ox, oy, res, px, py, pz, dx, dy, dz, t0, t1):
     return -1.0, 0, 0
 
 
+@njit(cache=True, inline="always")
+def ray_direction(R, qx, qy):
+    """World direction of the ray through normalised image point (qx, qy): R @ (qx, qy, 1)
+    (not unit length; its z-component in the optical frame is 1, so t is z-depth)."""
+    return (R[0, 0] * qx + R[0, 1] * qy + R[0, 2],
+            R[1, 0] * qx + R[1, 1] * qy + R[1, 2],
+            R[2, 0] * qx + R[2, 1] * qy + R[2, 2])
+
+
 @njit(cache=True)
 def render_gbuffer(h, cmax, bmax, ox, oy, res, hazard, material, shadow, warp, warp_tile,
                    origin, R, xs, ys, t_min, t_max,
@@ -198,11 +207,7 @@ def render_gbuffer(h, cmax, bmax, ox, oy, res, hazard, material, shadow, warp, w
     px, py, pz = origin[0], origin[1], origin[2]
     for v in range(ys.shape[0]):
         for u in range(xs.shape[0]):
-            qx = xs[u]
-            qy = ys[v]
-            dx = R[0, 0] * qx + R[0, 1] * qy + R[0, 2]
-            dy = R[1, 0] * qx + R[1, 1] * qy + R[1, 2]
-            dz = R[2, 0] * qx + R[2, 1] * qy + R[2, 2]
+            dx, dy, dz = ray_direction(R, xs[u], ys[v])
             t, i, j = _cast(h, cmax, bmax, zmax, ox, oy, res, px, py, pz, dx, dy, dz,
                             t_min, t_max)
             if t < 0.0:
