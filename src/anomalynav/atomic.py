@@ -8,10 +8,13 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
+
+from anomalynav.errors import InputError
 
 
 def _umask() -> int:
@@ -20,12 +23,65 @@ def _umask() -> int:
     return mask
 
 
+def _prefix(path: Path) -> str:
+    """Temporary names of ``path`` start with this; the pid tells whose they are."""
+    return f".{path.name}.{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
+
+
+def remove_stale(path: str | Path) -> list[Path]:
+    """Remove temporaries of ``path`` that earlier, killed runs left beside it; return them.
+
+    A temporary is stale when the process that made it (its pid is in the name) is gone:
+    SIGKILL, a power cut or an out-of-memory kill skip every cleanup.
+    """
+    path = Path(path)
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(?:(\d+)\..*\.tmp.*|old-(\d+))")
+    removed = []
+    try:
+        entries = list(os.scandir(path.parent))
+    except OSError:
+        return removed
+    for entry in entries:
+        match = pattern.fullmatch(entry.name)
+        if match is None:
+            continue
+        pid = int(match.group(1) or match.group(2))
+        if pid == os.getpid() or _alive(pid):
+            continue
+        if entry.is_dir(follow_symlinks=False):
+            shutil.rmtree(entry.path, ignore_errors=True)
+        else:
+            with contextlib.suppress(OSError):
+                os.unlink(entry.path)
+        removed.append(Path(entry.path))
+    return removed
+
+
+def _target(path: str | Path) -> Path:
+    """Absolute, normalised ``path`` (``.`` and ``..`` have no name to put a temporary by)."""
+    path = Path(os.path.abspath(path))
+    if path.parent == path:
+        raise InputError("cannot write the file system's root", path)
+    return path
+
+
 @contextlib.contextmanager
 def atomic_file(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success rename it to ``path``."""
-    path = Path(path)
+    path = _target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp" + path.suffix,
+    remove_stale(path)
+    fd, tmp = tempfile.mkstemp(prefix=_prefix(path), suffix=".tmp" + path.suffix,
                                dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
@@ -40,9 +96,10 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
 @contextlib.contextmanager
 def atomic_dir(path: str | Path) -> Iterator[Path]:
     """Yield a temporary folder beside ``path``; on success it replaces ``path`` whole."""
-    path = Path(path)
+    path = _target(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    remove_stale(path)
+    tmp = Path(tempfile.mkdtemp(prefix=_prefix(path), suffix=".tmp", dir=path.parent))
     tmp.chmod(0o777 & ~_umask())  # mkdtemp makes 0700; give the usual folder mode
     try:
         yield tmp
@@ -58,6 +115,18 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def check_apart(out: str | Path, source: str | Path, source_what: str, *,
+                inside_ok: bool = False) -> None:
+    """Refuse an output folder that is ``source``, holds it or (unless ``inside_ok``) lies in it.
+
+    Replacing such a folder whole would delete the input.
+    """
+    o, src = Path(os.path.abspath(out)), Path(os.path.abspath(source))
+    if o == src or o in src.parents or (not inside_ok and src in o.parents):
+        where = "be the {0} or hold it" if inside_ok else "be the {0}, inside it or hold it"
+        raise InputError(f"the output folder must not {where.format(source_what)}", out)
+
+
 def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
                       source: str | Path | None = None, source_what: str = "sortie") -> None:
     """Refuse an output folder that ``atomic_dir`` must not replace.
@@ -66,14 +135,9 @@ def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
     JSON file ``marker`` has ``"format": format_name``. ``source`` (the stage's input
     folder) must be neither ``out`` nor inside it nor hold it.
     """
-    from anomalynav.errors import InputError
-
     out = Path(out)
     if source is not None:
-        o, src = out.resolve(), Path(source).resolve()
-        if o == src or src in o.parents or o in src.parents:
-            raise InputError(f"the output folder must not be the {source_what}, inside it or "
-                             "hold it", out)
+        check_apart(out, source, source_what)
     if not out.exists():
         return
     if not out.is_dir():
@@ -81,7 +145,7 @@ def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
     if any(out.iterdir()):
         try:
             fmt = json.loads((out / marker).read_text(encoding="utf-8")).get("format")
-        except (OSError, ValueError, AttributeError):
+        except (OSError, ValueError, AttributeError, RecursionError):
             fmt = None
         if fmt != format_name:
             raise InputError(f"exists and is not {what}; refusing to replace it", out)
