@@ -27,6 +27,12 @@ CHANNEL_NAMES: dict[str, tuple[str, ...]] = {
 }
 #: Depth and gravity-aligned distances are divided by this (metres) before the network.
 DEPTH_SCALE_M = 10.0
+#: Physical range of raw values: a depth or a point coordinate beyond this many metres, or a
+#: normal component beyond 1 (unit vectors; a little rounding allowed), is not a measurement
+#: and is treated like NaN: invalid, then 0. Huge finite values would otherwise overflow the
+#: networks (a 1e30 depth gives an infinite score).
+MAX_RANGE_M = 1000.0
+MAX_NORMAL_COMPONENT = 1.0 + 1e-3
 
 
 @dataclass(frozen=True)
@@ -147,13 +153,29 @@ def _rotation(R_oc: np.ndarray) -> np.ndarray:
     return R
 
 
+def invalid_raw(kind: str, values: np.ndarray) -> np.ndarray:
+    """Bool mask of raw values outside their physical range (NaN and inf included).
+
+    ``kind``: ``"depth"`` (valid: 0 <= z <= MAX_RANGE_M; 0 itself means "no return"),
+    ``"points"`` (|coordinate| <= MAX_RANGE_M) or ``"normals"`` (|component| <= 1).
+    """
+    limit = {"depth": MAX_RANGE_M, "points": MAX_RANGE_M,
+             "normals": MAX_NORMAL_COMPONENT}[kind]
+    with np.errstate(invalid="ignore"):
+        ok = (values >= 0) & (values <= limit) if kind == "depth" else np.abs(values) <= limit
+    return ~ok
+
+
 def _depth_and_mask(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(H, W) float32 depth with invalid set to 0, and the (H, W) bool mask of valid depth."""
+    """(H, W) float32 depth with invalid set to 0, and the (H, W) bool mask of valid depth.
+
+    Invalid: not finite, not positive, or beyond ``MAX_RANGE_M``.
+    """
     d = np.asarray(depth, dtype=np.float32)
     if d.ndim != 2:
         raise ValueError(f"depth must be (H, W), got shape {d.shape}")
     with np.errstate(invalid="ignore"):
-        valid = np.isfinite(d) & (d > 0)
+        valid = (d > 0) & (d <= MAX_RANGE_M)
     return np.where(valid, d, np.float32(0.0)), valid
 
 

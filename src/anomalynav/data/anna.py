@@ -25,6 +25,7 @@ import logging
 import os
 import shutil
 import tempfile
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor, as_completed
 from pathlib import Path
@@ -36,7 +37,7 @@ from tqdm import tqdm
 from anomalynav.atomic import atomic_dir
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
-from anomalynav.modalities import ModalitySet
+from anomalynav.modalities import MAX_RANGE_M, ModalitySet, invalid_raw
 
 __all__ = ["FLOAT_SUFFIXES", "REQUIRED_SUFFIXES", "RGB_SUFFIX", "load_anna", "write_anna"]
 
@@ -196,8 +197,10 @@ def load_anna(root: str | os.PathLike[str],
         progress: show a tqdm bar (only on a terminal).
         workers: reader threads (default: the thread pool's default); cv2 releases the GIL.
     Returns:
-        The raw patches. NaN and +-inf in the float files are set to 0 (= invalid), so no
-        network ever sees them; how many were replaced is logged at INFO level.
+        The raw patches. Float values that are NaN, infinite or outside their physical range
+        (``anomalynav.modalities.invalid_raw``: depth and points within 1000 m, normals
+        within 1) are set to 0 (= invalid), so no network sees them; how many, and the first
+        sample holding one, is logged as a warning.
     Raises:
         InputError: naming the file or folder: missing folder, folder without samples, a
             sample missing one of its 8 files, an undecodable PNG, a PNG of the wrong kind
@@ -224,16 +227,24 @@ def load_anna(root: str | os.PathLike[str],
                 points[i, ..., k] = _read_png(pre + POINTS_SUFFIXES[k], 4).view("<f4")[..., 0]
                 normals[i, ..., k] = _read_png(pre + NORMALS_SUFFIXES[k], 4).view("<f4")[..., 0]
         bad = 0
-        for arr in (depth[lo:hi], points[lo:hi], normals[lo:hi]):
-            mask = ~np.isfinite(arr)
+        for kind, arr in (("depth", depth[lo:hi]), ("points", points[lo:hi]),
+                          ("normals", normals[lo:hi])):
+            mask = invalid_raw(kind, arr)
             if mask.any():
                 bad += int(mask.sum())
                 arr[mask] = 0.0
+                first = lo + int(np.flatnonzero(mask.reshape(hi - lo, -1).any(1))[0])
+                with first_bad_lock:
+                    first_bad.append(prefixes[first])
         return bad
 
+    first_bad: list[str] = []
+    first_bad_lock = threading.Lock()
     n_bad = _run_chunks(n, read, progress, "load_anna", workers)
     if n_bad:
-        log.info("load_anna: set %d NaN/inf float values to 0 (invalid)", n_bad)
+        log.warning("%s: set %d float values that were NaN, infinite or outside the physical "
+                    "range (depth and points within %g m, normals within 1) to 0 (invalid)",
+                    min(first_bad), n_bad, MAX_RANGE_M)
     names = tuple(Path(os.path.relpath(pre, root)).as_posix() for pre in prefixes)
     return PatchSet(rgb=rgb, depth=depth, points=points, normals=normals, names=names,
                     modalities=mods)
