@@ -152,3 +152,96 @@ def test_damaged_model_files_are_refused(saved: tuple, tmp_path: Path) -> None:
         Detector.load(copy(json.dumps(desc), good_tensors))
     with pytest.raises(InputError, match=r"model\.json"):
         Detector.load(tmp_path / "missing")
+
+
+def _edited_copy(folder: Path, out: Path, edit, tensors=None) -> Path:
+    """A copy of a saved model with ``edit(desc)`` applied to model.json (and, if given,
+    other tensors, whose hash is updated so only the edit itself can be refused)."""
+    import hashlib
+    import shutil
+
+    from safetensors.torch import save_file
+
+    shutil.copytree(folder, out)
+    desc = json.loads((out / "model.json").read_text())
+    if tensors is not None:
+        save_file(tensors, str(out / "model.safetensors"))
+        desc["tensors_sha256"] = hashlib.sha256(
+            (out / "model.safetensors").read_bytes()).hexdigest()
+    edit(desc)
+    (out / "model.json").write_text(json.dumps(desc))
+    return out
+
+
+def _set(path: str, value: object):
+    def edit(desc: dict) -> None:
+        *parents, last = path.split(".")
+        node = desc
+        for key in parents:
+            node = node[key]
+        node[last] = value
+    return edit
+
+
+@pytest.mark.parametrize(("path", "value", "needle"), [
+    ("threshold.value", float("nan"), "NaN"),
+    ("threshold.value", "0.5", "threshold.value"),
+    ("threshold.value", True, "threshold.value"),
+    ("threshold.score_quantiles.q95", float("inf"), "Infinity"),
+    ("method", "svdd-hard", "head"),            # another method on these tensors
+    ("method", "nvp", None),                     # same head, other training: allowed
+    ("modalities", "RGB+D+N+A", "channels"),     # same channel count, other meaning
+    ("modalities", "RGB", "channels"),
+    ("architecture.in_channels", 8, "input channels"),
+    ("architecture.n_couplings", -3, "positive"),
+    ("architecture.hidden", 1e300, "integer"),
+    ("params.seed", "zero", "params.seed"),
+    ("params.bogus", 1, "unknown parameters"),
+    ("params.method", "ae", "differs"),
+    ("history", {"a": 1}, "history"),
+])
+def test_model_json_is_validated_at_load(path: str, value: object, needle: str | None,
+                                         saved: tuple, tmp_path: Path) -> None:
+    _, folder = saved
+    out = _edited_copy(folder, tmp_path / "m", _set(path, value))
+    if needle is None:
+        assert Detector.load(out).method == value
+        return
+    with pytest.raises(InputError, match=needle) as info:
+        Detector.load(out)
+    assert str(info.value).startswith(str(out / "model.json"))
+
+
+def test_non_finite_weights_are_a_damaged_model(saved: tuple, tmp_path: Path) -> None:
+    det, folder = saved
+    tensors = {k: v.detach().cpu().contiguous().clone()
+               for k, v in det.model_.state_dict().items()}
+    key = sorted(tensors)[0]
+    tensors[key].view(-1)[0] = float("nan")
+    out = _edited_copy(folder, tmp_path / "m", lambda d: None, tensors)
+    with pytest.raises(InputError, match=f"{key}.*NaN") as info:
+        Detector.load(out)
+    assert str(info.value).startswith(str(out / "model.safetensors"))
+
+
+def test_format_1_models_still_load(saved: tuple, tmp_path: Path, flat: dict) -> None:
+    """Version 1 stored method and modalities in params too; it loads and scores the same."""
+    det, folder = saved
+
+    def v1(desc: dict) -> None:
+        desc["format_version"] = 1
+        desc["params"].update(method=desc["method"], modalities=desc["modalities"])
+
+    loaded = Detector.load(_edited_copy(folder, tmp_path / "m", v1))
+    test = flat["RGB+G+N"][1]
+    assert np.array_equal(loaded.score(test), det.score(test))
+    assert loaded.get_params() == det.get_params()
+
+
+def test_scores_are_always_finite(saved: tuple) -> None:
+    """Overflowing scores read as the most anomalous value, never NaN or inf."""
+    det, _ = saved
+    x = np.zeros((2, 7, 32, 32), np.float32)
+    x[1] = 3e38
+    s = det.score(x)
+    assert np.isfinite(s).all() and s[1] >= s[0]

@@ -29,6 +29,7 @@ from anomalynav import __version__
 from anomalynav.atomic import atomic_file
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json
 from anomalynav.metrics import evaluate_scores
 from anomalynav.modalities import ModalitySet
 from anomalynav.models import AnomalyModel, AutoEncoder, Decoder, Head, per_sample
@@ -44,7 +45,12 @@ from anomalynav.train import (
 MODEL_JSON = "model.json"
 MODEL_TENSORS = "model.safetensors"
 FORMAT = "anomalynav-detector"
-FORMAT_VERSION = 1
+#: 2: ``method`` and ``modalities`` are stored once, at the top level (1: also in ``params``).
+FORMAT_VERSION = 2
+#: Fewest training patches ``fit`` accepts: the held-out share for the threshold takes at
+#: least one, and the flow's standardisation and SVDD's centre need a spread of embeddings
+#: (with 2 patches Real-NVP's loss is NaN).
+MIN_TRAIN_PATCHES = 10
 
 
 @dataclass(frozen=True)
@@ -243,8 +249,9 @@ class Detector:
         """
         spec, modalities, settings = self._check_params()
         train = self._check_patches(train, modalities, "training data")
-        if len(train) < 2:
-            raise InputError("training data needs at least 2 patches")
+        if len(train) < MIN_TRAIN_PATCHES:
+            raise InputError(f"training data has {len(train)} patches; a detector needs at "
+                             f"least {MIN_TRAIN_PATCHES}")
         if monitor is not None:
             if len(monitor) != 2:
                 raise InputError("monitor must be a (positive, negative) pair of PatchSets")
@@ -309,17 +316,21 @@ class Detector:
 
     # ------------------------------------------------------------------ scoring
     def _score_tensor(self, x: torch.Tensor | np.ndarray) -> np.ndarray:
+        """Scores of a batch; a score that overflowed (NaN, +inf) is the most anomalous value."""
         model, device = self.model_, self.device_
         with torch.inference_mode():
             out = batched(lambda b: model.score(_as_model_input(b, device)),
                           torch.as_tensor(x))
-        return out.double().cpu().numpy().reshape(-1)
+        big = np.finfo(np.float64).max
+        return np.nan_to_num(out.double().cpu().numpy().reshape(-1), nan=big, posinf=big,
+                             neginf=-big)
 
     def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64.
 
         ae: mean squared reconstruction error; svdd: ||f(x) - c||^2 (soft: minus R^2);
-        nvp: -log p(f(x)).
+        nvp: -log p(f(x)). Always finite: a score that overflows is reported as the largest
+        float (most anomalous: what cannot be judged is not traversable).
         """
         self._check_fitted()
         return self._score_tensor(self._input(x))
@@ -388,7 +399,9 @@ class Detector:
             "score": {"ae": "mean squared reconstruction error",
                       "svdd": "||f(x) - c||^2" + (" - R^2" if self.method_.soft else ""),
                       "nvp": "-log p(f(x))"}[model.head] + " (higher = more anomalous)",
-            "params": self.get_params(), "training": self.settings_,
+            "params": {k: v for k, v in self.get_params().items()
+                       if k not in _STORED_ONCE},
+            "training": self.settings_,
             "threshold": {"value": self.threshold_, **self.threshold_info_},
             "training_data": self.train_summary_, "history": self.history_}
         if model.svdd is not None:
@@ -428,19 +441,22 @@ class Detector:
         tensors do not match the architecture in ``model.json``.
         """
         folder = Path(folder)
-        desc = _read_description(folder / MODEL_JSON)
         jpath = folder / MODEL_JSON
+        desc = _read_description(jpath)
         try:
-            det = cls(**desc["params"])
-            spec = _method(det.method)
-            modalities = ModalitySet.parse(desc["modalities"])
-            model = AnomalyModel.from_architecture(desc["architecture"])
-            threshold = desc["threshold"]
-            threshold_value = float(threshold.pop("value"))
-        except (KeyError, TypeError, ValueError, AttributeError, InputError) as exc:
-            raise InputError(f"not a valid detector description ({exc})", jpath) from exc
-        if model.architecture["in_channels"] != modalities.n_channels:
-            raise InputError("architecture and modalities disagree on the channel count", jpath)
+            params, spec, modalities = _checked_identity(desc)
+            det = cls(method=spec.name, modalities=str(modalities), **params)
+            det._check_params()
+            model = _checked_model(desc, spec, modalities)
+            threshold_value, threshold = _checked_threshold(desc["threshold"])
+            extras = {key: _checked_type(desc, key, kind) for key, kind in
+                      (("training", dict), ("history", list), ("training_data", dict))}
+        except InputError as exc:
+            raise InputError(f"not a valid detector description ({exc.problem})",
+                             jpath) from None
+        except (KeyError, TypeError, ValueError, AttributeError) as exc:
+            raise InputError(f"not a valid detector description ({type(exc).__name__}: "
+                             f"{exc})", jpath) from None
         _load_tensors(model, folder / MODEL_TENSORS, desc.get("tensors_sha256"))
         if device is not None:
             det.device = device
@@ -451,10 +467,100 @@ class Detector:
         det.modalities_ = modalities
         det.threshold_ = threshold_value
         det.threshold_info_ = threshold
-        det.settings_ = desc.get("training", {})
-        det.history_ = desc.get("history", [])
-        det.train_summary_ = desc.get("training_data", {})
+        det.settings_ = extras["training"]
+        det.history_ = extras["history"]
+        det.train_summary_ = extras["training_data"]
         return det
+
+
+#: Hyperparameters stored once at the top level of model.json, not again in ``params``.
+_STORED_ONCE = ("method", "modalities")
+
+
+def _checked_type(desc: dict[str, Any], key: str, kind: type) -> Any:
+    """``desc[key]`` (default: an empty ``kind``), which must be a ``kind``."""
+    value = desc.get(key, kind())
+    if not isinstance(value, kind):
+        raise InputError(f"{key!r} must be a JSON {'object' if kind is dict else 'list'}")
+    return value
+
+
+def _finite_number(value: Any, what: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
+        raise InputError(f"{what} must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, ModalitySet]:
+    """(other hyperparameters, method, modalities), checked against each other.
+
+    The channel count and names recorded beside the modalities must be theirs, so a
+    modality set edited to another one with as many channels is refused, not misread.
+    """
+    spec = _method(desc["method"])
+    if not isinstance(desc["modalities"], str):
+        raise InputError(f"modalities must be a string, got {desc['modalities']!r}")
+    modalities = ModalitySet.parse(desc["modalities"])
+    if (desc.get("n_channels") != modalities.n_channels
+            or desc.get("channel_names") != list(modalities.channel_names)):
+        raise InputError(f"modalities {modalities} do not match the recorded channels "
+                         f"{desc.get('channel_names')!r}")
+    params = dict(_checked_type(desc, "params", dict))
+    for key in _STORED_ONCE:  # format 1 stored them twice: both must agree
+        if key in params and str(params.pop(key)) != str(desc[key]):
+            raise InputError(f"{key!r} differs between the top level and 'params'")
+    unknown = sorted(set(params) - set(Detector._PARAMS))
+    if unknown:
+        raise InputError(f"unknown parameters {unknown}")
+    for key in ("epochs", "ae_epochs", "batch_size", "lr"):
+        if params.get(key) is not None:
+            _finite_number(params[key], f"params.{key}")
+    for key in ("seed", "n_couplings"):
+        if key in params and (isinstance(params[key], bool) or not isinstance(params[key], int)):
+            raise InputError(f"params.{key} must be an integer, got {params[key]!r}")
+    for key in ("val_fraction", "threshold_quantile"):
+        if key in params:
+            _finite_number(params[key], f"params.{key}")
+    return params, spec, modalities
+
+
+def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
+                   ) -> AnomalyModel:
+    """An untrained model of the recorded architecture, which must be the method's."""
+    arch = _checked_type(desc, "architecture", dict)
+    if arch.get("head") != spec.head:
+        raise InputError(f"architecture head {arch.get('head')!r} is not the {spec.name} "
+                         f"method's {spec.head!r}")
+    if spec.head == "svdd" and arch.get("soft") is not spec.soft:
+        raise InputError(f"architecture soft={arch.get('soft')!r} does not fit {spec.name}")
+    if arch.get("in_channels") != modalities.n_channels:
+        raise InputError(f"architecture has {arch.get('in_channels')!r} input channels, "
+                         f"modalities {modalities} have {modalities.n_channels}")
+    for key, value in arch.items():
+        if key == "head" or isinstance(value, bool):
+            continue
+        if _finite_number(value, f"architecture.{key}") <= 0 and key != "negative_slope":
+            raise InputError(f"architecture.{key} must be positive, got {value!r}")
+        if key in ("in_channels", "feature_dim", "n_couplings", "hidden") and (
+                not isinstance(value, int) or value > 100_000):
+            raise InputError(f"architecture.{key} must be a plausible integer, got {value!r}")
+    return AnomalyModel.from_architecture(arch)
+
+
+def _checked_threshold(threshold: Any) -> tuple[float, dict[str, Any]]:
+    """(threshold value, the rest of the record); the value and its quantiles are finite."""
+    if not isinstance(threshold, dict):
+        raise InputError("'threshold' must be a JSON object")
+    info = dict(threshold)
+    value = _finite_number(info.pop("value", None), "threshold.value")
+    quantiles = info.get("score_quantiles", {})
+    if not isinstance(quantiles, dict):
+        raise InputError("threshold.score_quantiles must be a JSON object")
+    for key, q in quantiles.items():
+        _finite_number(q, f"threshold.score_quantiles.{key}")
+    if "q50" in quantiles and "q95" in quantiles and quantiles["q95"] < quantiles["q50"]:
+        raise InputError("threshold.score_quantiles: q95 is below q50")
+    return value, info
 
 
 #: Quantiles of the held-out scores recorded in ``threshold_info_`` (their spread sets the
@@ -484,10 +590,7 @@ def _read_description(path: Path) -> dict[str, Any]:
     if not path.is_file():
         raise InputError("missing model description (a model folder holds model.json and "
                          "model.safetensors, as written by Detector.save)", path)
-    try:
-        desc = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"damaged model description ({exc})", path) from exc
+    desc = read_json(path, what="model description", max_bytes=16 * 2**20)
     if not isinstance(desc, dict) or desc.get("format") != FORMAT:
         raise InputError(f"not an anomalynav detector description (format != {FORMAT!r})",
                          path)
@@ -519,6 +622,10 @@ def _load_tensors(model: AnomalyModel, path: Path, sha256: str | None) -> None:
         raise InputError("tensors do not match the architecture in model.json "
                          f"(missing {missing[:3]}, unexpected {extra[:3]}, "
                          f"wrong shape/dtype {wrong[:3]})", path)
+    damaged = sorted(k for k, v in tensors.items() if not bool(torch.isfinite(v).all()))
+    if damaged:
+        raise InputError(f"damaged model weights: tensor {damaged[0]!r} holds NaN or infinite "
+                         f"values ({len(damaged)} such tensors)", path)
     model.load_state_dict(tensors, strict=True)
 
 

@@ -36,6 +36,8 @@ import torch
 from torch import nn
 from tqdm.auto import tqdm
 
+from anomalynav.errors import InputError
+
 #: Adam weight decay of the paper (Deep SVDD's value).
 WEIGHT_DECAY = 0.5e-6
 #: Learning-rate factor at every milestone.
@@ -211,8 +213,8 @@ def run_stage(name: str, params: Iterable[nn.Parameter],
         sched.step()
         train_loss = float(total) / max(n, 1)
         if not math.isfinite(train_loss):
-            raise FloatingPointError(f"{name}: training loss became {train_loss} at epoch "
-                                     f"{epoch}; try a lower learning rate")
+            raise InputError(f"training diverged: the {name} loss became {train_loss} at "
+                             f"epoch {epoch} with learning rate {lr:g}; try a lower --lr")
         record: dict[str, Any] = {
             "stage": name, "epoch": epoch, "train_loss": train_loss,
             "val_loss": None if val_fn is None else float(val_fn()),
