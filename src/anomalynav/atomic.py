@@ -79,6 +79,8 @@ def _target(path: str | Path) -> Path:
 def atomic_file(path: str | Path) -> Iterator[Path]:
     """Yield a temporary path in the target's folder; on success rename it to ``path``."""
     path = _target(path)
+    if path.is_dir():
+        raise InputError("is a folder; give the name of the file to write", path)
     path.parent.mkdir(parents=True, exist_ok=True)
     remove_stale(path)
     fd, tmp = tempfile.mkstemp(prefix=_prefix(path), suffix=".tmp" + path.suffix,
