@@ -9,6 +9,8 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav import __version__
+from anomalynav.atomic import check_replaceable
+from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import Hazard, SortieWriter
 from anomalynav.errors import InputError
 from anomalynav.sim.conditions import CONDITIONS
@@ -74,9 +76,7 @@ def simulate_sortie(out: Path, *, world: str = "site", condition: str = "sun",
     """
     out = Path(out)
     _check(world, condition, frames, seed, resolution, pitch_deg, drift, world_seed)
-    if out.exists() and (not out.is_dir()
-                         or (any(out.iterdir()) and not (out / "sortie.json").exists())):
-        raise InputError("exists and is not a sortie; refusing to replace it", out)
+    check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie")
     cond = CONDITIONS[condition]
     cond_id = list(CONDITIONS).index(condition)
     wseed = int(world_seed if world_seed is not None else (0 if world == "site" else seed))
