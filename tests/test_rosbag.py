@@ -4,7 +4,12 @@ rosbags writers, ingested back into sorties; results exported to bags and read b
 from __future__ import annotations
 
 import json
+import shutil
+import signal
 import struct
+import subprocess
+import sys
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from types import SimpleNamespace
@@ -60,6 +65,7 @@ class Spec:
     depth_offset_ns: int = 1_000_000  # depth stamp = colour stamp + 1 ms
     foot_radius: float = 0.0
     epoch_ns: int = 0  # added to every stamp: epoch-scale stamps must survive exactly
+    standing: bool = False  # contacts: each foot is down at the first contact sample
 
 
 def _ns(s: float) -> int:
@@ -156,7 +162,20 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
     return path
 
 
+def _write_contact(bag: BagWriter, spec: Spec, foot: str, stamp: int, down: bool) -> None:
+    """One contact sample of ``foot``: Bool, or a WrenchStamped of 121 N (down) or 0 N."""
+    topic = f"/contact/{foot}"
+    if spec.feet == "bool":
+        bag.write(topic, stamp, rosbag.bool_msg(bag.ts, down))
+    else:
+        force = np.array([5.0, 0.0, 120.0]) if down else np.zeros(3)
+        bag.write(topic, stamp, rosbag.wrench_stamped_msg(bag.ts, stamp, foot, force))
+
+
 def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
+    """Footholds as PointStamped, or foot frames in TF plus contact samples: the foot is
+    lifted (or, ``standing``, down with its frame in TF, then lifted) before each foot's
+    first touchdown, and lifts half-way to its next."""
     ts, fh = bag.ts, sortie.footholds
     for foot in FEET:
         sel = np.flatnonzero(fh.foot == foot)
@@ -168,17 +187,17 @@ def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
                 continue
             T = np.eye(4)
             T[:3, 3] = p + np.array([0.0, 0.0, spec.foot_radius])
+            if k == 0 and spec.standing:
+                start = s - NS // 10
+                bag.write("/tf", start, rosbag.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", start,
+                                                               T)]))
+                _write_contact(bag, spec, foot, start, True)
+            if k == 0:
+                _write_contact(bag, spec, foot, s - NS // 20, False)
             bag.write("/tf", s, rosbag.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", s, T)]))
+            _write_contact(bag, spec, foot, s, True)
             lift = (s + stamps[k + 1]) // 2 if k + 1 < len(stamps) else s + NS // 10
-            topic = f"/contact/{foot}"
-            if spec.feet == "bool":
-                bag.write(topic, s, rosbag.bool_msg(ts, True))
-                bag.write(topic, lift, rosbag.bool_msg(ts, False))
-            else:
-                bag.write(topic, s, rosbag.wrench_stamped_msg(ts, s, foot, np.array(
-                    [5.0, 0.0, 120.0])))
-                bag.write(topic, lift, rosbag.wrench_stamped_msg(ts, lift, foot,
-                                                                 np.zeros(3)))
+            _write_contact(bag, spec, foot, lift, False)
 
 
 def write_config(path: Path, spec: Spec, **overrides: object) -> Path:
@@ -235,6 +254,7 @@ def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool
     assert len(fa) == len(fb)
     assert np.allclose(fa.stamp - epoch_ns / NS, fb.stamp[order_b], rtol=0,
                        atol=1e-6 if epoch_ns else 1e-9)
+    assert fa.stamps_ns.tolist() == [_ns(x) + epoch_ns for x in fb.stamp[order_b]]
     assert list(fa.foot) == list(fb.foot[order_b])
     if foot_atol:
         assert np.allclose(fa.xyz, fb.xyz[order_b], rtol=0, atol=foot_atol)
@@ -244,7 +264,8 @@ def _check_sortie(out: Path, src: Sortie, kept: list[int], *, exact_colour: bool
 
 
 ROUND_TRIPS = [
-    Spec(fmt="ros1", colour="bgr8_padded", depth="16UC1", feet="bool"),
+    Spec(fmt="ros1", colour="bgr8_padded", depth="16UC1", feet="bool",
+         epoch_ns=1_600_000_000_000_000_001),  # ROS1 log times cannot precede 0
     Spec(fmt="ros2", colour="rgb8", depth="32FC1", feet="points"),
     Spec(fmt="mcap", colour="png", depth="compressedDepth", feet="points",
          epoch_ns=1_700_000_000_123_456_789),
@@ -264,7 +285,10 @@ def test_ingest_round_trip(spec: Spec, source: Sortie, tmp_path: Path) -> None:
     assert (summary["unpaired_colour"], summary["unpaired_depth"]) == (1, 1)
     assert summary["tf_gap_skipped"] == 1
     assert summary["footholds"] == len(source.footholds)
-    _check_sortie(tmp_path / "out", source, kept, epoch_ns=spec.epoch_ns)
+    s = _check_sortie(tmp_path / "out", source, kept, epoch_ns=spec.epoch_ns)
+    ns = int(s.footholds.stamps_ns[0])  # footholds.csv holds the exact decimal header stamp
+    row = (tmp_path / "out" / "footholds.csv").read_text().splitlines()[1]
+    assert row.startswith(f"{ns // NS}.{ns % NS:09d},")
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp files left"
     if spec.fmt == "mcap":  # the bare .mcap file inside the ROS2 folder reads the same
         s2 = ingest_bag(bag / "log.mcap", cfg, tmp_path / "out2", progress=False)
@@ -279,6 +303,22 @@ def test_ingest_odometry_topic_and_force_contacts(source: Sortie, tmp_path: Path
     assert summary["tf_gap_skipped"] == 1
     _check_sortie(tmp_path / "out", source, [i for i in range(len(source)) if i != GAP_FRAME],
                   foot_atol=1e-12)
+
+
+@pytest.mark.parametrize("feet", ["bool", "wrench"])
+def test_foot_down_at_the_first_contact_sample_is_no_touchdown(feet: str, source: Sortie,
+                                                                tmp_path: Path) -> None:
+    """A touchdown is a rising edge that the log shows: a foot already in contact when its
+    contact topic starts touched down at an unknown instant, and gives no foothold."""
+    spec = Spec(fmt="ros2", feet=feet, standing=True, gap_frame=None, unpaired=False,
+                epoch_ns=1_700_000_000_123_456_789)
+    bag = write_bag(tmp_path / "log", source, spec)
+    summary = ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "out",
+                         progress=False)
+    assert summary["footholds"] == len(source.footholds)
+    assert summary["foothold_tf_gap_skipped"] == 0
+    _check_sortie(tmp_path / "out", source, list(range(len(source))), foot_atol=1e-12,
+                  epoch_ns=spec.epoch_ns)
 
 
 def test_ingested_sortie_feeds_extract(source: Sortie, tmp_path: Path) -> None:
@@ -390,21 +430,36 @@ def test_missing_topic_and_unknown_encoding(source: Sortie, tmp_path: Path) -> N
     assert not (tmp_path / "out").exists()
 
 
-def _truncate(path: Path, keep: float) -> None:
-    data = path.read_bytes()
-    path.write_bytes(data[: int(len(data) * keep)])
+#: What a bag cut off mid-recording says, per kind.
+TRUNCATED = {"ros1": r"truncated or unindexed ROS1 bag .*`rosbag reindex`",
+             "ros2": "truncated or damaged ROS2 sqlite3 bag",
+             "mcap": "truncated MCAP file .*`mcap recover`"}
 
 
 @pytest.mark.parametrize("fmt", ["ros1", "ros2", "mcap"])
 def test_truncated_and_not_a_bag(fmt: str, source: Sortie, tmp_path: Path) -> None:
+    """A bag cut at any length, or with damaged bytes, gives one clear line naming it: what
+    is wrong (and the repair tool), never rosbags' raw tuples, bytes or a traceback."""
     spec = Spec(fmt=fmt)
     cfg = write_config(tmp_path / "t.yaml", spec)
     bag = write_bag(tmp_path / ("log.bag" if fmt == "ros1" else "log"), source, spec)
     target = bag if fmt == "ros1" else bag / ("log.db3" if fmt == "ros2" else "log.mcap")
-    _truncate(target, 0.6)
-    with pytest.raises(InputError) as e:
+    data = target.read_bytes()
+    flipped = [data[:k] + bytes(b ^ 0xFF for b in data[k:k + 4]) + data[k + 4:]
+               for k in (10, 14, 20, 30, len(data) // 2, len(data) - 20)]
+    cuts = [data[:k] for k in (0, 1, 13, 40, 5000, len(data) // 3, len(data) - 30)]
+    for damaged in [*cuts, *flipped]:
+        target.write_bytes(damaged)
+        try:  # a flip inside image data may pass unnoticed: the frame just looks different
+            ingest_bag(bag, cfg, tmp_path / "out", progress=False)
+        except InputError as exc:
+            text = str(exc)
+            assert text.startswith(f"{bag}: ") and "\n" not in text and len(text) < 400, text
+            assert not any(s in text for s in ("('", "\\x", "b'", 'b"')), text
+        shutil.rmtree(tmp_path / "out", ignore_errors=True)
+    target.write_bytes(data[: int(len(data) * 0.6)])
+    with pytest.raises(InputError, match=TRUNCATED[fmt]):
         ingest_bag(bag, cfg, tmp_path / "out", progress=False)
-    assert str(bag) in str(e.value) and "\n" not in str(e.value)
     if fmt != "ros1":  # a recording cut off before metadata.yaml was written
         (bag / "metadata.yaml").unlink()
         with pytest.raises(InputError, match=r"metadata\.yaml"):
@@ -419,6 +474,9 @@ def test_truncated_and_not_a_bag(fmt: str, source: Sortie, tmp_path: Path) -> No
     assert not (tmp_path / "out").exists()
 
 
+_BASE = "colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\n"
+
+
 @pytest.mark.parametrize("text, match", [
     ("colour: [unclosed\n", "not valid YAML"),
     ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\nspeed: 3\n", "unknown key"),
@@ -430,13 +488,80 @@ def test_truncated_and_not_a_bag(fmt: str, source: Sortie, tmp_path: Path) -> No
     ("colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\n"
      "footholds: {source: contacts, frames: {LF: LF_FOOT}}\n", "same feet"),
     ("- just\n- a list\n", "mapping"),
-])
-def test_bad_config(text: str, match: str, source: Sortie, tmp_path: Path) -> None:
+    # hostile files: each must fail fast with one line, never a traceback or a hang
+    (_BASE + "robot: " + "[" * 100_000 + "]" * 100_000 + "\n", "nested deeper"),
+    (_BASE + "robot:\n" + "".join(" " * i + f"k{i}:\n" for i in range(1, 200)),
+     "nested deeper"),
+    (_BASE + "robot: {a: '" + "x" * 300_000 + "'}\n", "larger than"),
+    ("a: &a [x, x, x, x, x, x, x, x, x]\n" + "".join(
+        f"b{i}: &b{i} [{', '.join(['*' + ('a' if i == 0 else f'b{i - 1}')] * 9)}]\n"
+        for i in range(9)), "alias bomb"),
+    (_BASE + "robot: &r {me: *r}\n", "alias bomb"),
+    (_BASE + "pair_tolerance: " + "9" * 5000 + "\n", "not valid YAML"),
+    (_BASE + "pair_tolerance: " + "9" * 4000 + "\n", "out of range"),
+    (_BASE + "robot: {n: 0x" + "f" * 5000 + "}\n", "out of range"),
+    (_BASE + "robot: {built: 2024-02-30}\n", "not valid YAML"),
+    (_BASE + "robot: {mass: .nan}\n", "robot must hold only JSON values"),
+    (_BASE + "robot: {built: 2024-02-03}\n", "robot must hold only JSON values"),
+    (_BASE + "poses: 0\n", "poses must be a mapping"),
+    (_BASE + "poses: {source: topic, topic: /o, extrinsic: {translation: [0, 0, 1e999]}}\n",
+     "translation must be a list of 3 numbers"),
+    ("colour: /a\ndepth: {topic: ' '}\ncamera_info: /c\nodom_frame: odom\n",
+     "depth.topic must be a topic name"),
+    (_BASE.encode("utf-16"), "not UTF-8"),
+], ids=lambda v: v if isinstance(v, str) and len(v) < 40 else "")
+def test_bad_config(text: str | bytes, match: str, source: Sortie, tmp_path: Path) -> None:
     cfg = tmp_path / "bad.yaml"
-    cfg.write_text(text)
+    if isinstance(text, bytes):
+        cfg.write_bytes(text)
+    else:
+        cfg.write_text(text)
     with pytest.raises(InputError, match=match) as e:
         ingest_bag(tmp_path / "any.bag", cfg, tmp_path / "out", progress=False)
     assert str(cfg) in str(e.value) and "\n" not in str(e.value)
+
+
+def _write_slow_bag(path: Path, frames: int, width: int, height: int) -> None:
+    """A ROS2 bag whose ingest takes seconds: noise images (slow to PNG-encode), TF poses."""
+    rng = np.random.default_rng(0)
+    K = np.array([[200.0, 0, width / 2], [0, 200.0, height / 2], [0, 0, 1]])
+    with BagWriter(path, "ros2") as bag:
+        ts = bag.ts
+        for i in range(frames):
+            stamp = NS + i * NS // 10
+            bag.write("/camera/color/camera_info", stamp,
+                      rosbag.camera_info_msg(ts, stamp, CAM, K, width, height))
+            bag.write("/camera/color/image_raw", stamp, rosbag.image_msg(
+                ts, stamp, CAM, rng.integers(0, 256, (height, width, 3), np.uint8), "rgb8"))
+            bag.write("/camera/depth/image_raw", stamp, rosbag.image_msg(
+                ts, stamp, CAM, rng.integers(300, 9000, (height, width), np.uint16), "16UC1"))
+            bag.write("/tf", stamp, rosbag.tf_msg(ts, [_tf("odom", CAM, stamp, np.eye(4))]))
+
+
+def test_sigterm_mid_ingest_leaves_nothing(tmp_path: Path) -> None:
+    """SIGTERM while frames are being written (writer thread and PNG pool busy) ends the
+    command with a non-zero status, no sortie and no hidden temporary folder."""
+    bag = tmp_path / "log"
+    _write_slow_bag(bag, frames=120, width=320, height=240)
+    cfg = write_config(tmp_path / "t.yaml", Spec(fmt="ros2"), footholds={"source": "none"})
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "anomalynav.cli", "ingest", str(bag),
+                             "--config", str(cfg), "--out", str(out), "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".out.*/frames/*_rgb.png")):  # the second pass is on
+            assert proc.poll() is None, proc.communicate()
+            assert time.monotonic() < deadline, "ingest never started writing frames"
+            time.sleep(0.01)
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode != 0, err
+    assert "Traceback" not in err, err
+    assert not out.exists()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".out.")]
 
 
 def test_refuses_to_replace_a_non_sortie(source: Sortie, tmp_path: Path) -> None:

@@ -16,6 +16,7 @@ writes only the frames kept, with PNG writing on a background thread.
 from __future__ import annotations
 
 import array
+import json
 import math
 import os
 import queue
@@ -37,6 +38,12 @@ from anomalynav.data.sortie import SortieWriter
 from anomalynav.errors import InputError
 
 NS = 1_000_000_000
+#: Largest topics YAML read (bytes); a real one is a few kilobytes.
+MAX_CONFIG_BYTES = 256 * 1024
+#: Deepest nesting of mappings and lists in a topics YAML (the file itself needs 3).
+MAX_CONFIG_DEPTH = 32
+#: Most values a topics YAML may hold with its aliases expanded (an alias bomb holds 10^9).
+MAX_CONFIG_VALUES = 100_000
 
 # --------------------------------------------------------------------------- config
 
@@ -172,13 +179,14 @@ class _Cfg:
         return out
 
     def section(self, key: str, keys: Iterable[str]) -> _Cfg:
-        return _Cfg(self.data.get(key) or {}, self.path, self._name(key), keys)
+        value = self.data.get(key)
+        return _Cfg({} if value is None else value, self.path, self._name(key), keys)
 
 
 def _vector(value: Any, n: int, name: str, path: Path) -> np.ndarray:
     try:
         arr = np.asarray(value, dtype=np.float64).reshape(-1)
-    except (TypeError, ValueError):
+    except (TypeError, ValueError, OverflowError):
         arr = np.zeros(0)
     if arr.size != n or not np.isfinite(arr).all():
         raise InputError(f"{name} must be a list of {n} numbers", path)
@@ -207,24 +215,61 @@ def _extrinsic(cfg: _Cfg) -> np.ndarray:
     return T
 
 
+def _read_yaml(path: Path) -> Any:
+    """``yaml.safe_load`` of a small file, refusing hostile ones with InputError naming it:
+    too big, nested too deep (the composer recurses), an alias bomb or a self-reference
+    (expanded later by ``json.dumps``), a value that does not convert (a 5000-digit
+    integer, 2024-02-30) or an integer past 64 bits."""
+    try:
+        with path.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)
+    except OSError as exc:
+        raise InputError(f"cannot read the config ({exc.strerror})", path) from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise InputError(f"larger than {MAX_CONFIG_BYTES // 1024} KiB: not a topics YAML", path)
+    try:
+        text = raw.decode("utf-8")
+        depth = 0
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            depth += (isinstance(event, yaml.CollectionStartEvent)
+                      - isinstance(event, yaml.CollectionEndEvent))
+            if depth > MAX_CONFIG_DEPTH:
+                raise InputError(f"nested deeper than {MAX_CONFIG_DEPTH} levels", path)
+        data = yaml.safe_load(text)
+    except UnicodeDecodeError:
+        raise InputError("not UTF-8 text", path) from None
+    except (yaml.YAMLError, ValueError, OverflowError) as exc:
+        problem = " ".join(str(exc).split())[:300]
+        raise InputError(f"not valid YAML ({problem})", path) from None
+    pending, count = [data], 0
+    while pending:
+        node = pending.pop()
+        count += 1
+        if count > MAX_CONFIG_VALUES:
+            raise InputError(f"more than {MAX_CONFIG_VALUES} values with its aliases expanded "
+                             "(an alias bomb?)", path)
+        if isinstance(node, dict):
+            pending += [*node, *node.values()]
+        elif isinstance(node, list):
+            pending += node
+        elif isinstance(node, int) and not -2**63 <= node < 2**63:
+            raise InputError("an integer is out of range (more than 64 bits)", path)
+    return data
+
+
 def load_config(path: str | Path) -> IngestConfig:
     """Parse a topics YAML file; InputError naming the file (and key) when it is bad."""
     path = Path(path)
     if not path.is_file():
         raise InputError("no such config file", path)
-    try:
-        data = yaml.safe_load(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:
-        problem = str(exc).replace("\n", " ")
-        raise InputError(f"not valid YAML ({problem})", path) from None
-    top = _Cfg(data, path, "", _TOP_KEYS)
+    top = _Cfg(_read_yaml(path), path, "", _TOP_KEYS)
     if top.has("colour") and top.has("color"):
         raise InputError("give colour or color, not both", path)
     colour_key = "color" if top.has("color") else "colour"
     depth = top.data.get("depth")
     if isinstance(depth, dict):
         dcfg = top.section("depth", {"topic", "scale", "max_range"})
-        depth_topic = dcfg.get("topic", str, required=True).strip()
+        depth_topic = dcfg.topic("topic")
         scale = dcfg.positive("scale", 0.001)
         max_range = dcfg.positive("max_range", None)
     else:
@@ -266,6 +311,12 @@ def load_config(path: str | Path) -> IngestConfig:
         return tuple(v.strip() for v in value)
 
     camera_frame = top.get("camera_frame", str, None)
+    robot = top.get("robot", dict, {})
+    try:  # as SortieWriter stores it, so that a bad value fails now, not after the frames
+        json.dumps(robot, sort_keys=True, allow_nan=False)
+    except (TypeError, ValueError) as exc:
+        raise InputError(f"robot must hold only JSON values: strings, finite numbers, lists "
+                         f"and mappings with string keys ({exc})", path) from None
     colour_topic, camera_info_topic = top.topic(colour_key), top.topic("camera_info")
     if len({colour_topic, depth_topic, camera_info_topic}) < 3:
         raise InputError("colour, depth and camera_info must be three different topics", path)
@@ -278,7 +329,7 @@ def load_config(path: str | Path) -> IngestConfig:
         pair_tolerance=top.positive("pair_tolerance", 0.005) or 0.005,
         tf_topics=topics("tf_topics", ("/tf",)),
         tf_static_topics=topics("tf_static_topics", ("/tf_static",)),
-        poses=poses, footholds=feet, robot=top.get("robot", dict, {}))
+        poses=poses, footholds=feet, robot=robot)
 
 
 # --------------------------------------------------------------------------- geometry
@@ -638,7 +689,8 @@ def _camera_poses(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, camera_frame: str,
 
 def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, bag: Path
                ) -> tuple[np.ndarray, list[str], np.ndarray, int]:
-    """(K,) stamps s, K foot names, (K, 3) odom-frame points, number skipped for TF gaps."""
+    """(K,) int64 stamps ns, K foot names, (K, 3) odom-frame points, number skipped for TF
+    gaps."""
     fc = cfg.footholds
     stamps: list[np.ndarray] = []
     names: list[str] = []
@@ -667,8 +719,9 @@ def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, bag: Path
             v = np.array([r[1] for r in rows], dtype=np.float64)
             threshold = 0.5 if fc.force_threshold is None else fc.force_threshold
             on = v > threshold
-            down = on & ~np.concatenate([[False], on[:-1]])  # touchdowns: rising edges
-            s = s[down]
+            # touchdowns: observed rising edges; a foot already down at the first sample
+            # touched down before the log began, at an unknown instant
+            s = s[1:][on[1:] & ~on[:-1]]
             if not len(s):
                 continue
             T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
@@ -679,11 +732,11 @@ def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, bag: Path
             names += [foot] * int(ok.sum())
             xyz.append(pts[ok])
     if not names:
-        return np.zeros(0), [], np.zeros((0, 3)), skipped
+        return np.zeros(0, np.int64), [], np.zeros((0, 3)), skipped
     s_all = np.concatenate(stamps)
     p_all = np.concatenate(xyz)
     order = sorted(range(len(names)), key=lambda k: (int(s_all[k]), names[k]))
-    return (s_all[order] / NS, [names[k] for k in order], p_all[order], skipped)
+    return s_all[order], [names[k] for k in order], p_all[order], skipped
 
 
 class _FrameSink:
@@ -694,12 +747,13 @@ class _FrameSink:
         self.writer, self.bar = writer, bar
         self.q: queue.Queue[tuple | None] = queue.Queue(maxsize=8)
         self.error: BaseException | None = None
+        self.discard = False
         self.thread = threading.Thread(target=self._run, name="sortie-writer", daemon=True)
         self.thread.start()
 
     def _run(self) -> None:
         while (item := self.q.get()) is not None:
-            if self.error is None:
+            if self.error is None and not self.discard:
                 try:
                     stamp_ns, rgb, depth, T = item
                     self.writer.add_frame(stamp_ns / NS, rgb, depth, T, stamp_ns=stamp_ns)
@@ -712,10 +766,14 @@ class _FrameSink:
             raise self.error
         self.q.put((stamp_ns, rgb, depth, T))
 
-    def close(self) -> None:
+    def close(self, discard: bool = False) -> None:
+        """Wait until the thread has written the queued frames and ended; with ``discard``
+        (the caller is failing or was interrupted: the sortie will not be kept) it drops
+        them instead, so that the temporary folder is removed soon and by no one else."""
+        self.discard = discard
         self.q.put(None)
         self.thread.join()
-        if self.error is not None:
+        if self.error is not None and not discard:
             raise self.error
 
 
@@ -865,12 +923,14 @@ def _write(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path, p:
                         sink.put(int(colour[ci[nxt]]), rgbs.pop(nxt), depths.pop(nxt),
                                  poses[nxt])
                         nxt += 1
-            finally:
-                sink.close()
+            except BaseException:  # an error, Ctrl-C or SIGTERM: stop writing frames now
+                sink.close(discard=True)
+                raise
+            sink.close()
             if nxt < n:
                 raise InputError(f"bag ends early: {n - nxt} of {n} frames were not found "
                                  "again on the second read", bag)
-            w.set_footholds(f_stamps, list(f_names), f_xyz)
+            w.set_footholds(f_stamps / NS, list(f_names), f_xyz, stamp_ns=f_stamps)
     finally:
         bar.close()
 

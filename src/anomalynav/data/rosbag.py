@@ -649,9 +649,56 @@ def grid_map_to_arrays(msg: Any) -> tuple[dict[str, np.ndarray], float, tuple[fl
 # --------------------------------------------------------------------------- bags
 
 
-def _bag_problem(exc: BaseException) -> str:
-    text = " ".join(str(a) for a in exc.args) or type(exc).__name__
-    return text.splitlines()[0] if text else type(exc).__name__
+def _detail(exc: BaseException) -> str:
+    """What rosbags, sqlite3 or mcap said, as a short printable phrase (never raw bytes, a
+    tuple of arguments or a second line)."""
+    if isinstance(exc, UnicodeDecodeError):
+        return "a record holds text that is not UTF-8"
+    if isinstance(exc, MemoryError | OverflowError):
+        return "a record declares an impossible size"
+    text = " ".join(str(exc).split())
+    if not text or isinstance(exc, AssertionError | KeyError | IndexError | TypeError):
+        return f"an inconsistent record ({type(exc).__name__})"
+    if " or database missing tables" in text:
+        return "no bag tables in the database"
+    text = text.split(": ", 1)[1] if text.startswith("Cannot open database ") else text
+    return "".join(c if c.isprintable() else "?" for c in text)[:200].rstrip(".")
+
+
+def _bag_kind(path: Path) -> str:
+    """The kind of bag at ``path``, for messages: ROS1, MCAP or ROS2 sqlite3."""
+    if path.suffix == ".bag":
+        return "ROS1"
+    if path.suffix == ".mcap" or (path.is_dir() and any(path.glob("*.mcap"))):
+        return "MCAP"
+    return "ROS2 sqlite3"
+
+
+def _open_problem(exc: BaseException, path: Path) -> str:
+    """One line saying what is wrong with a bag that rosbags cannot open, and the remedy."""
+    if isinstance(exc, OSError):
+        return f"cannot read the bag ({exc.strerror or _detail(exc)})"
+    kind, text, detail = _bag_kind(path), str(exc), _detail(exc)
+    if path.is_dir() and any(w in text for w in ("metadata", "YAML", "Rosbag2 version",
+                                                 "files are missing")):
+        return f"bad metadata.yaml in the ROS2 bag ({detail})"
+    if kind == "MCAP" and "end magic" in text:
+        return ("truncated MCAP file (it does not end with the MCAP magic, as when a "
+                "recording is cut off): `mcap recover` rebuilds it")
+    if "magic is invalid" in text or "seems to be empty" in text:
+        return {"ROS1": "not a ROS1 bag (it does not start with #ROSBAG V2.0)",
+                "MCAP": "not an MCAP file (it does not start with the MCAP magic)"
+                }.get(kind, f"not a {kind} bag ({detail})")
+    if "not supported" in text:
+        return f"unsupported {kind} bag ({detail})"
+    if kind == "ROS1":
+        return ("truncated or unindexed ROS1 bag (its index is missing or damaged, as when a "
+                "recording is cut off): run `rosbag reindex` on it")
+    if kind == "MCAP":
+        return f"damaged MCAP file ({detail})"
+    if "not a database" in text:
+        return "not a ROS2 bag: the .db3 file is not an sqlite3 database"
+    return f"truncated or damaged ROS2 sqlite3 bag ({detail})"
 
 
 class BagReader:
@@ -676,7 +723,8 @@ class BagReader:
             raise InputError("no such bag", self.path)
         if self.path.is_dir() and not (self.path / "metadata.yaml").exists():
             raise InputError("not a ROS2 bag (no metadata.yaml in the folder; a recording "
-                             "cut off before it was written?)", self.path)
+                             "cut off before it was written? `ros2 bag reindex` writes it)",
+                             self.path)
         if self.path.is_file() and self.path.suffix not in (".bag", ".db3", ".mcap"):
             with self.path.open("rb") as f:
                 magic = f.read(13)
@@ -689,8 +737,8 @@ class BagReader:
                                default_typestore=get_typestore(Stores.ROS2_HUMBLE))
             reader.open()
         except Exception as exc:  # rosbags raises many kinds for a bad file
-            raise InputError(f"not a readable bag: truncated, damaged or not a bag "
-                             f"({_bag_problem(exc)})", self.path) from None
+            raise InputError(f"not a readable bag: {_open_problem(exc, self.path)}",
+                             self.path) from None
         self._reader = reader
         return self
 
@@ -750,13 +798,13 @@ class BagReader:
             except StopIteration:
                 return
             except Exception as exc:  # rosbags, sqlite3, mcap, zstd errors
-                raise InputError(f"bag ends early or is damaged ({_bag_problem(exc)})",
-                                 self.path) from None
+                raise InputError(f"damaged {_bag_kind(self.path)} bag: a chunk or message "
+                                 f"record does not read ({_detail(exc)})", self.path) from None
             try:
                 msg = self.reader.deserialize(raw, conn.msgtype)
             except Exception as exc:
                 raise InputError(f"topic {conn.topic}: message at {log_ns} ns does not "
-                                 f"deserialize as {conn.msgtype} ({_bag_problem(exc)})",
+                                 f"deserialize as {conn.msgtype} ({_detail(exc)})",
                                  self.path) from None
             yield conn.topic, conn.msgtype, int(log_ns), msg
 
