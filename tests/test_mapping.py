@@ -250,3 +250,223 @@ def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
     assert back.train_summary_["centre_depth_m"] == z
     ramp = ScoreRamp.from_detector(back)
     assert ramp.scale == pytest.approx((q["q95"] - q["q50"]) / np.log(19.0))
+
+
+def _set_json(key: str, value: object, *, raw: str | None = None) -> object:
+    """Mutator of map.json: ``key`` set to ``value`` (or to the literal JSON text ``raw``)."""
+    def mutate(out: Path) -> None:
+        import json
+
+        info = json.loads((out / "map.json").read_text())
+        info[key] = "@raw@" if raw is not None else value
+        (out / "map.json").write_text(json.dumps(info).replace('"@raw@"', raw or ""))
+    return mutate
+
+
+def _set_array(name: str, value: np.ndarray | None = None, *, index: tuple = (3, 4),
+               cell: float = 7.0) -> object:
+    """Mutator of ``name``.npy: replaced by ``value``, or its cell ``index`` set to ``cell``."""
+    def mutate(out: Path) -> None:
+        arr = np.load(out / f"{name}.npy") if value is None else value
+        if value is None:
+            arr[index] = cell
+        np.save(out / f"{name}.npy", arr)
+    return mutate
+
+
+def _write(name: str, data: bytes | None) -> object:
+    """Mutator of a map file: deleted (None), cut short (b"half") or given ``data``."""
+    def mutate(out: Path) -> None:
+        target = out / name
+        if data is None:
+            target.unlink()
+        else:
+            target.write_bytes(data if data != b"half" else target.read_bytes()[:200])
+    return mutate
+
+
+DAMAGED = [
+    (_set_array("prob"), "prob.npy", r"in \[0, 1\] or NaN \(unknown\), found 7.0"),
+    (_set_array("prob", cell=-np.inf), "prob.npy", "found -inf"),
+    (_set_array("count", cell=-1), "count.npy", "counts must be >= 0"),
+    (_set_array("count", np.zeros((30, 40), np.float32)), "count.npy", "expected int32"),
+    (_set_array("prob", np.zeros((40, 30), np.float32)), "prob.npy", r"\(30, 40\), found"),
+    (_write("prob.npy", b"half"), "prob.npy", "truncated"),
+    (_write("prob.npy", b""), "prob.npy", "truncated"),
+    (_write("count.npy", None), "count.npy", "missing"),
+    (_write("map.json", b'{"format": "anomalynav.map", '), "map.json", "not valid JSON"),
+    (_write("map.json", b"[1, 2]"), "map.json", "JSON object"),
+    (_write("map.json", b'{"resolution": NaN}'), "map.json", "not valid JSON"),
+    (_set_json("format", "anomalynav.infer"), "map.json", "not a map description"),
+    (_set_json("version", 2), "map.json", "version 2"),
+    (_set_json("resolution", 0), "map.json", "resolution must be > 0"),
+    (_set_json("resolution", "0.1"), "map.json", "resolution must be a finite number"),
+    (_set_json("resolution", True), "map.json", "resolution must be a finite number"),
+    (_set_json("resolution", None, raw="1e400"), "map.json", "resolution must be a finite number"),
+    (_set_json("origin", [0.0]), "map.json", r"origin must be \[x, y\]"),
+    (_set_json("origin", [0.0, None]), "map.json", "origin must be a finite number"),
+    (_set_json("shape", [30]), "map.json", "shape must be"),
+    (_set_json("shape", [30.0, 40]), "map.json", "shape must be"),
+    (_set_json("shape", [100000, 100000]), "map.json", "more than 25,000,000 cells"),
+    (_set_json("frame_id", 5), "map.json", "frame_id must be"),
+    (_set_json("meta", [1]), "map.json", "meta must be a JSON object"),
+]
+
+
+@pytest.mark.parametrize("mutate, name, message", DAMAGED)
+def test_load_map_refuses_damaged_files(tmp_path: Path, mutate: object, name: str,
+                                        message: str) -> None:
+    """Every damaged or inconsistent map file is refused at load, naming it (a map with
+    P = 7 used to load, and the planner then said "no path")."""
+    out = save_map(example_map(), tmp_path / "map")
+    mutate(out)  # type: ignore[operator]
+    with pytest.raises(InputError, match=message) as err:
+        load_map(out)
+    assert err.value.path == out / name
+
+
+def test_plan_command_on_a_map_with_p_7(tmp_path: Path,
+                                        capsys: pytest.CaptureFixture[str]) -> None:
+    from anomalynav.cli import main
+
+    out = save_map(example_map(), tmp_path / "map")
+    _set_array("prob")(out)  # type: ignore[operator]
+    assert main(["plan", str(out), "--start", "0,4", "--goal", "1,5", "--out",
+                 str(tmp_path / "p")]) == 2
+    err = capsys.readouterr().err
+    assert err == f"anomalynav: error: {out / 'prob.npy'}: P(traversable) must be in [0, 1] " \
+                  "or NaN (unknown), found 7.0\n"
+    assert not (tmp_path / "p").exists()
+
+
+def test_load_map_names_folders_that_are_not_maps(tmp_path: Path) -> None:
+    with pytest.raises(InputError, match="map folder does not exist"):
+        load_map(tmp_path / "absent")
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(InputError, match="not a folder"):
+        load_map(tmp_path / "file")
+    infer = tmp_path / "infer"
+    infer.mkdir()
+    (infer / "infer.json").write_text('{"format": "anomalynav.infer"}')
+    with pytest.raises(InputError, match=r"no map.json\) \(this is an infer output\)") as err:
+        load_map(infer)
+    assert err.value.path == infer
+
+
+@pytest.mark.filterwarnings("error")
+def test_fusion_refuses_gigantic_grids_and_bad_poses(tmp_path: Path) -> None:
+    """A resolution of 1e-9 m (or 1e-320) would need ~1e19 cells: refused before any
+    allocation, naming the input, without a warning; as are NaN poses and huge bounds."""
+    depth = np.full((H, W), 2.0, np.float32)
+    logit = np.full((H, W), 1.0, np.float32)
+    frame = (depth, logit, looking_down(0.0, 0.0, 2.0))
+    src = tmp_path / "sortie"
+    for res in (1e-9, 1e-300, 1e-320):
+        with pytest.raises(InputError, match="cells, more than the 25,000,000") as err:
+            fuse_observations([frame], K, resolution=res, source=src)
+        assert err.value.path == src
+    for res in (float("inf"), float("nan"), 0.0, -0.1):
+        with pytest.raises(InputError, match="resolution must be a positive number"):
+            fuse_observations([frame], K, resolution=res, source=src)
+    for bounds in ((-1e6, -1e6, 1e6, 1e6), (0.0, 0.0, 1e300, 1.0)):
+        with pytest.raises(InputError, match="cells, more than"):
+            fuse_observations([frame], K, bounds=bounds, source=src)
+    bad_pose = looking_down(0.0, 0.0, 2.0)
+    bad_pose[0, 3] = np.nan
+    with pytest.raises(InputError, match="non-finite world points") as err:
+        fuse_observations([frame, (depth, logit, bad_pose)], K, source=src)
+    assert err.value.path == src
+    with pytest.raises(InputError, match="no pixel could be projected") as err:
+        fuse_observations([], K, source=src)
+    assert err.value.path == src
+
+
+@pytest.fixture(scope="module")
+def depth_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """A small fitted D model saved as a run folder."""
+    from synthetic import make_patches
+
+    from anomalynav.detector import Detector
+
+    train = make_patches(40, "flat", seed=0, modalities="D")
+    det = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
+    return det.save(tmp_path_factory.mktemp("runs") / "d")
+
+
+def test_build_map_names_the_sortie(tmp_path: Path, depth_run: Path) -> None:
+    """ "no pixel could be projected" and a bad --every name the sortie folder."""
+    from test_dense import write_sortie
+
+    from anomalynav.mapping import build_map
+
+    sortie = write_sortie(tmp_path / "s", n_frames=2)
+    near = FusionParams(min_range_m=0.0, max_range_m=0.05)   # the ground is farther
+    with pytest.raises(InputError, match="no pixel could be projected") as err:
+        build_map(depth_run, sortie, params=near, progress=False)
+    assert err.value.path == sortie
+    with pytest.raises(InputError, match="every") as err:
+        build_map(depth_run, sortie, every=0, progress=False)
+    assert err.value.path == sortie
+
+
+@pytest.mark.parametrize("extra, expect, message", [
+    (["--resolution", "1e-9"], "sortie", "cells, more than"),
+    (["--resolution", "nan"], "sortie", "resolution must be"),
+    (["--resolution", "inf"], "sortie", "resolution must be"),
+    (["--resolution", "0"], "sortie", "resolution must be"),
+    (["--every", "0"], "sortie", "every must be a positive integer"),
+    (["--every", "-3"], "sortie", "every must be a positive integer"),
+    (["--out", "{sortie}"], "sortie", "must not be the sortie"),
+    (["--out", "{sortie}/map"], "sortie/map", "must not be the sortie, inside it"),
+    (["--out", "{run}"], "run", "is not a map folder; refusing"),
+])
+def test_map_command_refuses_bad_options(tmp_path: Path, depth_run: Path,
+                                         capsys: pytest.CaptureFixture[str],
+                                         extra: list[str], expect: str, message: str) -> None:
+    import shutil
+
+    from test_dense import write_sortie
+
+    from anomalynav.cli import main
+
+    sortie = write_sortie(tmp_path / "sortie", n_frames=2)
+    run = shutil.copytree(depth_run, tmp_path / "run")
+    names = {"sortie": sortie, "run": run}
+    extra = [v.format(**names) for v in extra]
+    argv = ["map", str(run), str(sortie), "--out", str(tmp_path / "map"), *extra,
+            "--no-progress"]
+    before = sorted(p.name for p in tmp_path.rglob("*"))
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert f"{tmp_path / expect}: " in err and message in err, err
+    assert sorted(p.name for p in tmp_path.rglob("*")) == before
+
+
+def test_export_refuses_bad_maps_and_places(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from test_dense import write_sortie
+
+    from anomalynav.cli import main
+    from anomalynav.export import export_folders
+
+    sortie = write_sortie(tmp_path / "sortie", n_frames=2)
+    tmap = example_map()
+    tmap.meta["sortie"] = str(sortie)
+    out = save_map(tmap, tmp_path / "map")
+    for to, what in ((out / "x.mcap", "map folder"), (sortie / "x.mcap", "sortie"),
+                     (out, "map folder"), (tmp_path, "map folder")):
+        with pytest.raises(InputError, match=f"must not be the {what}, inside it or hold") \
+                as err:
+            export_folders([out], to, progress=False)
+        assert err.value.path == to and not (out / "x.mcap").exists()
+    _set_json("meta", {"sortie": 3})(out)  # type: ignore[operator]
+    with pytest.raises(InputError, match="recorded sortie must be a folder name") as err:
+        export_folders([out], tmp_path / "x.mcap", progress=False)
+    assert err.value.path == out / "map.json"
+    _set_array("prob")(out)  # type: ignore[operator]
+    with pytest.raises(InputError, match=r"found 7\.0") as err:
+        export_folders([out], tmp_path / "x.mcap", progress=False)
+    assert err.value.path == out / "prob.npy"
+    assert main(["export", str(out), "--to", str(tmp_path / "x.bag"), "--format", "zip"]) == 2
+    assert capsys.readouterr().err.startswith(f"anomalynav: error: {tmp_path / 'x.bag'}: ")

@@ -145,3 +145,133 @@ def test_hazard_crossing_counter_sees_hazards(site: Sortie) -> None:
     step = np.array([2.0, 0.0])
     line = np.array([wall - step, wall + step])
     assert hazard_cells_crossed(line, truth) > 0
+
+
+def disk_dilation(blocked: np.ndarray, radius_cells: float) -> np.ndarray:
+    """The definition inflation had before the distance transform: a dilation by the disk
+    of integer offsets (dx, dy) with dx^2 + dy^2 <= r^2 (to 1e-9)."""
+    from scipy import ndimage
+
+    r = radius_cells + 1e-9
+    n = int(np.floor(r))
+    yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
+    return ndimage.binary_dilation(blocked, structure=(xx**2 + yy**2) <= r * r + 1e-9)
+
+
+@pytest.mark.parametrize("inflate_m", [0.05, 0.1, 0.1 * np.sqrt(2), 0.15, 0.2, 0.1 * np.sqrt(5),
+                                       0.3, 0.5, 0.75])
+def test_inflation_keeps_its_definition(inflate_m: float) -> None:
+    """The distance transform blocks exactly the cells the disk dilation blocked,
+    including cells at exactly inflate_m (e.g. the diagonal neighbour at 0.1 sqrt 2)."""
+    from anomalynav.planning import inflate
+
+    rng = np.random.default_rng(1)
+    blocked = rng.uniform(size=(40, 50)) < 0.03
+    np.testing.assert_array_equal(inflate(blocked, inflate_m / 0.1),
+                                  disk_dilation(blocked, inflate_m / 0.1))
+    assert not inflate(np.zeros((4, 5), bool), 2.0).any()
+
+
+def test_large_inflation_is_linear_in_cells() -> None:
+    """--inflate 25 on a 60 x 60 m map: the disk erosion needed 9e10 operations (and
+    --inflate 1000 a 20001^2 structure: MemoryError); the distance transform is O(cells)."""
+    import time
+
+    prob = np.full((600, 600), 0.9, np.float32)
+    prob[300, 300] = 0.05
+    tmap = TraversabilityMap(prob=prob, count=np.ones((600, 600), np.int32), resolution=0.1,
+                             origin=np.zeros(2))
+    t0 = time.perf_counter()
+    cost = cost_grid(tmap, inflate_m=25.0)
+    assert time.perf_counter() - t0 < 5.0
+    dy = np.arange(-250, 251)
+    lattice_points = int((2 * np.floor(np.sqrt(250.0**2 - dy**2) + 1e-9) + 1).sum())
+    assert np.isinf(cost).sum() == lattice_points
+    assert np.isinf(cost[300, 50]) and np.isfinite(cost[300, 49])
+
+
+def test_inflation_is_bounded_by_the_map() -> None:
+    tmap = corridor_map()                                  # 10 x 6 m
+    assert np.isinf(cost_grid(tmap, inflate_m=5.0)).all()  # half the larger side: allowed
+    with pytest.raises(InputError, match=r"more than half the map's larger side \(at most 5 m"):
+        cost_grid(tmap, inflate_m=5.01)
+    for bad in (float("nan"), float("inf"), -0.1):
+        with pytest.raises(InputError, match="finite number of metres"):
+            plan(tmap, (2.0, 2.0), (8.0, 2.0), inflate_m=bad)
+
+
+def test_plan_refuses_bad_start_and_goal_values() -> None:
+    tmap = corridor_map()
+    for bad in ((np.nan, 2.0), (np.inf, 2.0), (2.0,), "a,b", None):
+        with pytest.raises(InputError, match="start must be a finite x, y pair"):
+            plan(tmap, bad, (8.0, 2.0))
+
+
+def test_save_plan_replaces_only_a_plan(tmp_path: Path) -> None:
+    tmap = corridor_map()
+    path = plan(tmap, (2.0, 2.0), (8.0, 2.0))
+    out = save_plan(path, tmap, tmp_path / "plan")
+    save_plan(path, tmap, out)                             # an earlier plan: replaced
+    beside = tmp_path / "notes"
+    beside.mkdir()
+    (beside / "notes.txt").write_text("keep")
+    save_plan(path, tmap, beside)                          # other files are left alone
+    assert (beside / "notes.txt").read_text() == "keep"
+    foreign = tmp_path / "mine"
+    foreign.mkdir()
+    (foreign / "path.csv").write_text("my own data\n")
+    with pytest.raises(InputError, match="not an earlier plan's; refusing") as err:
+        save_plan(path, tmap, foreign)
+    assert err.value.path == foreign
+    assert (foreign / "path.csv").read_text() == "my own data\n"
+    assert sorted(p.name for p in foreign.iterdir()) == ["path.csv"]
+
+
+def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
+    """Run the CLI expecting bad input: exit 2 and one stderr line, returned."""
+    from anomalynav.cli import main
+
+    capsys.readouterr()
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--inflate", "1000"], "half the map's larger side"),
+    (["--inflate", "30"], "half the map's larger side"),
+    (["--inflate", "nan"], "finite number of metres"),
+    (["--inflate", "inf"], "finite number of metres"),
+    (["--start", "nan,2"], "start must be a finite"),
+    (["--goal", "8,inf"], "goal must be a finite"),
+    (["--start", "2"], "not X,Y"),
+    (["--start", "-5,2"], "outside the map"),
+    (["--start", "-1e308,0"], "start (-1e+308, 0) is outside the map"),
+    (["--goal", "1e308,-1e308"], "outside the map"),
+    (["--start", "5,2"], "impassable"),
+    (["--max-anomaly", "2"], "max_anomaly"),
+])
+@pytest.mark.filterwarnings("error")  # a RuntimeWarning would be a second stderr line
+def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str],
+                                    extra: list[str], message: str) -> None:
+    from anomalynav.mapping import save_map
+
+    m = save_map(corridor_map(), tmp_path / "map")
+    argv = ["plan", str(m), "--start", "2,2", "--goal", "8,2", "--out", str(tmp_path / "p"),
+            *extra]
+    err = cli_error(argv, capsys)
+    assert f"{m}: " in err and message in err, err
+    assert not (tmp_path / "p").exists()
+
+
+def test_plan_command_no_path_names_the_map(tmp_path: Path,
+                                            capsys: pytest.CaptureFixture[str]) -> None:
+    from anomalynav.mapping import save_map
+
+    closed = corridor_map()
+    closed.prob[:, 48:52] = 0.05
+    m = save_map(closed, tmp_path / "map")
+    err = cli_error(["plan", str(m), "--start", "2,2", "--goal", "8,2", "--out",
+                     str(tmp_path / "p")], capsys)
+    assert f"{m}: no path" in err

@@ -14,7 +14,7 @@ from typing import Annotated
 import typer
 
 from anomalynav.cli_study import study_app
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, naming
 
 app = typer.Typer(
     add_completion=False,
@@ -296,12 +296,12 @@ def map_(
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
     _existing_dir(run_dir, "run")
     _existing_dir(sortie, "sortie")
-    if not resolution > 0:
-        raise InputError(f"--resolution must be positive, got {resolution}")
-    from anomalynav.mapping import build_map, save_map
+    from anomalynav.mapping import build_map, check_map_out, save_map
 
-    tmap = build_map(run_dir, sortie, resolution=resolution, every=every, frame_id=frame_id,
-                     progress=progress)
+    check_map_out(out, sortie)  # before the slow part
+    with naming(sortie):  # --resolution, --every: what they make of this sortie
+        tmap = build_map(run_dir, sortie, resolution=resolution, every=every,
+                         frame_id=frame_id, progress=progress)
     typer.echo(f"map written to {save_map(tmap, out)}")
 
 
@@ -324,8 +324,10 @@ def plan(
     from anomalynav.planning import save_plan
 
     tmap = load_map(map_dir)
-    path = plan_path(tmap, _xy(start, "--start"), _xy(goal, "--goal"),
-                     allow_unknown=allow_unknown, max_anomaly=max_anomaly, inflate_m=inflate)
+    with naming(map_dir):  # options, start, goal, "no path": all about this map
+        path = plan_path(tmap, _xy(start, "--start"), _xy(goal, "--goal"),
+                         allow_unknown=allow_unknown, max_anomaly=max_anomaly,
+                         inflate_m=inflate)
     save_plan(path, tmap, out)
     typer.echo(f"path of {path.length:.2f} m written to {out}")
 
@@ -350,9 +352,10 @@ def export(
     from anomalynav.data.rosbag import BAG_FORMATS
     from anomalynav.export import export_folders
 
-    fmt = None if bag_format is None else _choice(bag_format, BAG_FORMATS, "--format")
-    summary = export_folders(inputs, to, fmt=fmt, sortie=sortie, camera_frame=camera_frame,
-                             overlays=overlays, progress=progress)
+    with naming(to):  # --format and the like: about the bag to write
+        fmt = None if bag_format is None else _choice(bag_format, BAG_FORMATS, "--format")
+        summary = export_folders(inputs, to, fmt=fmt, sortie=sortie, camera_frame=camera_frame,
+                                 overlays=overlays, progress=progress)
     parts = [f"{summary['frames']} masks", f"{summary['overlays']} overlays"]
     if summary["map"]:
         parts.append("the map")

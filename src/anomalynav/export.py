@@ -17,7 +17,6 @@ an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.data.
 
 from __future__ import annotations
 
-import json
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -27,9 +26,11 @@ import cv2
 import numpy as np
 from tqdm import tqdm
 
+from anomalynav.atomic import check_apart
 from anomalynav.data import rosbag
 from anomalynav.data.rosbag import BagFormat, BagWriter
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json_object
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import Sortie
@@ -193,14 +194,29 @@ def bag_format_of(out: Path) -> BagFormat:
     return "ros1" if suffix == ".bag" else "mcap" if suffix == ".mcap" else "ros2"
 
 
-def _read_json(path: Path, fmt: str) -> dict[str, Any]:
-    try:
-        info = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, ValueError) as exc:
-        raise InputError(f"unreadable ({exc})", path) from None
-    if not isinstance(info, dict) or info.get("format") != fmt:
-        raise InputError(f"not a {fmt!r} description", path)
-    return info
+def _recorded_sortie(path: Path) -> str | None:
+    """The sortie an infer.json records (None if it records none)."""
+    info = read_json_object(path, what="infer description")
+    if info.get("format") != "anomalynav.infer":
+        raise InputError("not an 'anomalynav.infer' description", path)
+    return _sortie_field(info.get("sortie"), path)
+
+
+def _sortie_field(value: Any, path: Path) -> str | None:
+    """A recorded sortie: absent (None) or a non-empty string, else InputError naming ``path``."""
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        raise InputError(f"the recorded sortie must be a folder name, got {value!r}", path)
+    return value
+
+
+def _check_bag_out(out: Path, inputs: Mapping[str, Path | None]) -> None:
+    """Refuse a bag that would be, lie in or hold an input folder (named by role): writing
+    that folder again (a new map, a new infer run) would delete the bag, or the reverse."""
+    for what, folder in inputs.items():
+        if folder is not None:
+            check_apart(out, folder, what)
 
 
 def _classify(inputs: Sequence[Path]) -> tuple[Path | None, Path | None]:
@@ -237,16 +253,6 @@ def _frames(folder: Path, sortie: Sortie) -> list[tuple[int, Path, Path | None]]
     return frames
 
 
-def _load_mask(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    try:
-        m = np.load(path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"unreadable score map ({exc})", path) from None
-    if m.shape != shape or m.dtype != np.float32:
-        raise InputError(f"expected float32 {shape}, found {m.dtype} {m.shape}", path)
-    return m
-
-
 def _load_overlay(path: Path, shape: tuple[int, int]) -> np.ndarray:
     bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
     if bgr is None or bgr.shape[:2] != shape:
@@ -279,15 +285,15 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
         A summary: output, format, sortie, frames, overlays written, whether a map was.
     """
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.mapping import load_map
+    from anomalynav.mapping import load_array, load_map
 
     if not inputs:
         raise InputError("nothing to export: give an infer output and/or a map folder")
     infer_dir, map_dir = _classify([Path(p) for p in inputs])
-    recorded = (_read_json(infer_dir / "infer.json", "anomalynav.infer").get("sortie")
-                if infer_dir else None)
+    recorded = _recorded_sortie(infer_dir / "infer.json") if infer_dir else None
     tmap = load_map(map_dir) if map_dir else None
-    map_sortie = tmap.meta.get("sortie") if tmap is not None else None
+    map_sortie = (_sortie_field(tmap.meta.get("sortie"), map_dir / "map.json")
+                  if map_dir and tmap is not None else None)
     if sortie is None and recorded and map_sortie and (
             Path(recorded).resolve() != Path(map_sortie).resolve()):
         raise InputError(f"the map was made from {map_sortie}, the masks from {recorded}; "
@@ -299,8 +305,11 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
     if not (src / "sortie.json").is_file():
         hint = "" if sortie is not None else " (recorded by the input; give --sortie)"
         raise InputError(f"no sortie here{hint}", src)
+    _check_bag_out(Path(out), {"infer folder": infer_dir, "map folder": map_dir, "sortie": src})
     s = read_sortie(src)
-    cam = camera_frame or s.meta.get("camera", {}).get("frame_id") or DEFAULT_CAMERA_FRAME
+    camera = s.meta.get("camera")
+    cam = (camera_frame or (camera.get("frame_id") if isinstance(camera, dict) else None)
+           or DEFAULT_CAMERA_FRAME)
     frames = _frames(infer_dir, s) if infer_dir else []
     shape = (s.height, s.width)
     with_overlay = [(st, png) for st, _, png in frames if png is not None] if overlays else []
@@ -309,7 +318,7 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
 
     def masks() -> Iterator[tuple[int, np.ndarray]]:
         for stamp, npy, _ in frames:
-            yield stamp, _load_mask(npy, shape)
+            yield stamp, load_array(npy, np.float32, shape)
             bar.update(1)
 
     def overlay_images() -> Iterator[tuple[int, np.ndarray]]:

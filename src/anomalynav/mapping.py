@@ -30,6 +30,7 @@ Files (``save_map`` / ``load_map``)::
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 from collections.abc import Iterable
@@ -42,7 +43,8 @@ import numpy as np
 from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.camera import ray_axes
 from anomalynav.data.sortie import Sortie, read_sortie
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, naming
+from anomalynav.jsonfile import read_json_object
 from anomalynav.navmap import OccupancyGrid, write_nav2_map
 
 if TYPE_CHECKING:
@@ -50,11 +52,15 @@ if TYPE_CHECKING:
     from anomalynav.detector import Detector
     from anomalynav.planning import PlannedPath
 
-__all__ = ["FORMAT_NAME", "FusionParams", "ScoreRamp", "TraversabilityMap", "build_map",
-           "fuse_observations", "load_map", "map_figure", "save_map"]
+__all__ = ["FORMAT_NAME", "MAX_CELLS", "FusionParams", "ScoreRamp", "TraversabilityMap",
+           "build_map", "check_map_out", "fuse_observations", "load_array", "load_map",
+           "map_figure", "save_map"]
 
 FORMAT_NAME = "anomalynav.map"
 FORMAT_VERSION = 1
+#: Most cells a map may have (e.g. 500 x 500 m at 0.1 m): 16 bytes each while fusing, 32 in
+#: its figure; a finer resolution over a larger area is refused rather than run out of memory.
+MAX_CELLS = 25_000_000
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
 
@@ -219,11 +225,16 @@ class TraversabilityMap:
         return (x0, x0 + w * self.resolution, y0, y0 + h * self.resolution)
 
     def cell_of(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(N, 2) world points -> rows (N,), columns (N,) and an inside-the-map mask (N,)."""
+        """(N, 2) world points -> rows (N,), columns (N,) and an inside-the-map mask (N,).
+
+        Points outside (also NaN or 1e308 ones) get a row or column just outside: -1 or H / W.
+        """
         xy = np.atleast_2d(np.asarray(xy, dtype=np.float64))
-        i = np.floor((xy[:, 0] - self.origin[0]) / self.resolution).astype(np.int64)
-        j = np.floor((xy[:, 1] - self.origin[1]) / self.resolution).astype(np.int64)
         h, w = self.shape
+        with np.errstate(over="ignore", invalid="ignore"):
+            f = np.floor((xy - self.origin[:2]) / self.resolution)
+        f = np.clip(np.nan_to_num(f, nan=-1.0), -1, [w, h]).astype(np.int64)
+        i, j = f[:, 0], f[:, 1]
         inside = (i >= 0) & (i < w) & (j >= 0) & (j < h)
         return j, i, inside
 
@@ -270,12 +281,65 @@ def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K
     return xy, lg[rows, cols].astype(np.float64)
 
 
+def _check_cells(lo: np.ndarray, hi: np.ndarray, res: float, source: Path | None) -> None:
+    """Refuse a grid from cell ``lo`` to ``hi`` (float, inclusive) of more than MAX_CELLS."""
+    with np.errstate(over="ignore", invalid="ignore"):
+        n = float(np.prod(hi - lo + 1))
+    if not n <= MAX_CELLS:  # NaN and inf too
+        raise InputError(f"at {res:g} m per cell the map would have {n:.3g} cells, more than "
+                         f"the {MAX_CELLS:,} allowed: use a coarser resolution or smaller "
+                         "bounds", source)
+
+
+def _floor_cells(xy: np.ndarray, res: float, source: Path | None) -> np.ndarray:
+    """(N, 2) float cells (column, row) of one frame's world points; they must be finite."""
+    if not np.isfinite(xy).all():
+        raise InputError("a frame gives non-finite world points (a pose or camera matrix "
+                         "with NaN or infinity?)", source)
+    with np.errstate(over="ignore"):  # a subnormal resolution: inf, refused by the caller
+        return np.floor(xy / res)
+
+
+def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
+    """``_floor_cells`` output (non-empty) as int64, once its span and values are sane."""
+    _check_cells(f.min(axis=0), f.max(axis=0), res, source)
+    if np.abs(f).max() > 2.0**52:
+        raise InputError(f"world points lie more than {2.0**52 * res:.3g} m from the origin "
+                         "(a bad pose?)", source)
+    return f.astype(np.int64)
+
+
+def _frame_means(cell: np.ndarray, lg: np.ndarray, params: FusionParams
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Cells (M, 2) seen by at least ``min_pixels`` of a frame's pixels, and their clipped
+    mean log-odds (M,)."""
+    c0 = cell.min(axis=0)
+    span = cell.max(axis=0) - c0 + 1
+    key = (cell[:, 1] - c0[1]) * span[0] + (cell[:, 0] - c0[0])
+    uniq, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+    total = np.bincount(inv, weights=np.clip(lg, -params.max_obs_logit, params.max_obs_logit))
+    keep = n >= params.min_pixels
+    uniq, mean = uniq[keep], total[keep] / n[keep]
+    return np.stack([uniq % span[0] + c0[0], uniq // span[0] + c0[1]], axis=1), mean
+
+
+def _bounds_cells(bounds: Any, res: float, source: Path | None) -> tuple[np.ndarray, np.ndarray]:
+    """First and last cell (column, row), int64, of ``bounds`` (xmin, ymin, xmax, ymax)."""
+    b = np.asarray(bounds, dtype=np.float64)
+    if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= b[0] or b[3] <= b[1]:
+        raise InputError(f"bounds must be (xmin, ymin, xmax, ymax), got {bounds!r}", source)
+    with np.errstate(over="ignore"):
+        first_last = np.stack([np.floor(b[:2] / res), np.ceil(b[2:] / res) - 1])
+    lo, hi = _int_cells(first_last, res, source)
+    return lo, hi
+
+
 def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
                       K: np.ndarray, *, resolution: float = 0.1,
                       params: FusionParams = FusionParams(),
                       bounds: tuple[float, float, float, float] | None = None,
-                      frame_id: str = "odom", meta: dict[str, Any] | None = None
-                      ) -> TraversabilityMap:
+                      frame_id: str = "odom", meta: dict[str, Any] | None = None,
+                      source: str | Path | None = None) -> TraversabilityMap:
     """Fuse per-pixel log-odds of traversability of many frames into a grid.
 
     Args:
@@ -288,54 +352,48 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
         bounds: (xmin, ymin, xmax, ymax) of the map in metres; default: the extent of all
             projected pixels. Cell edges lie on multiples of ``resolution`` either way.
         frame_id, meta: stored in the map.
+        source: the input (sortie folder) that errors name.
     Returns:
         The fused map.
+    Raises:
+        InputError: bad resolution or bounds, no pixel projected, non-finite world points,
+            or a grid of more than ``MAX_CELLS`` cells.
     """
+    src = None if source is None else Path(source)
     if not (isinstance(resolution, int | float) and math.isfinite(resolution)
             and resolution > 0):
-        raise InputError(f"resolution must be a positive number of metres, got {resolution!r}")
+        raise InputError(f"resolution must be a positive number of metres, got {resolution!r}",
+                         src)
     res = float(resolution)
-    per_frame: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = []
+    per_frame: list[tuple[np.ndarray, np.ndarray]] = []
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
     if bounds is not None:
-        b = np.asarray(bounds, dtype=np.float64)
-        if b.shape != (4,) or not np.isfinite(b).all() or b[2] <= b[0] or b[3] <= b[1]:
-            raise InputError(f"bounds must be (xmin, ymin, xmax, ymax), got {bounds!r}")
-        cmin = np.floor(b[:2] / res).astype(np.int64)
-        cmax = np.ceil(b[2:] / res).astype(np.int64) - 1
+        cmin, cmax = _bounds_cells(bounds, res, src)
     for depth, logit, T in observations:
         xy, lg = _project(depth, logit, T, K, params)
-        cell = np.floor(xy / res).astype(np.int64)
+        f = _floor_cells(xy, res, src)
         if bounds is not None:
-            inside = ((cell >= cmin) & (cell <= cmax)).all(axis=1)
-            cell, lg = cell[inside], lg[inside]
-        if len(cell) == 0:
+            inside = ((f >= cmin) & (f <= cmax)).all(axis=1)
+            f, lg = f[inside], lg[inside]
+        if len(f) == 0:
             continue
-        # Mean log-odds per cell of this frame.
-        c0 = cell.min(axis=0)
-        span = cell.max(axis=0) - c0 + 1
-        key = (cell[:, 1] - c0[1]) * span[0] + (cell[:, 0] - c0[0])
-        uniq, inv, n = np.unique(key, return_inverse=True, return_counts=True)
-        total = np.bincount(inv, weights=np.clip(lg, -params.max_obs_logit,
-                                                 params.max_obs_logit))
-        keep = n >= params.min_pixels
-        uniq, mean = uniq[keep], total[keep] / n[keep]
-        cells = np.stack([uniq % span[0] + c0[0], uniq // span[0] + c0[1]], axis=1)
-        per_frame.append((cells, mean, n[keep]))
+        cells, mean = _frame_means(_int_cells(f, res, src), lg, params)
+        per_frame.append((cells, mean))
         if len(cells):
             lo = np.minimum(lo, cells.min(axis=0))
             hi = np.maximum(hi, cells.max(axis=0))
+            _check_cells(lo, hi, res, src)
     if bounds is not None:
         lo, hi = cmin.astype(np.float64), cmax.astype(np.float64)
     if not np.isfinite(lo).all():
         raise InputError("no pixel could be projected into the map (no depth in range, or "
-                         "no finite scores)")
+                         "no finite scores)", src)
     lo_i, hi_i = lo.astype(np.int64), hi.astype(np.int64)
     w, h = (hi_i - lo_i + 1).tolist()
     L = np.zeros((h, w), dtype=np.float64)
     count = np.zeros((h, w), dtype=np.int32)
-    for cells, mean, _ in per_frame:
+    for cells, mean in per_frame:
         c = cells - lo_i
         L[c[:, 1], c[:, 0]] = np.clip(L[c[:, 1], c[:, 0]] + params.weight * mean,
                                       params.clamp_min, params.clamp_max)
@@ -347,6 +405,21 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
             "n_frames_fused": len(per_frame), **(meta or {})}
     return TraversabilityMap(prob=prob, count=count, resolution=res,
                              origin=lo_i.astype(np.float64) * res, frame_id=frame_id, meta=info)
+
+
+def _about(path: Path | None) -> contextlib.AbstractContextManager[None]:
+    """``errors.naming(path)``, or nothing when there is no path (a Detector object)."""
+    return contextlib.nullcontext() if path is None else naming(path)
+
+
+def _model_range(det: Detector) -> tuple[FusionParams, str]:
+    """Default fusion parameters, with the range the model was trained at if it records it."""
+    depth_q = (getattr(det, "train_summary_", None) or {}).get("centre_depth_m") or {}
+    if "q99" not in depth_q:
+        return FusionParams(), "default (model records no depths)"
+    return (FusionParams(max_range_m=max(round(float(depth_q["q99"]), 2),
+                                         FusionParams.min_range_m + 0.1)),
+            "99th percentile of the training patches' centre depth")
 
 
 def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Path | Sortie, *,
@@ -374,29 +447,29 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
     """
     from anomalynav.dense import _detector, infer_frames
 
+    run = Path(run_dir_or_detector) if isinstance(run_dir_or_detector, str | Path) else None
     det = _detector(run_dir_or_detector)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
     frame_id = frame_id or str(sortie.meta.get("odom_frame") or "odom")
     range_source = "given"
     if params is None:
-        depth_q = (getattr(det, "train_summary_", None) or {}).get("centre_depth_m") or {}
-        if "q99" in depth_q:
-            params = FusionParams(max_range_m=max(round(float(depth_q["q99"]), 2),
-                                                  FusionParams.min_range_m + 0.1))
-            range_source = "99th percentile of the training patches' centre depth"
-        else:
-            params, range_source = FusionParams(), "default (model records no depths)"
+        with _about(run):
+            params, range_source = _model_range(det)
     has_quantiles = "q95" in (det.threshold_info_.get("score_quantiles") or {})
     ramps: list[ScoreRamp] = []
     if scale is not None or has_quantiles:
-        ramps.append(ScoreRamp.from_detector(det, threshold=threshold, scale=scale))
+        with _about(run):
+            ramps.append(ScoreRamp.from_detector(det, threshold=threshold, scale=scale))
 
     def observations() -> Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]]:
-        for _, frame, scores in infer_frames(det, sortie, every=every, progress=progress):
-            if not ramps:  # older model: spread from the first frame's scores
-                ramps.append(ScoreRamp.from_detector(det, threshold=threshold,
-                                                     fallback_scores=scores))
-            yield frame.depth, ramps[0].logit(scores), frame.T_world_camera
+        with naming(sortie.root):
+            frames = infer_frames(det, sortie, every=every, progress=progress)
+            for _, frame, scores in frames:
+                if not ramps:  # older model: spread from the first frame's scores
+                    with _about(run):
+                        ramps.append(ScoreRamp.from_detector(det, threshold=threshold,
+                                                             fallback_scores=scores))
+                yield frame.depth, ramps[0].logit(scores), frame.T_world_camera
 
     meta: dict[str, Any] = {
         "model": {"method": det.method_.name, "modalities": str(det.modalities_),
@@ -404,7 +477,7 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
                           else str(run_dir_or_detector))},
         "sortie": str(sortie.root), "every": every, "max_range_source": range_source}
     tmap = fuse_observations(observations(), sortie.K, resolution=resolution, params=params,
-                             bounds=bounds, frame_id=frame_id, meta=meta)
+                             bounds=bounds, frame_id=frame_id, meta=meta, source=sortie.root)
     ramp = ramps[0]
     tmap.meta["ramp"] = {"threshold": ramp.threshold, "scale": ramp.scale,
                          "source": ramp.source,
@@ -416,8 +489,10 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
 # Files
 # --------------------------------------------------------------------------------------------
 
-def _check_out(out: Path) -> None:
-    check_replaceable(out, "map.json", FORMAT_NAME, "a map folder")
+def check_map_out(out: str | Path, sortie: str | Path | None = None) -> None:
+    """Refuse an output folder that is not absent, empty or an earlier map folder, or that
+    is, lies in or holds the ``sortie`` the map is made from."""
+    check_replaceable(out, "map.json", FORMAT_NAME, "a map folder", source=sortie)
 
 
 def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.5,
@@ -425,7 +500,7 @@ def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.
     """Write a map folder (see the module docstring for the files); returns ``out_dir``.
 
     Written atomically: the folder appears complete or not at all; an existing folder is
-    replaced only if it is an earlier map folder.
+    replaced only if it is an earlier map folder, and never the sortie of ``tmap.meta``.
 
     Args:
         tmap: the map.
@@ -434,7 +509,8 @@ def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.
             P >= free_p, occupied (lethal) if P < occupied_p, unknown in between.
     """
     out = Path(out_dir)
-    _check_out(out)
+    sortie = tmap.meta.get("sortie")
+    check_map_out(out, sortie if isinstance(sortie, str) else None)
     trinary = tmap.occupancy(free_p, occupied_p)
     with atomic_dir(out) as tmp:
         np.save(tmp / "prob.npy", np.ascontiguousarray(tmap.prob, dtype=np.float32),
@@ -475,35 +551,93 @@ def _json_default(obj: Any) -> Any:
     return str(obj)
 
 
+def _finite(value: Any, key: str, path: Path) -> float:
+    """A finite JSON number (not a bool), else InputError naming ``path``."""
+    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
+        raise InputError(f"{key} must be a finite number, got {value!r}", path)
+    return float(value)
+
+
+def _read_map_json(path: Path) -> dict[str, Any]:
+    """map.json checked for everything ``load_map`` uses; InputError naming it otherwise."""
+    info = read_json_object(path, what="map description")
+    if info.get("format") != FORMAT_NAME:
+        raise InputError(f"not a map description (format is not {FORMAT_NAME!r})", path)
+    if info.get("version") != FORMAT_VERSION:
+        raise InputError(f"map format version {info.get('version')!r} is not the "
+                         f"{FORMAT_VERSION} this anomalynav reads", path)
+    if not _finite(info.get("resolution"), "resolution", path) > 0:
+        raise InputError(f"resolution must be > 0, got {info['resolution']!r}", path)
+    origin = info.get("origin")
+    if not isinstance(origin, list) or len(origin) != 2:
+        raise InputError(f"origin must be [x, y], got {origin!r}", path)
+    for v in origin:
+        _finite(v, "origin", path)
+    shape = info.get("shape")
+    if (not isinstance(shape, list) or len(shape) != 2
+            or not all(type(v) is int and v >= 1 for v in shape)):
+        raise InputError(f"shape must be [rows, columns] of positive integers, got {shape!r}",
+                         path)
+    if shape[0] * shape[1] > MAX_CELLS:
+        raise InputError(f"shape {shape} has more than {MAX_CELLS:,} cells", path)
+    frame_id = info.setdefault("frame_id", "odom")
+    if not isinstance(frame_id, str) or not frame_id:
+        raise InputError(f"frame_id must be a non-empty string, got {frame_id!r}", path)
+    if not isinstance(info.setdefault("meta", {}), dict):
+        raise InputError("meta must be a JSON object", path)
+    return info
+
+
+def load_array(path: str | Path, dtype: type[np.generic], shape: tuple[int, ...]
+               ) -> np.ndarray:
+    """A .npy of exactly ``dtype`` and ``shape`` (checked before its data is read, so a
+    damaged header cannot ask for any amount of memory); InputError naming it otherwise."""
+    path = Path(path)
+    try:
+        mapped = np.load(path, mmap_mode="r", allow_pickle=False)
+        if mapped.shape != shape or mapped.dtype != dtype:
+            raise InputError(f"expected {np.dtype(dtype).name} {shape}, found {mapped.dtype} "
+                             f"{mapped.shape}", path)
+        return np.array(mapped)
+    except FileNotFoundError:
+        raise InputError("missing", path) from None
+    except (OSError, ValueError, EOFError) as exc:
+        raise InputError(f"unreadable or truncated array ({exc})", path) from None
+
+
+def _check_values(prob: np.ndarray, count: np.ndarray, out: Path) -> None:
+    """P(traversable) in [0, 1] or NaN (unknown), observation counts >= 0."""
+    bad = ~(np.isnan(prob) | ((prob >= 0) & (prob <= 1)))
+    if bad.any():
+        raise InputError(f"P(traversable) must be in [0, 1] or NaN (unknown), found "
+                         f"{float(prob[bad][0])!r}", out / "prob.npy")
+    if (count < 0).any():
+        raise InputError(f"observation counts must be >= 0, found {count.min()}",
+                         out / "count.npy")
+
+
 def load_map(out_dir: str | Path) -> TraversabilityMap:
-    """Read a map folder written by ``save_map`` (prob.npy, count.npy, map.json)."""
+    """Read a map folder written by ``save_map`` (prob.npy, count.npy, map.json).
+
+    Everything is checked here, once: any damaged, truncated or inconsistent file is an
+    InputError naming it, so the planner and the exporters can trust the map.
+    """
     out = Path(out_dir)
+    if not out.is_dir():
+        raise InputError("map folder does not exist" if not out.exists()
+                         else "not a map folder (not a folder)", out)
     jpath = out / "map.json"
     if not jpath.is_file():
-        raise InputError("not a map folder (no map.json)", out)
-    try:
-        info = json.loads(jpath.read_text(encoding="utf-8"))
-        if info.get("format") != FORMAT_NAME:
-            raise InputError(f"not a map description (format != {FORMAT_NAME!r})", jpath)
-        resolution = float(info["resolution"])
-        origin = np.asarray(info["origin"], dtype=np.float64)
-        shape = tuple(int(v) for v in info["shape"])
-    except (OSError, ValueError, KeyError, TypeError) as exc:
-        raise InputError(f"damaged map description ({exc})", jpath) from None
-    arrays = {}
-    for name, dtype in (("prob", np.float32), ("count", np.int32)):
-        path = out / f"{name}.npy"
-        try:
-            arr = np.load(path, allow_pickle=False)
-        except (OSError, ValueError) as exc:
-            raise InputError(f"unreadable array ({exc})", path) from None
-        if arr.shape != shape or arr.dtype != dtype:
-            raise InputError(f"expected {np.dtype(dtype).name} {shape}, found {arr.dtype} "
-                             f"{arr.shape}", path)
-        arrays[name] = arr
-    return TraversabilityMap(prob=arrays["prob"], count=arrays["count"], resolution=resolution,
-                             origin=origin, frame_id=str(info.get("frame_id", "odom")),
-                             meta=dict(info.get("meta", {})))
+        hint = " (this is an infer output)" if (out / "infer.json").is_file() else ""
+        raise InputError(f"not a map folder (no map.json){hint}", out)
+    info = _read_map_json(jpath)
+    shape = (info["shape"][0], info["shape"][1])
+    prob = load_array(out / "prob.npy", np.float32, shape)
+    count = load_array(out / "count.npy", np.int32, shape)
+    _check_values(prob, count, out)
+    return TraversabilityMap(prob=prob, count=count, resolution=float(info["resolution"]),
+                             origin=np.asarray(info["origin"], dtype=np.float64),
+                             frame_id=info["frame_id"], meta=dict(info["meta"]))
 
 
 # --------------------------------------------------------------------------------------------

@@ -15,6 +15,7 @@ cost units.
 from __future__ import annotations
 
 import csv
+import io
 import itertools
 import json
 import math
@@ -27,13 +28,16 @@ from scipy import ndimage
 
 from anomalynav.atomic import atomic_file
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json_object
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import WorldTruth
     from anomalynav.mapping import TraversabilityMap
 
-__all__ = ["PlannedPath", "cost_grid", "hazard_cells_crossed", "plan", "save_plan",
-           "truth_shortest_path"]
+__all__ = ["PlannedPath", "check_inflation", "cost_grid", "hazard_cells_crossed", "inflate",
+           "plan", "save_plan", "truth_shortest_path"]
+
+PLAN_FORMAT = "anomalynav.plan"
 
 
 @dataclass(frozen=True, eq=False)
@@ -69,32 +73,59 @@ def cost_grid(tmap: TraversabilityMap, *, k: float = 4.0, max_anomaly: float = 0
         raise InputError(f"max_anomaly must be in [0, 1], got {max_anomaly!r}")
     if not 0 <= unknown_p <= 1:
         raise InputError(f"unknown_p must be in [0, 1], got {unknown_p!r}")
-    if not (math.isfinite(inflate_m) and inflate_m >= 0):
-        raise InputError(f"inflate_m must be >= 0, got {inflate_m!r}")
+    check_inflation(tmap, inflate_m)
     known = tmap.known & np.isfinite(tmap.prob)
     p = np.where(known, tmap.prob, unknown_p).astype(np.float64)
     cost = 1.0 + k * (1.0 - p)
     anomalous = known & (1.0 - p > max_anomaly)
     if inflate_m > 0:
-        r = inflate_m / tmap.resolution + 1e-9
-        n = math.floor(r)
-        yy, xx = np.mgrid[-n:n + 1, -n:n + 1]
-        disk = (xx**2 + yy**2) <= r * r + 1e-9
-        anomalous = ndimage.binary_dilation(anomalous, structure=disk)
+        anomalous = inflate(anomalous, inflate_m / tmap.resolution)
     cost[anomalous] = np.inf
     if not allow_unknown:
         cost[~known] = np.inf
     return cost
 
 
+def check_inflation(tmap: TraversabilityMap, inflate_m: float) -> None:
+    """Refuse a negative or non-finite margin, or one over half the map's larger side.
+
+    A larger margin would block the whole map around any anomalous cell near its middle,
+    so it is a mistake (a unit, a typo), not a robot's body.
+    """
+    if not (math.isfinite(inflate_m) and inflate_m >= 0):
+        raise InputError(f"inflate_m must be a finite number of metres >= 0, got {inflate_m!r}")
+    h, w = tmap.shape
+    bound = max(h, w) * tmap.resolution / 2
+    if inflate_m > bound:
+        raise InputError(f"inflate_m {inflate_m:g} m is more than half the map's larger side "
+                         f"(at most {bound:g} m for this {w * tmap.resolution:g} x "
+                         f"{h * tmap.resolution:g} m map)")
+
+
+def inflate(blocked: np.ndarray, radius_cells: float) -> np.ndarray:
+    """``blocked`` grown by every cell whose centre lies within ``radius_cells`` of a blocked one.
+
+    Exact Euclidean distance transform (O(cells) whatever the radius); a cell at distance
+    exactly ``radius_cells`` (to 1e-9) is included.
+    """
+    if not blocked.any():
+        return blocked.copy()
+    dist = ndimage.distance_transform_edt(~blocked)
+    r = radius_cells + 1e-9
+    return dist * dist <= r * r + 1e-9
+
+
 def _cell(tmap: TraversabilityMap, xy: Any, what: str) -> tuple[int, int]:
-    arr = np.asarray(xy, dtype=np.float64).reshape(-1)
+    try:
+        arr = np.asarray(xy, dtype=np.float64).reshape(-1)
+    except (TypeError, ValueError):
+        arr = np.empty(0)
     if arr.shape != (2,) or not np.isfinite(arr).all():
         raise InputError(f"{what} must be a finite x, y pair, got {xy!r}")
     j, i, inside = tmap.cell_of(arr[None])
     if not inside[0]:
         x0, x1, y0, y1 = tmap.extent
-        raise InputError(f"{what} ({arr[0]:.2f}, {arr[1]:.2f}) is outside the map "
+        raise InputError(f"{what} ({arr[0]:.6g}, {arr[1]:.6g}) is outside the map "
                          f"(x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} m)")
     return int(j[0]), int(i[0])
 
@@ -206,33 +237,59 @@ def hazard_cells_crossed(xy: np.ndarray, truth: WorldTruth, step: float | None =
 # Files
 # --------------------------------------------------------------------------------------------
 
+#: The files ``save_plan`` writes; ``plan.json`` marks them as a plan's.
+PLAN_FILES = ("path.csv", "plan.json", "plan.png")
+
+
+def _check_plan_out(out: Path) -> None:
+    """Refuse a plan folder whose plan files would overwrite something that is not a plan."""
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is not a folder", out)
+    present = [name for name in PLAN_FILES if (out / name).exists()]
+    if not present:
+        return
+    try:
+        fmt = read_json_object(out / "plan.json", what="plan description").get("format")
+    except InputError:
+        fmt = None
+    if fmt != PLAN_FORMAT:
+        raise InputError(f"holds {', '.join(present)} that are not an earlier plan's; "
+                         "refusing to replace them", out)
+
+
+def _path_csv(path: PlannedPath) -> str:
+    """``path.csv`` text: header ``x,y``, one waypoint per line, exact floats."""
+    buf = io.StringIO()
+    w = csv.writer(buf, lineterminator="\n")
+    w.writerow(["x", "y"])
+    for x, y in path.xy:
+        w.writerow([repr(float(x)), repr(float(y))])
+    return buf.getvalue()
+
+
 def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *,
               hazard_truth: WorldTruth | None = None) -> Path:
     """Write ``path.csv`` (header ``x,y``: world metres), ``plan.json`` and ``plan.png``.
 
     Files are written atomically into ``out_dir`` (created if needed; other files there
-    are left alone, so a plan can sit beside its map). ``plan.png`` is ``map_figure`` of the
-    map with the path (beside the ground-truth hazards if given). Returns ``out_dir``.
+    are left alone, so a plan can sit beside its map), all three made before any is
+    written; plan files that are not an earlier plan's are refused. ``plan.png`` is
+    ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
+    Returns ``out_dir``.
     """
     from anomalynav.mapping import map_figure
 
     out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", out)
-    with atomic_file(out / "path.csv") as tmp, tmp.open("w", newline="",
-                                                        encoding="utf-8") as f:
-        w = csv.writer(f, lineterminator="\n")
-        w.writerow(["x", "y"])
-        for x, y in path.xy:
-            w.writerow([repr(float(x)), repr(float(y))])
-    info = {"format": "anomalynav.plan", "version": 1, "frame_id": tmap.frame_id,
+    _check_plan_out(out)
+    info = {"format": PLAN_FORMAT, "version": 1, "frame_id": tmap.frame_id,
             "length_m": path.length, "cost": path.cost, "waypoints": len(path.xy),
             "params": path.params}
-    with atomic_file(out / "plan.json") as tmp:
-        tmp.write_text(json.dumps(info, indent=1, allow_nan=False) + "\n", encoding="utf-8")
-    png = map_figure(tmap, hazard_truth=hazard_truth, path=path)
-    with atomic_file(out / "plan.png") as tmp:
-        tmp.write_bytes(png)
+    contents = {"path.csv": _path_csv(path).encode("utf-8"),
+                "plan.json": (json.dumps(info, indent=1, allow_nan=False) + "\n").encode(),
+                "plan.png": map_figure(tmap, hazard_truth=hazard_truth, path=path)}
+    for name in PLAN_FILES:
+        with atomic_file(out / name) as tmp:
+            tmp.write_bytes(contents[name])
     return out
 
 
