@@ -124,7 +124,8 @@ def test_writer_failure_leaves_nothing(tmp_path: Path) -> None:
 
 def test_depth_encoding_limits(tmp_path: Path) -> None:
     depth = np.array([[0.0, -1.0, np.nan, np.inf], [0.0004, 0.0006, 65.535, 70.0]])
-    with SortieWriter(tmp_path / "s", K=K, width=4, height=2) as w:
+    K_small = camera.intrinsics(3.0, 3.0, 1.5, 0.5)
+    with SortieWriter(tmp_path / "s", K=K_small, width=4, height=2) as w:
         w.add_frame(0.0, np.zeros((2, 4, 3), np.uint8), depth, np.eye(4))
     got = read_sortie(tmp_path / "s").frame(0).depth
     np.testing.assert_allclose(got, [[0, 0, 0, 0], [0, 0.001, 65.535, 0]], atol=1e-6)
@@ -168,6 +169,9 @@ def _corrupt(root: Path, name: str, text: str | bytes) -> Path:
     ("poses.csv", None, "missing poses.csv"),
     ("footholds.csv", "stamp,foot,x,y,z\n0.0,LF,1.0,abc,0.0\n", "bad number"),
     ("footholds.csv", "stamp,foot,x,y,z\n0.0,LF,1.0\n", "expected 5 columns"),
+    ("footholds.csv", "stamp,foot,x,y,z\n0.0,LF,nan,0.0,0.0\n", "non-finite"),
+    ("sortie.json", "[1, 2]", "must hold a JSON object"),
+    ("sortie.json", "[" * 100_000 + "]" * 100_000, "not valid JSON"),
     ("frames/000001_depth.png", None, "missing frame file"),
 ])
 def test_malformed_sortie_names_the_file(
@@ -229,3 +233,200 @@ def test_world_truth_lookups() -> None:
     np.testing.assert_allclose(w.height_at([[1.25, 2.25], [1.5, 2.5]]), [1.5, 3.0])
     assert w.hazard_at([[1.4, 2.1], [1.1, 2.4]]).tolist() == [Hazard.WALL, Hazard.WATER]
     assert w.traversable.tolist() == [[True, False], [False, True]]
+
+
+def _edit_meta(root: Path, **changes: object) -> None:
+    """Rewrite sortie.json with top-level keys (or camera.<key>) replaced; None deletes."""
+    meta = json.loads((root / "sortie.json").read_text())
+    for key, value in changes.items():
+        node, name = (meta["camera"], key[7:]) if key.startswith("camera_") else (meta, key)
+        if value is None:
+            del node[name]
+        else:
+            node[name] = value
+    (root / "sortie.json").write_text(json.dumps(meta))
+
+
+def _raw_meta(root: Path, old: str, new: str) -> None:
+    """Replace text in sortie.json (for values json.dumps cannot write, e.g. 1e999)."""
+    path = root / "sortie.json"
+    text = path.read_text()
+    assert old in text
+    path.write_text(text.replace(old, new, 1))
+
+
+_KT = K.tolist()
+
+
+@pytest.mark.parametrize(("changes", "needle"), [
+    ({"camera_K": [[0.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "focal lengths"),
+    ({"camera_K": [[-30.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "focal lengths"),
+    ({"camera_K": [[30.0, 0, 19.5], [0, 1e9, 14.5], [0, 0, 1]]}, "focal lengths"),
+    ({"camera_K": [[30.0, 2.0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "without skew"),
+    ({"camera_K": [[30.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 2]]}, "without skew"),
+    ({"camera_K": [[30.0, 0, 500.0], [0, 30.0, 14.5], [0, 0, 1]]}, "principal point"),
+    ({"camera_K": [[30.0, 0, 19.5], [0, 30.0, -3.0], [0, 0, 1]]}, "principal point"),
+    ({"camera_K": "abc"}, "3x3 list of finite numbers"),
+    ({"camera_K": _KT[:2]}, "3x3 list of finite numbers"),
+    ({"camera_K": [[True, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "3x3 list of finite"),
+    ({"camera_K": [["30", 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "3x3 list of finite"),
+    ({"camera_width": True}, "camera.width must be an integer"),
+    ({"camera_width": 40.0}, "camera.width must be an integer"),
+    ({"camera_width": 10**6}, "camera.width must be an integer"),
+    ({"camera_height": 0}, "camera.height must be an integer"),
+    ({"camera_height": None}, "missing key camera.height"),
+    ({"depth_scale": 5.0}, "depth_scale must be"),
+    ({"depth_scale": 0}, "depth_scale must be"),
+    ({"depth_scale": -0.001}, "depth_scale must be"),
+    ({"depth_scale": "0.001"}, "depth_scale must be"),
+    ({"depth_scale": True}, "depth_scale must be"),
+    ({"depth_scale": 10**400}, "depth_scale must be"),
+    ({"version": True}, "unsupported sortie version"),
+    ({"version": 0}, "unsupported sortie version"),
+    ({"frames": "3"}, "frames must be a non-negative integer"),
+])
+def test_bad_sortie_json_fields(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth],
+        changes: dict[str, object], needle: str) -> None:
+    """Wrong types, a mirrored / skewed / off-image K, implausible sizes or depth_scale."""
+    root = written[0]
+    _edit_meta(root, **changes)
+    with pytest.raises(InputError, match=needle) as err:
+        read_sortie(root)
+    assert err.value.path.name == "sortie.json" and "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize(("old", "new", "needle"), [
+    ('"depth_scale": 0.001', '"depth_scale": 1e999', "depth_scale must be"),  # inf
+    ('"depth_scale": 0.001', '"depth_scale": Infinity', "not valid JSON"),
+    ('"depth_scale": 0.001', '"depth_scale": NaN', "not valid JSON"),
+    ('"K": [[30.0', '"K": [[1e999', "3x3 list of finite numbers"),
+    ('"K": [[30.0', '"K": [[NaN', "not valid JSON"),
+])
+def test_non_finite_sortie_json_numbers(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth], old: str, new: str,
+        needle: str) -> None:
+    root = written[0]
+    (root / "sortie.json").write_text(json.dumps(json.loads((root / "sortie.json").read_text())))
+    _raw_meta(root, old, new)
+    with pytest.raises(InputError, match=needle) as err:
+        read_sortie(root)
+    assert err.value.path.name == "sortie.json"
+
+
+def _pose_rows(root: Path) -> tuple[str, list[list[str]]]:
+    header, *rows = (root / "poses.csv").read_text().splitlines()
+    return header, [r.split(",") for r in rows]
+
+
+def _write_pose_rows(root: Path, header: str, rows: list[list[str]]) -> None:
+    (root / "poses.csv").write_text("\n".join([header, *(",".join(r) for r in rows)]) + "\n")
+
+
+def test_reflected_pose_is_refused(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    """R with det = -1 satisfies R R^T = I but mirrors the world."""
+    root = written[0]
+    header, rows = _pose_rows(root)
+    for c in (2, 6, 10):  # negate the first column of R in frame 1
+        rows[1][c + 0] = repr(-float(rows[1][c + 0]))
+    _write_pose_rows(root, header, rows)
+    with pytest.raises(InputError, match=r"frame 1: the rotation is a reflection") as err:
+        read_sortie(root)
+    assert err.value.path.name == "poses.csv"
+
+
+@pytest.mark.parametrize(("column", "value", "needle"), [
+    (1, "1e300", "stamp is beyond"),
+    (1, "nan", "non-finite"),
+    (5, "1e300", "translation is beyond"),
+])
+def test_implausible_pose_values(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth], column: int,
+        value: str, needle: str) -> None:
+    root = written[0]
+    header, rows = _pose_rows(root)
+    rows[2][column] = value
+    _write_pose_rows(root, header, rows)
+    with pytest.raises(InputError, match=needle) as err:
+        read_sortie(root)
+    assert err.value.path.name == "poses.csv"
+
+
+def test_stamps_must_not_decrease(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    header, rows = _pose_rows(root)
+    rows[2][1] = "0.0"
+    _write_pose_rows(root, header, rows)
+    with pytest.raises(InputError, match="frame 2: the stamp is earlier"):
+        read_sortie(root)
+
+
+def test_pose_rows_must_match_the_frames(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    """Fewer rows than frames used to drop frames silently; no rows gave an empty sortie."""
+    root = written[0]
+    header, rows = _pose_rows(root)
+    _write_pose_rows(root, header, rows[:2])
+    with pytest.raises(InputError, match=r"poses\.csv has 2 rows but sortie\.json says 3 frames"
+                       ) as err:
+        read_sortie(root)
+    assert err.value.path.name == "poses.csv"
+    _edit_meta(root, frames=None)  # no count in sortie.json: the frame files tell
+    with pytest.raises(InputError, match="frames/ holds 3 colour images; no row for frame "
+                                         "000002"):
+        read_sortie(root)
+    _write_pose_rows(root, header, [])
+    with pytest.raises(InputError, match="no rows"):
+        read_sortie(root)
+    _edit_meta(root, frames=3)
+    with pytest.raises(InputError, match=r"has 0 rows but sortie\.json says 3 frames"):
+        read_sortie(root)
+
+
+def test_poses_csv_whitespace_and_blank_lines(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    before = read_sortie(root)
+    header, rows = _pose_rows(root)
+    text = "\r\n".join([header.replace(",", ", "), "", *(" , ".join(r) for r in rows), "  ",
+                        " \t"]) + "\r\n"
+    (root / "poses.csv").write_text(text)
+    after = read_sortie(root)
+    np.testing.assert_array_equal(after.poses, before.poses)
+    np.testing.assert_array_equal(after.stamps_ns, before.stamps_ns)
+
+
+def test_damaged_frame_png_is_one_error_line(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth],
+        capfd: pytest.CaptureFixture[str]) -> None:
+    """A truncated PNG: an InputError, and no libpng chatter on stderr."""
+    root = written[0]
+    path = root / "frames" / "000001_depth.png"
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    s = read_sortie(root)
+    with pytest.raises(InputError, match="truncated or damaged") as err:
+        s.frame(1)
+    assert err.value.path == path
+    flipped = bytearray(data)
+    flipped[len(data) // 2] ^= 0xFF  # one bad byte: the chunk CRC no longer matches
+    path.write_bytes(bytes(flipped))
+    with pytest.raises(InputError, match="truncated or damaged"):
+        s.frame(1)
+    assert capfd.readouterr().err == ""
+    cv2.imwrite(str(root / "frames" / "000002_rgb.png"), np.zeros((H, W + 1, 3), np.uint8))
+    with pytest.raises(InputError, match=r"expected uint8 image of shape \(30, 40, 3\)"):
+        s.frame(2)
+
+
+def test_label_png_values_are_checked(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    root = written[0]
+    label = np.ones((H, W), np.uint8)
+    label[3, 4] = 7
+    cv2.imwrite(str(root / "frames" / "000000_label.png"), label)
+    with pytest.raises(InputError, match="label image holds the value 7") as err:
+        read_sortie(root).frame(0)
+    assert err.value.path.name == "000000_label.png"

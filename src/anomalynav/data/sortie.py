@@ -25,6 +25,8 @@ import contextlib
 import csv
 import functools
 import json
+import math
+import zlib
 from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -41,6 +43,7 @@ import numpy as np
 from anomalynav import camera
 from anomalynav.atomic import atomic_dir
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json_object
 
 FORMAT_NAME = "anomalynav.sortie"
 FORMAT_VERSION = 1
@@ -49,6 +52,18 @@ NS = 1_000_000_000
 LABEL_UNKNOWN = 0
 LABEL_TRAVERSABLE = 1
 LABEL_UNTRAVERSABLE = 2
+
+#: Largest image side (pixels) read_sortie accepts; no RGB-D camera comes near it.
+MAX_IMAGE_SIDE = 32768
+#: Largest focal length (pixels) read_sortie accepts.
+MAX_FOCAL_PX = 1e6
+#: Largest depth_scale (metres per depth unit) read_sortie accepts.
+MAX_DEPTH_SCALE = 1.0
+#: Largest camera translation (m) read_sortie accepts: beyond any odometry frame on Earth.
+MAX_TRANSLATION_M = 1e7
+#: Largest |stamp| (s) read_sortie accepts: nanoseconds must fit an int64.
+MAX_STAMP_S = 9e9
+_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 class Hazard(IntEnum):
@@ -116,11 +131,14 @@ class Frame:
 
 @dataclass(frozen=True, eq=False)
 class Footholds:
-    """Footholds at touchdown: (M,) float64 stamps (s), (M,) foot names, (M, 3) world xyz (m)."""
+    """Footholds at touchdown: (M,) float64 stamps (s), (M,) foot names, (M, 3) world xyz (m),
+    and (M,) int64 ``stamps_ns`` parsed exactly from footholds.csv (as ``Sortie.stamps_ns``:
+    float64 seconds are up to ~0.1 us off at epoch-scale stamps)."""
 
     stamp: np.ndarray
     foot: np.ndarray
     xyz: np.ndarray
+    stamps_ns: np.ndarray
 
     def __len__(self) -> int:
         return len(self.stamp)
@@ -227,15 +245,26 @@ class Sortie:
         shape = (self.height, self.width)
         bgr = _read_png(self.frame_path(i, "rgb"), cv2.IMREAD_COLOR, (*shape, 3), np.uint8)
         raw = _read_png(self.frame_path(i, "depth"), cv2.IMREAD_UNCHANGED, shape, np.uint16)
-        optional = {}
-        for kind in ("label", "hazard"):
-            path = self.frame_path(i, kind)
-            optional[kind] = (_read_png(path, cv2.IMREAD_UNCHANGED, shape, np.uint8)
-                              if path.exists() else None)
         return Frame(index=int(self.indices[i]), stamp=float(self.stamps[i]),
                      rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
                      depth=(raw.astype(np.float32) * np.float32(self.depth_scale)),
-                     T_world_camera=self.poses[i].copy(), **optional)
+                     T_world_camera=self.poses[i].copy(), label=self.truth(i, "label"),
+                     hazard=self.truth(i, "hazard"))
+
+    def truth(self, i: int, kind: str) -> np.ndarray | None:
+        """Frame i's ``label`` or ``hazard`` image, None if absent; InputError if malformed.
+
+        A label image may only hold 0, 1 and 2: any other value would silently count as
+        neither traversable nor untraversable downstream.
+        """
+        path = self.frame_path(i, kind)
+        if not path.exists():
+            return None
+        img = _read_png(path, cv2.IMREAD_UNCHANGED, (self.height, self.width), np.uint8)
+        if kind == "label" and img.size and int(img.max()) > LABEL_UNTRAVERSABLE:
+            raise InputError(f"label image holds the value {int(img.max())}; labels are 0 "
+                             "(unknown), 1 (traversable) and 2 (untraversable)", path)
+        return img
 
     @functools.cached_property
     def world(self) -> WorldTruth | None:
@@ -276,7 +305,15 @@ def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np
     """Read a PNG with OpenCV and check its shape and dtype; InputError naming the file."""
     if not path.exists():
         raise InputError("missing frame file", path)
-    img = cv2.imread(str(path), flags)
+    try:
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"unreadable PNG ({exc.strerror})", path) from None
+    if not data.startswith(_PNG_SIGNATURE):
+        raise InputError("unreadable PNG (not a PNG file)", path)
+    if not _png_complete(memoryview(data)):
+        raise InputError("unreadable PNG (truncated or damaged)", path)
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
     if img is None:
         raise InputError("unreadable PNG", path)
     if img.shape != shape or img.dtype != dtype:
@@ -285,16 +322,29 @@ def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np
     return img
 
 
+def _png_complete(data: memoryview) -> bool:
+    """Whether every chunk of a PNG is whole with a matching CRC, up to its IEND chunk.
+
+    Checked before decoding because libpng prints its own lines on stderr for a damaged file.
+    """
+    pos = len(_PNG_SIGNATURE)
+    while pos + 12 <= len(data):
+        end = pos + 12 + int.from_bytes(data[pos:pos + 4], "big")
+        if end > len(data):
+            return False
+        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
+            return False
+        if data[pos + 4:pos + 8] == b"IEND":
+            return True
+        pos = end
+    return False
+
+
 def _read_json(path: Path) -> dict[str, Any]:
+    """A JSON object file of the sortie; InputError naming it if missing or malformed."""
     if not path.exists():
         raise InputError(f"missing {path.name}", path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not valid JSON ({exc})", path) from None
-    if not isinstance(data, dict):
-        raise InputError("expected a JSON object", path)
-    return data
+    return read_json_object(path, what=path.name)
 
 
 def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
@@ -308,7 +358,7 @@ def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
         raise InputError(f"unreadable CSV ({exc})", path) from None
     if not rows or [c.strip() for c in rows[0]] != columns:
         raise InputError(f"expected header {','.join(columns)}", path)
-    body = [r for r in rows[1:] if r]
+    body = [r for r in rows[1:] if any(c.strip() for c in r)]  # blank lines are no rows
     for n, r in enumerate(body, start=2):
         if len(r) != len(columns):
             raise InputError(f"line {n}: expected {len(columns)} columns, found {len(r)}", path)
@@ -316,19 +366,26 @@ def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
 
 
 def _floats(rows: list[list[str]], cols: slice, path: Path) -> np.ndarray:
+    """(rows, cols) float64 of CSV cells; InputError on a bad or non-finite number."""
     try:
         out = np.array([[float(x) for x in r[cols]] for r in rows], dtype=np.float64)
     except ValueError as exc:
         raise InputError(f"bad number ({exc})", path) from None
-    if not np.isfinite(out).all():
-        raise InputError("non-finite number", path)
+    bad = ~np.isfinite(out)
+    if bad.any():
+        raise InputError(f"non-finite number in data row {int(np.nonzero(bad)[0][0]) + 1}",
+                         path)
     return out
 
 
 def _get(meta: dict[str, Any], path: Path, *keys: str) -> Any:
+    """meta[keys[0]][keys[1]]...; InputError naming the key that is missing or not an object."""
     node: Any = meta
-    for k in keys:
-        if not isinstance(node, dict) or k not in node:
+    for n, k in enumerate(keys):
+        if not isinstance(node, dict):
+            raise InputError(f"{'.'.join(keys[:n])} must be a JSON object, got {node!r:.40}",
+                             path)
+        if k not in node:
             raise InputError(f"missing key {'.'.join(keys)}", path)
         node = node[k]
     return node
@@ -337,8 +394,11 @@ def _get(meta: dict[str, Any], path: Path, *keys: str) -> Any:
 def read_sortie(path: str | Path) -> Sortie:
     """Open a sortie folder: read sortie.json, poses.csv, footholds.csv; check frame files.
 
-    Raises InputError naming the file when the sortie is malformed (missing sortie.json, bad
-    CSV, missing frame file).
+    Everything downstream trusts what this returns, so it is checked here, once: a pinhole K
+    without skew (finite, fx, fy > 0, principal point in the image), a plausible image size and
+    depth_scale, proper rotations, finite non-decreasing stamps, and one poses.csv row per
+    frame (as many as sortie.json's ``frames`` and as the colour images in frames/; at least
+    one). Raises InputError naming the file and the problem when the sortie is malformed.
     """
     root = Path(path)
     if not root.is_dir():
@@ -347,20 +407,20 @@ def read_sortie(path: str | Path) -> Sortie:
     meta = _read_json(meta_path)
     if meta.get("format") != FORMAT_NAME:
         raise InputError(f"not a sortie (format is not {FORMAT_NAME!r})", meta_path)
-    if not isinstance(meta.get("version"), int) or meta["version"] > FORMAT_VERSION:
-        raise InputError(f"unsupported sortie version {meta.get('version')!r}", meta_path)
-    try:
-        K = np.asarray(_get(meta, meta_path, "camera", "K"), dtype=np.float64)
-        width = int(_get(meta, meta_path, "camera", "width"))
-        height = int(_get(meta, meta_path, "camera", "height"))
-        depth_scale = float(_get(meta, meta_path, "depth_scale"))
-    except (TypeError, ValueError):
-        raise InputError("bad camera or depth_scale entry", meta_path) from None
-    if K.shape != (3, 3) or width <= 0 or height <= 0 or not depth_scale > 0:
-        raise InputError("bad camera K, size or depth_scale", meta_path)
+    version = meta.get("version")
+    if isinstance(version, bool) or not isinstance(version, int) or not (
+            1 <= version <= FORMAT_VERSION):
+        raise InputError(f"unsupported sortie version {version!r:.40}", meta_path)
+    width, height = _image_side(meta, meta_path, "width"), _image_side(meta, meta_path, "height")
+    K = _camera_matrix(_get(meta, meta_path, "camera", "K"), width, height, meta_path)
+    depth_scale = _number(_get(meta, meta_path, "depth_scale"))
+    if depth_scale is None or not 0 < depth_scale <= MAX_DEPTH_SCALE:
+        raise InputError(f"depth_scale must be the metres per depth unit, in (0, "
+                         f"{MAX_DEPTH_SCALE:g}], got {meta['depth_scale']!r:.40}", meta_path)
 
     pose_path = root / "poses.csv"
     rows = _read_csv(pose_path, _POSE_COLUMNS)
+    _check_frame_count(len(rows), meta, pose_path)
     nums = _floats(rows, slice(0, None), pose_path)
     nums = nums.reshape(len(rows), len(_POSE_COLUMNS))
     indices = nums[:, 0].astype(np.int64)
@@ -368,26 +428,117 @@ def read_sortie(path: str | Path) -> Sortie:
         raise InputError("frame numbers must be distinct non-negative integers", pose_path)
     poses = np.tile(np.eye(4), (len(rows), 1, 1))
     poses[:, :3, :] = nums[:, 2:].reshape(-1, 3, 4)
-    R = poses[:, :3, :3]
-    if len(rows) and np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max() > 1e-5:
-        raise InputError("a pose's rotation is not orthonormal", pose_path)
+    _check_poses(indices, nums[:, 1], poses, pose_path)
 
     foot_path = root / "footholds.csv"
     frows = _read_csv(foot_path, _FOOTHOLD_COLUMNS)
     fstamp = _floats(frows, slice(0, 1), foot_path).reshape(-1)
+    if (np.abs(fstamp) > MAX_STAMP_S).any():
+        raise InputError(f"line {int(np.argmax(np.abs(fstamp) > MAX_STAMP_S)) + 2}: the stamp "
+                         f"is beyond +-{MAX_STAMP_S:g} s", foot_path)
     fxyz = _floats(frows, slice(2, 5), foot_path).reshape(-1, 3)
     footholds = Footholds(stamp=fstamp, foot=np.array([r[1] for r in frows], dtype=str),
-                          xyz=fxyz)
+                          xyz=fxyz, stamps_ns=np.array([_text_to_ns(r[0]) for r in frows],
+                                                       dtype=np.int64))
 
     sortie = Sortie(root=root, meta=meta, K=K, width=width, height=height,
                     depth_scale=depth_scale, indices=indices, stamps=nums[:, 1].copy(),
                     stamps_ns=np.array([_text_to_ns(r[1]) for r in rows], dtype=np.int64),
                     poses=poses, footholds=footholds)
+    _check_frame_files(sortie, pose_path)
+    return sortie
+
+
+def _number(value: Any) -> float | None:
+    """A JSON number as a finite float; None for anything else (bools are not numbers)."""
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        return None
+    try:
+        x = float(value)
+    except OverflowError:  # an int beyond float range
+        return None
+    return x if math.isfinite(x) else None
+
+
+def _image_side(meta: dict[str, Any], path: Path, key: str) -> int:
+    """camera.width or camera.height: an integer number of pixels in 1..MAX_IMAGE_SIDE."""
+    value = _get(meta, path, "camera", key)
+    if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_IMAGE_SIDE:
+        raise InputError(f"camera.{key} must be an integer number of pixels in "
+                         f"1..{MAX_IMAGE_SIDE}, got {value!r:.40}", path)
+    return value
+
+
+def _camera_matrix(value: Any, width: int, height: int, path: Path) -> np.ndarray:
+    """camera.K as (3, 3) float64: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], checked.
+
+    Every projection in the package assumes this layout (no skew); fx, fy <= 0 would mirror
+    the geometry and a principal point outside the image means the wrong image size or K.
+    """
+    rows = value if isinstance(value, list) else []
+    nums = [_number(x) for r in rows if isinstance(r, list) for x in r]
+    if (len(rows) != 3 or any(not isinstance(r, list) or len(r) != 3 for r in rows)
+            or None in nums):
+        raise InputError(f"camera.K must be a 3x3 list of finite numbers, got {value!r:.60}",
+                         path)
+    K = np.array(nums, dtype=np.float64).reshape(3, 3)
+    if K[0, 1] != 0 or K[1, 0] != 0 or K[2].tolist() != [0.0, 0.0, 1.0]:
+        raise InputError("camera.K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (a pinhole "
+                         f"camera without skew), got {K.tolist()}", path)
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    if not (0 < fx <= MAX_FOCAL_PX and 0 < fy <= MAX_FOCAL_PX):
+        raise InputError(f"camera.K: focal lengths must be in (0, {MAX_FOCAL_PX:g}] px, got "
+                         f"fx = {fx:g}, fy = {fy:g}", path)
+    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+        raise InputError(f"camera.K: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside "
+                         f"the {width}x{height} image", path)
+    return K
+
+
+def _check_frame_count(n_rows: int, meta: dict[str, Any], path: Path) -> None:
+    """poses.csv has at least one row, and as many as sortie.json's ``frames`` (if given)."""
+    frames = meta.get("frames", n_rows)
+    if isinstance(frames, bool) or not isinstance(frames, int) or frames < 0:
+        raise InputError(f"frames must be a non-negative integer, got {frames!r:.40}",
+                         path.parent / "sortie.json")
+    if frames != n_rows:
+        raise InputError(f"poses.csv has {n_rows} rows but sortie.json says {frames} frames",
+                         path)
+    if n_rows == 0:
+        raise InputError("poses.csv has no rows: a sortie needs at least one frame", path)
+
+
+def _check_poses(indices: np.ndarray, stamps: np.ndarray, poses: np.ndarray,
+                 path: Path) -> None:
+    """Proper rotations, bounded translations, stamps bounded and non-decreasing (time order)."""
+    R = poses[:, :3, :3]
+    checks = [
+        (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) > 1e-5,
+         "the rotation is not orthonormal"),
+        (np.linalg.det(R) <= 0, "the rotation is a reflection (det R = -1), not a rotation"),
+        (np.abs(poses[:, :3, 3]).max(axis=1) > MAX_TRANSLATION_M,
+         f"the translation is beyond {MAX_TRANSLATION_M:g} m"),
+        (np.abs(stamps) > MAX_STAMP_S, f"the stamp is beyond +-{MAX_STAMP_S:g} s"),
+        (np.concatenate([[False], np.diff(stamps) < 0]),
+         "the stamp is earlier than the previous row's (rows must be in time order)"),
+    ]
+    for bad, problem in checks:
+        if bad.any():
+            raise InputError(f"frame {int(indices[np.argmax(bad)])}: {problem}", path)
+
+
+def _check_frame_files(sortie: Sortie, path: Path) -> None:
+    """Every row's colour and depth images exist, and every colour image has a row."""
     for i in range(len(sortie)):
         for kind in ("rgb", "depth"):
             if not sortie.frame_path(i, kind).exists():
                 raise InputError("missing frame file", sortie.frame_path(i, kind))
-    return sortie
+    present = {p.name.split("_", 1)[0] for p in (sortie.root / "frames").glob("*_rgb.png")}
+    extra = sorted(present - {f"{int(i):06d}" for i in sortie.indices})
+    if extra:
+        raise InputError(f"poses.csv has {len(sortie)} rows but frames/ holds "
+                         f"{len(sortie) + len(extra)} colour images; no row for frame "
+                         f"{', '.join(extra[:5])}{' ...' if len(extra) > 5 else ''}", path)
 
 
 def _read_world(folder: Path) -> WorldTruth:
@@ -399,6 +550,10 @@ def _read_world(folder: Path) -> WorldTruth:
         names = {int(k): str(v) for k, v in _get(info, info_path, "material_names").items()}
     except (TypeError, ValueError, AttributeError):
         raise InputError("bad resolution, origin or material_names", info_path) from None
+    if not (math.isfinite(resolution) and resolution > 0 and origin.shape == (2,)
+            and np.isfinite(origin).all()):
+        raise InputError("resolution must be a positive number of metres and origin a "
+                         "finite [x, y]", info_path)
     height_path = folder / "height.npy"
     if not height_path.exists():
         raise InputError("missing height.npy", height_path)
@@ -464,7 +619,7 @@ class SortieWriter:
         self.meta = dict(meta or {})
         self.depth_scale = float(depth_scale)
         self._poses: list[tuple[str, np.ndarray]] = []
-        self._footholds: tuple[np.ndarray, np.ndarray, np.ndarray] | None = None
+        self._footholds: tuple[list[str], np.ndarray, np.ndarray] | None = None
         self._has = {"label": False, "hazard": False, "world": False}
         self._stack = contextlib.ExitStack()
         self._tmp: Path | None = None
@@ -564,8 +719,13 @@ class SortieWriter:
             self._write_png(f"{i:06d}_{kind}.png", img)
 
     def set_footholds(self, stamp: Sequence[float] | np.ndarray, foot: Sequence[str],
-                      xyz: np.ndarray) -> None:
-        """Footholds of the walk: (M,) stamps (s), M foot names, (M, 3) world points (m)."""
+                      xyz: np.ndarray, *, stamp_ns: Sequence[int] | np.ndarray | None = None
+                      ) -> None:
+        """Footholds of the walk: (M,) stamps (s), M foot names, (M, 3) world points (m).
+
+        ``stamp_ns``: the same stamps as integer nanoseconds (ROS header stamps), stored
+        exactly as in ``add_frame``; each must agree with ``stamp`` within 1 us.
+        """
         s = np.asarray(stamp, dtype=np.float64).reshape(-1)
         p = np.asarray(xyz, dtype=np.float64).reshape(-1, 3)
         names = [str(f) for f in foot]
@@ -573,7 +733,15 @@ class SortieWriter:
             raise ValueError("footholds: stamp, foot and xyz differ in length")
         if any("," in f or "\n" in f for f in names):
             raise ValueError("foot names must not contain commas or newlines")
-        self._footholds = (s, np.array(names, dtype=str), p)
+        if stamp_ns is None:
+            texts = [_fmt(x) for x in s]
+        else:
+            ns = [int(x) for x in np.asarray(stamp_ns).reshape(-1)]
+            if len(ns) != len(s) or any(abs(n / NS - x) > 1e-6
+                                        for n, x in zip(ns, s, strict=True)):
+                raise ValueError("footholds: stamp and stamp_ns disagree")
+            texts = [_ns_to_text(n) for n in ns]
+        self._footholds = (texts, np.array(names, dtype=str), p)
 
     def set_world(self, truth: WorldTruth) -> None:
         """Store the world's ground truth under world/."""
@@ -607,12 +775,12 @@ class SortieWriter:
             w.writerow(_POSE_COLUMNS)
             for i, (stamp, T) in enumerate(self._poses):
                 w.writerow([str(i), stamp, *(_fmt(x) for x in T[:3, :].ravel())])
-        s, names, p = self._footholds or (np.zeros(0), np.zeros(0, dtype=str), np.zeros((0, 3)))
+        stamps, names, p = self._footholds or ([], np.zeros(0, dtype=str), np.zeros((0, 3)))
         with (folder / "footholds.csv").open("w", newline="", encoding="utf-8") as f:
             w = csv.writer(f, lineterminator="\n")
             w.writerow(_FOOTHOLD_COLUMNS)
-            for k in range(len(s)):
-                w.writerow([_fmt(s[k]), names[k], *(_fmt(x) for x in p[k])])
+            for k, stamp in enumerate(stamps):
+                w.writerow([stamp, names[k], *(_fmt(x) for x in p[k])])
         cam = {"model": "pinhole", "distortion": {"model": "none", "coeffs": []}, **self.camera,
                "width": self.width, "height": self.height,
                "K": [[float(x) for x in row] for row in self.K]}
