@@ -308,7 +308,7 @@ def test_extract_label_file(analytic: Path, tmp_path: Path) -> None:
     assert s["counts"]["pos"] == s["counts"]["neg"] == s["views"]["written"] + 1
 
     bad = {
-        "not a valid JSON": "{oops",
+        "not valid JSON": "{oops",
         "expected a JSON list": json.dumps({"x": 1}),
         "not in the sortie": json.dumps([[99, 160, 120, 2]]),
         "outside the": json.dumps([[3, 320, 120, 2]]),
@@ -414,3 +414,161 @@ def test_sim_limit_and_seed(sim_sortie: Path, tmp_path: Path) -> None:
                    progress=False)
     assert a["counts"]["pos"] == a["counts"]["neg"] == 50
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input: empty results, hostile or huge label files
+# --------------------------------------------------------------------------------------------
+
+def _copy(analytic: Path, dest: Path) -> Path:
+    import shutil
+
+    return Path(shutil.copytree(analytic, dest))
+
+
+def _zero_depth(root: Path) -> None:
+    for p in (root / "frames").glob("*_depth.png"):
+        cv2.imwrite(str(p), np.zeros((H, W), np.uint16))
+
+
+def _footholds(text: str) -> object:
+    return lambda root: (root / "footholds.csv").write_text("stamp,foot,x,y,z\n" + text)
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    (_footholds(""), "footholds.csv lists no footholds"),
+    (_footholds("-9.0,LF,1.0,0.0,0.0\n"), "no frame was taken within 3 m"),
+    (_footholds("5.0,LF,2.0,40.0,0.0\n"), "no foothold is in view of any frame"),
+    (_zero_depth, r"no foothold is visible in any frame; .* have no valid depth"),
+    (_footholds("5.0,LF,2.5,1.2,-0.5\n"),  # under the ground: hidden by it
+     r"no foothold is visible in any frame; of the \d+ views in the image, 0 have no valid "
+     r"depth at the foothold and \d+ are occluded"),
+])
+def test_empty_extraction_is_an_error(analytic: Path, tmp_path: Path, edit: object,
+                                      needle: str) -> None:
+    """Nothing to cut used to give an empty patch set and exit 0; now it says why."""
+    root = _copy(analytic, tmp_path / "s")
+    edit(root)  # type: ignore[operator]
+    for negatives in (None, "gt"):
+        with pytest.raises(InputError, match=needle) as err:
+            extract_sortie(root, tmp_path / "o", negatives=negatives, progress=False)
+        assert err.value.path == root and "\n" not in str(err.value)
+        assert not (tmp_path / "o").exists()
+
+
+def test_empty_extraction_exit_code(analytic: Path, tmp_path: Path,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    from anomalynav.cli import main
+
+    root = _copy(analytic, tmp_path / "s")
+    _footholds("")(root)  # type: ignore[operator]
+    assert main(["extract", str(root), "--out", str(tmp_path / "o"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and str(root) in err[0] and "no footholds" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+def test_gt_negatives_need_an_untraversable_pixel(analytic: Path, tmp_path: Path) -> None:
+    root = _copy(analytic, tmp_path / "s")
+    for p in (root / "frames").glob("*_label.png"):
+        cv2.imwrite(str(p), np.ones((H, W), np.uint8))
+    with pytest.raises(InputError, match="no frame has a pixel labelled untraversable"):
+        extract_sortie(root, tmp_path / "o", negatives="gt", progress=False)
+    assert not (tmp_path / "o").exists()
+
+
+def test_gt_label_values_are_checked(analytic: Path, tmp_path: Path) -> None:
+    root = _copy(analytic, tmp_path / "s")
+    path = root / "frames" / "000004_label.png"
+    cv2.imwrite(str(path), np.full((H, W), 3, np.uint8))
+    with pytest.raises(InputError, match="label image holds the value 3") as err:
+        extract_sortie(root, tmp_path / "o", negatives="gt", progress=False)
+    assert err.value.path == path
+
+
+def test_label_file_duplicates_are_dropped(analytic: Path, tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    """50 identical entries used to give 50 identical negatives."""
+    from anomalynav.cli import main
+
+    lab = tmp_path / "labels.json"
+    lab.write_text(json.dumps([[3, 160, 120, 2]] * 50 + [[5, 100, 200, 2], [4, 50, 60, 1],
+                                                          {"frame": 4, "u": 50, "v": 60,
+                                                           "label": 1}]))
+    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    negs = [(r["frame"], r["u"], r["v"]) for r in _rows(tmp_path / "o") if r["class"] == "neg"]
+    assert sorted(negs) == [("3", "160", "120"), ("5", "100", "200")]
+    assert s["label_file"] == {"entries": 3, "duplicates_dropped": 50}
+    assert s["negative_candidates"] == 2
+    assert main(["extract", str(analytic), "--out", str(tmp_path / "c"), "--negatives",
+                 str(lab), "--no-progress"]) == 0
+    assert "50 duplicate label entries dropped" in capsys.readouterr().out
+
+
+def test_label_file_conflicting_labels(analytic: Path, tmp_path: Path) -> None:
+    lab = tmp_path / "labels.json"
+    lab.write_text(json.dumps([[5, 100, 200, 2], [3, 160, 120, 2], [4, 50, 60, 1],
+                               [3, 160, 120, 1]]))
+    with pytest.raises(InputError, match=r"entry 3: frame 3 pixel \(u=160, v=120\) is labelled "
+                                         r"1 here but 2 in entry 1") as err:
+        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    assert err.value.path == lab
+
+
+@pytest.mark.parametrize(("text", "needle"), [
+    ("[[3, 160, 120, " + "9" * 5000 + "]]", "not valid JSON"),  # past the int digit limit
+    ("[" * 100_000 + "]" * 100_000, "not valid JSON"),  # nesting past the recursion limit
+    ("[[3, 160, 120, " + "9" * 30 + "]]", "must be integers"),  # beyond int64
+    ("[[3, 160, true, 2]]", "must be integers"),
+    ("[[3, 160, 120, 2], [3, 160, 120]]", "entry 1: expected"),
+    ('[[3, 160, 120, 2], {"frame": 3, "u": 1, "v": 2, "label": null}]', "entry 1: frame, u"),
+    ("[[3, 160, 120, 2], [3, 160, 1e999, 2]]", "entry 1: frame, u, v and label must be"),
+    ("[[3, 160, 120, 2], [3, 160, 120, NaN]]", "not valid JSON"),
+])
+def test_hostile_label_files(analytic: Path, tmp_path: Path, text: str, needle: str) -> None:
+    """These traced back (ValueError, RecursionError, OverflowError) or were let through."""
+    lab = tmp_path / "labels.json"
+    lab.write_text(text)
+    with pytest.raises(InputError, match=needle) as err:
+        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    assert err.value.path == lab and "\n" not in str(err.value)
+    assert not (tmp_path / "o").exists()
+
+
+def test_label_file_entry_count_is_bounded(analytic: Path, tmp_path: Path,
+                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    import anomalynav.extract as ex
+
+    monkeypatch.setattr(ex, "MAX_LABEL_ENTRIES", 10)
+    lab = tmp_path / "labels.json"
+    lab.write_text(json.dumps([[3, 20 + k, 120, 2] for k in range(11)]))
+    with pytest.raises(InputError, match="has 11 entries, more than the 10 accepted"):
+        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+
+
+def test_limit_applies_before_cutting(analytic: Path, tmp_path: Path,
+                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """Only what --limit can keep is cut: memory no longer grows with the label file."""
+    import anomalynav.extract as ex
+
+    n_cut = []
+    real = ex.cut_patches
+
+    def counting(*args: np.ndarray) -> tuple[np.ndarray, ...]:
+        n_cut.append(len(args[4]))
+        return real(*args)
+
+    monkeypatch.setattr(ex, "cut_patches", counting)
+    rng = np.random.default_rng(1)
+    entries = {(int(rng.integers(16)), int(rng.integers(16, W - 15)),
+                int(rng.integers(16, H - 15))) for _ in range(200)}
+    lab = tmp_path / "labels.json"
+    lab.write_text(json.dumps([[f, u, v, 1 + k % 2] for k, (f, u, v) in enumerate(entries)]))
+    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), limit=5, progress=False)
+    assert s["counts"]["pos"] == s["counts"]["neg"] == 5
+    assert sum(n_cut) <= s["views"]["visible"] + 5 + 5
+    # the negatives kept are a prefix of the plan: the first of those kept without a limit
+    extract_sortie(analytic, tmp_path / "p", negatives=str(lab), progress=False)
+    few, all_ = ({(r["frame"], r["u"], r["v"]) for r in _rows(out) if r["class"] == "neg"}
+                 for out in (tmp_path / "o", tmp_path / "p"))
+    assert len(few) == 5 and few < all_

@@ -219,8 +219,9 @@ def extract(
 
     summary = extract_sortie(sortie, out, negatives=negatives, limit=limit, horizon_m=horizon,
                              window=window, seed=seed, progress=progress, max_views=max_views)
-    counts = summary.get("counts", summary)
-    typer.echo(f"patches written to {out}: {json.dumps(counts)}")
+    labels = summary["label_file"]
+    dropped = f"; {labels['duplicates_dropped']} duplicate label entries dropped" if labels else ""
+    typer.echo(f"patches written to {out}: {json.dumps(summary['counts'])}{dropped}")
 
 
 @app.command()

@@ -16,6 +16,7 @@ is written atomically (it appears complete or not at all).
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import itertools
 import json
@@ -28,7 +29,6 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import cv2
 import numpy as np
 from tqdm import tqdm
 
@@ -44,6 +44,7 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json
 from anomalynav.labels import (
     NO_DEPTH,
     OCCLUDED,
@@ -57,16 +58,21 @@ from anomalynav.labels import (
 )
 from anomalynav.modalities import FrameGeometry, frame_geometry
 
-__all__ = ["FORMAT_NAME", "cut_patches", "extract_sortie", "read_label_file"]
+__all__ = ["FORMAT_NAME", "MAX_LABEL_ENTRIES", "LabelEntries", "cut_patches", "extract_sortie",
+           "read_label_file"]
 
 FORMAT_NAME = "anomalynav.extract"
 FORMAT_VERSION = 1
+#: Most entries a label file may hold (each may become a 32 KB patch in memory).
+MAX_LABEL_ENTRIES = 1_000_000
 #: Class key of negatives whose frame has a label image but no hazard image.
 UNKNOWN_HAZARD = -1
 #: Independent random streams (combined with the seed).
 _STREAM_NEG_PIXELS, _STREAM_NEG_ORDER, _STREAM_SELECT_POS, _STREAM_LABELS = 11, 12, 13, 14
 #: Threads reading frames and computing their geometry ahead of the patch cutting.
 _WORKERS = 2
+#: Planned cuts per frame position: (u, v, hazard class, rank or selection key).
+_Plan = dict[int, list[tuple[int, int, int, float]]]
 _CSV_COLUMNS = ["sample", "class", "source", "frame", "u", "v", "foothold", "hazard",
                 "gt_label", "z_proj", "z_measured"]
 
@@ -88,7 +94,8 @@ class _Sample:
     gt_label: int | None = None
     z_proj: float | None = None
     z_measured: float | None = None
-    rank: float = 0.0  # selection order (lower first)
+    rank: float = 0.0  # view cap (positives) or plan (negatives) order, lower first
+    pick: float = 0.0  # positives: random key of the balance / limit selection, lower first
 
 
 def cut_patches(rgb: np.ndarray, depth: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -124,84 +131,140 @@ def _patch_bounds(sortie: Sortie, patch: int) -> tuple[int, int, int, int]:
     return half, sortie.width - patch + half, half, sortie.height - patch + half
 
 
+@dataclass(frozen=True, eq=False)
+class LabelEntries:
+    """A label file's distinct entries and how many exact repeats of an entry were dropped.
+
+    ``rows``: (n, 4) int64 (frame position in the sortie, u, v, label), in file order of
+    first appearance.
+    """
+
+    rows: np.ndarray
+    duplicates: int
+
+
+_ENTRY_KEYS = ("frame", "u", "v", "label")
+_INT64_MAX = int(np.iinfo(np.int64).max)
+
+
 def read_label_file(path: str | Path, sortie: Sortie, patch: int = PATCH_SIZE
-                    ) -> list[tuple[int, int, int, int]]:
+                    ) -> LabelEntries:
     """Read and validate a label file of ``(frame, u, v, label)`` entries.
 
     Format: a JSON list (or an object with a ``"labels"`` list) whose entries are either
     ``[frame, u, v, label]`` or ``{"frame": ..., "u": ..., "v": ..., "label": ...}``: frame is
     the sortie's frame number (as in ``frames/<frame>_rgb.png``), (u, v) the pixel column and
     row of the patch centre, label 1 (traversable -> positive) or 2 (untraversable ->
-    negative). The patch around (u, v) must lie inside the image.
+    negative). The patch around (u, v) must lie inside the image. At most
+    ``MAX_LABEL_ENTRIES`` (1,000,000) entries: a person labels thousands, and every entry
+    may become a 32x32 patch. Entries are checked with numpy, so a large file is quick.
+    An entry repeated exactly counts once (``duplicates`` says how many were dropped).
 
-    Returns:
-        (frame position in the sortie, u, v, label) per entry, in file order.
     Raises:
-        InputError naming the file: unreadable or invalid JSON, a malformed entry, an unknown
-        frame, a pixel outside the image or too near its border, a label other than 1 or 2.
+        InputError naming the file: unreadable or invalid JSON, too many entries, a malformed
+        entry, an unknown frame, a pixel outside the image or too near its border, a label
+        other than 1 or 2, one pixel labelled both 1 and 2.
     """
     path = Path(path)
-    try:
-        data = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError("label file not found", path) from None
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise InputError(f"not a valid JSON label file ({exc})", path) from None
+    data = read_json(path, what="label file")
     if isinstance(data, dict):
         data = data.get("labels")
     if not isinstance(data, list):
         raise InputError("expected a JSON list of (frame, u, v, label) entries "
                          "(or an object with a 'labels' list)", path)
-    position = {int(f): k for k, f in enumerate(sortie.indices)}
+    if len(data) > MAX_LABEL_ENTRIES:
+        raise InputError(f"the label file has {len(data):,} entries, more than the "
+                         f"{MAX_LABEL_ENTRIES:,} accepted", path)
+    table = _entry_table(data, path)
+    position = _check_entries(table, sortie, patch, path)
+    keep = _first_of_each_pixel(table, position, path)
+    rows = np.column_stack([position, table[:, 1:]])[keep]
+    return LabelEntries(rows=rows, duplicates=int(len(table) - keep.sum()))
+
+
+def _entry_values(n: int, entry: object, path: Path) -> list[int]:
+    """[frame, u, v, label] of entry n; InputError if it is malformed."""
+    if isinstance(entry, dict):
+        missing = [k for k in _ENTRY_KEYS if k not in entry]
+        if missing:
+            raise InputError(f"entry {n}: missing {', '.join(missing)}", path)
+        values = [entry[k] for k in _ENTRY_KEYS]
+    elif isinstance(entry, list) and len(entry) == 4:
+        values = entry
+    else:
+        raise InputError(f"entry {n}: expected [frame, u, v, label] or an object with "
+                         "frame, u, v, label", path)
+    if not all(type(x) is int and abs(x) <= _INT64_MAX for x in values):
+        raise InputError(f"entry {n}: frame, u, v and label must be integers, got "
+                         f"{values!r:.80}", path)
+    return values
+
+
+def _entry_table(data: list[object], path: Path) -> np.ndarray:
+    """(n, 4) int64 [frame, u, v, label] of the entries; InputError naming a malformed one.
+
+    Fast path for well-formed files (one pass of type checks, one array conversion); the
+    per-entry path finds and names the first malformed entry.
+    """
+    rows = [[e.get(k) for k in _ENTRY_KEYS] if type(e) is dict else e for e in data]
+    if (set(map(type, rows)) <= {list} and set(map(len, rows)) <= {4}
+            and set(map(type, itertools.chain.from_iterable(rows))) <= {int}):
+        with contextlib.suppress(OverflowError):  # beyond int64: the per-entry path says so
+            flat = np.fromiter(itertools.chain.from_iterable(rows), np.int64, 4 * len(rows))
+            return flat.reshape(-1, 4)
+    values = [_entry_values(n, e, path) for n, e in enumerate(data)]
+    return np.array(values, dtype=np.int64).reshape(-1, 4)
+
+
+def _check_entries(table: np.ndarray, sortie: Sortie, patch: int, path: Path) -> np.ndarray:
+    """(n,) frame positions of the entries; InputError naming the first invalid entry."""
+    frame, u, v, label = table.T
+    order = np.argsort(sortie.indices)
+    k = np.minimum(np.searchsorted(sortie.indices[order], frame), len(order) - 1)
+    position = order[k]
     u_min, u_max, v_min, v_max = _patch_bounds(sortie, patch)
-    out = []
-    for n, entry in enumerate(data):
-        if isinstance(entry, dict):
-            missing = [k for k in ("frame", "u", "v", "label") if k not in entry]
-            if missing:
-                raise InputError(f"entry {n}: missing {', '.join(missing)}", path)
-            values = [entry["frame"], entry["u"], entry["v"], entry["label"]]
-        elif isinstance(entry, list) and len(entry) == 4:
-            values = entry
-        else:
-            raise InputError(f"entry {n}: expected [frame, u, v, label] or an object with "
-                             "frame, u, v, label", path)
-        if not all(isinstance(x, int) and not isinstance(x, bool) for x in values):
-            raise InputError(f"entry {n}: frame, u, v and label must be integers, got "
-                             f"{values!r}", path)
-        frame, u, v, label = values
-        if frame not in position:
-            raise InputError(f"entry {n}: frame {frame} is not in the sortie (frames "
-                             f"{int(sortie.indices.min())}..{int(sortie.indices.max())})", path)
-        if not (0 <= u < sortie.width and 0 <= v < sortie.height):
-            raise InputError(f"entry {n}: pixel (u={u}, v={v}) outside the "
-                             f"{sortie.width}x{sortie.height} image", path)
-        if not (u_min <= u <= u_max and v_min <= v <= v_max):
-            raise InputError(f"entry {n}: the {patch}x{patch} patch around (u={u}, v={v}) "
-                             f"leaves the image; centres must have {u_min} <= u <= {u_max} "
-                             f"and {v_min} <= v <= {v_max}", path)
-        if label not in (LABEL_TRAVERSABLE, LABEL_UNTRAVERSABLE):
-            raise InputError(f"entry {n}: label must be 1 (traversable) or 2 "
-                             f"(untraversable), got {label}", path)
-        out.append((position[frame], u, v, label))
-    return out
+    checks = [
+        (sortie.indices[position] != frame,
+         lambda n: f"frame {frame[n]} is not in the sortie (frames "
+                   f"{int(sortie.indices.min())}..{int(sortie.indices.max())})"),
+        ((u < 0) | (u >= sortie.width) | (v < 0) | (v >= sortie.height),
+         lambda n: f"pixel (u={u[n]}, v={v[n]}) outside the {sortie.width}x{sortie.height} "
+                   "image"),
+        ((u < u_min) | (u > u_max) | (v < v_min) | (v > v_max),
+         lambda n: f"the {patch}x{patch} patch around (u={u[n]}, v={v[n]}) leaves the image; "
+                   f"centres must have {u_min} <= u <= {u_max} and {v_min} <= v <= {v_max}"),
+        ((label != LABEL_TRAVERSABLE) & (label != LABEL_UNTRAVERSABLE),
+         lambda n: f"label must be 1 (traversable) or 2 (untraversable), got {label[n]}"),
+    ]
+    bad = np.logical_or.reduce([mask for mask, _ in checks])
+    if bad.any():
+        n = int(np.argmax(bad))
+        message = next(describe for mask, describe in checks if mask[n])
+        raise InputError(f"entry {n}: {message(n)}", path)
+    return position
+
+
+def _first_of_each_pixel(table: np.ndarray, position: np.ndarray, path: Path) -> np.ndarray:
+    """(n,) bool: the first entry of each (frame, u, v); InputError if one has two labels."""
+    # u, v < 2**15 (image side); positions < 2**31
+    pixel = (position.astype(np.int64) << 32) | (table[:, 1] << 16) | table[:, 2]
+    order = np.argsort(pixel, kind="stable")  # stable: a pixel's entries stay in file order
+    same = pixel[order][1:] == pixel[order][:-1]
+    clash = same & (table[order, 3][1:] != table[order, 3][:-1])
+    if clash.any():
+        j = int(np.argmax(clash))
+        a, b = sorted((int(order[j]), int(order[j + 1])))
+        f, u, v, lab = table[b].tolist()
+        raise InputError(f"entry {b}: frame {f} pixel (u={u}, v={v}) is labelled {lab} here "
+                         f"but {table[a, 3]} in entry {a}", path)
+    keep = np.ones(len(table), dtype=bool)
+    keep[order[1:][same]] = False
+    return keep
 
 
 # --------------------------------------------------------------------------------------------
 # Negatives from ground truth: a stratified plan made from the label images
 # --------------------------------------------------------------------------------------------
-
-def _read_gt(sortie: Sortie, i: int, kind: str) -> np.ndarray | None:
-    path = sortie.frame_path(i, kind)
-    if not path.exists():
-        return None
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    shape = (sortie.height, sortie.width)
-    if img is None or img.shape != shape or img.dtype != np.uint8:
-        raise InputError(f"expected an 8-bit {sortie.width}x{sortie.height} {kind} image",
-                         path)
-    return img
-
 
 def _round_robin_quota(counts: np.ndarray, total: int, rank: np.ndarray) -> np.ndarray:
     """How many items each pile gives when ``total`` are taken round-robin, one per pile per
@@ -249,11 +312,11 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
     n_candidates = 0
     for i in tqdm(range(len(sortie)), desc="plan negatives", unit="frame",
                   disable=None if progress else True):
-        label = _read_gt(sortie, i, "label")
+        label = sortie.truth(i, "label")
         if label is None:
             raise InputError("negatives='gt' needs ground-truth label images; missing",
                              sortie.frame_path(i, "label"))
-        hazard = _read_gt(sortie, i, "hazard")
+        hazard = sortie.truth(i, "hazard")
         vv, uu = np.nonzero(label[v_min:v_max + 1, u_min:u_max + 1] == LABEL_UNTRAVERSABLE)
         n_candidates += len(vv)
         if not len(vv) or budget <= 0:
@@ -338,6 +401,52 @@ def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
                 fut.cancel()
 
 
+def _label_plans(labels: LabelEntries, pos_bound: int, limit: int | None, seed: int,
+                 path: Path) -> tuple[_Plan, _Plan]:
+    """Label-file entries to cut, per frame: negatives (by rank) and positives (by key).
+
+    Only entries that balance and limit can keep are planned, so memory is bounded by what
+    is written however long the file: the first ``pos_bound`` negatives of a seeded random
+    order (the selection takes a prefix of it), and the ``min(limit, negatives)`` positives
+    with the lowest seeded random keys (the selection takes the lowest keys).
+    """
+    neg = labels.rows[labels.rows[:, 3] == LABEL_UNTRAVERSABLE]
+    if not len(neg):
+        raise InputError("the label file has no untraversable (label 2) entries", path)
+    neg_plan: _Plan = {}
+    order = np.random.default_rng([seed, _STREAM_LABELS]).permutation(len(neg))
+    for rank, k in enumerate(order[:pos_bound].tolist()):
+        f, u, v, _ = neg[k].tolist()
+        neg_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(rank)))
+    pos = labels.rows[labels.rows[:, 3] == LABEL_TRAVERSABLE]
+    key = np.random.default_rng([seed, _STREAM_SELECT_POS, 1]).random(len(pos))
+    n_pos = len(neg) if limit is None else min(limit, len(neg))
+    pos_plan: _Plan = {}
+    for k in np.argsort(key, kind="stable")[:n_pos].tolist():
+        f, u, v, _ = pos[k].tolist()
+        pos_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(key[k])))
+    return neg_plan, pos_plan
+
+
+def _why_no_positives(sortie: Sortie, views: Views, status: np.ndarray, horizon_m: float
+                      ) -> str:
+    """Why no foothold gives a positive patch, from the view counts (the error message)."""
+    n = len(sortie.footholds)
+    if n == 0:
+        return "nothing to extract: footholds.csv lists no footholds"
+    if len(views) == 0:
+        return (f"nothing to extract: no frame was taken within {horizon_m:g} m of travel "
+                f"before any of the {n} touchdowns (are the footholds' stamps within the "
+                "frames' time range?)")
+    in_view = int(views.in_view.sum())
+    if in_view == 0:
+        return (f"nothing to extract: no foothold is in view of any frame ({len(views)} views "
+                "within the horizon, all behind the camera or too near the image border)")
+    return (f"nothing to extract: no foothold is visible in any frame; of the {in_view} "
+            f"views in the image, {int((status == NO_DEPTH).sum())} have no valid depth at "
+            f"the foothold and {int((status == OCCLUDED).sum())} are occluded")
+
+
 def _check_out(out: Path, sortie_path: Path) -> None:
     """Refuse to replace anything but an earlier extract output (atomic_dir replaces whole)."""
     check_replaceable(out, "summary.json", FORMAT_NAME, "an extract output", source=sortie_path)
@@ -387,7 +496,8 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
             hazard and inside the image, spread evenly over hazard classes (per-pixel hazard
             images) and over frames; or the path of a JSON label file of ``(frame, u, v,
             label)`` entries made by a person (see ``read_label_file``): label 2 entries
-            become negatives, label 1 entries join the foothold positives.
+            become negatives, label 1 entries join the foothold positives. Only entries that
+            balance and ``limit`` can keep are cut, so memory follows what is written.
         limit: at most this many positives and at most this many negatives (None: no cap).
         horizon_m: metres of travel before a touchdown within which a frame may view the
             foothold (default 3 m).
@@ -402,11 +512,13 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
         many were out of view / without depth / occluded / visible / dropped by the cap /
         written), ``footholds``, ``ground_truth`` (share of positive centres on pixels
         labelled traversable, of negative centres on untraversable ones; when the sortie has
-        label images), ``per_frame`` and the options used. ``out/patches.csv`` lists every
+        label images), ``label_file`` (distinct entries, duplicates dropped; None without
+        one), ``per_frame`` and the options used. ``out/patches.csv`` lists every
         sample's centre (frame number, u, v), source, foothold index, ground-truth label and
         hazard class at the centre, projected and measured depth.
     Raises:
-        InputError: a bad sortie, option, label file or output folder.
+        InputError: a bad sortie, option, label file or output folder; or nothing to extract
+            (no foothold gives a positive: the message says why, from the view counts).
     """
     sortie_path, out = Path(sortie_path), Path(out)
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int)
@@ -425,31 +537,31 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
     rules = ViewRules(horizon_m=float(horizon_m), max_views=max_views, patch=PATCH_SIZE)
     n_frames = len(sortie)
 
-    labelled: list[tuple[int, int, int, int]] = []
-    label_file = None
+    labels = None
     if negatives is not None and negatives != "gt":
-        label_file = Path(negatives)
-        labelled = read_label_file(label_file, sortie, PATCH_SIZE)
+        labels = read_label_file(negatives, sortie, PATCH_SIZE)
+    n_label_pos = 0 if labels is None else int((labels.rows[:, 3] == LABEL_TRAVERSABLE).sum())
 
-    try:
-        views = candidate_views(sortie.poses, sortie.stamps, sortie.K, sortie.width,
-                                sortie.height, sortie.footholds.xyz, sortie.footholds.stamp,
-                                rules)
-    except ValueError as exc:
-        raise InputError(str(exc), sortie.root / "poses.csv") from None
+    views = candidate_views(sortie.poses, sortie.stamps, sortie.K, sortie.width, sortie.height,
+                            sortie.footholds.xyz, sortie.footholds.stamp, rules)
     priority = view_priority(views, seed)
+    select_key = np.random.default_rng([seed, _STREAM_SELECT_POS]).random(len(views))
     by_frame = np.searchsorted(views.frame, np.arange(n_frames + 1))
+    status = np.full(len(views), -1, dtype=np.int8)  # -1: out of view
+    if not views.in_view.any() and n_label_pos == 0:  # fail before reading any frame
+        raise InputError(_why_no_positives(sortie, views, status, horizon_m), sortie.root)
 
     # Upper bound on positives (before the occlusion test): plans the negatives' budget.
     in_view_per_foothold = np.bincount(views.foothold[views.in_view],
                                        minlength=len(sortie.footholds))
     cap = in_view_per_foothold if max_views is None else np.minimum(in_view_per_foothold,
                                                                      max_views)
-    pos_bound = int(cap.sum()) + sum(1 for e in labelled if e[3] == LABEL_TRAVERSABLE)
+    pos_bound = int(cap.sum()) + n_label_pos
     if limit is not None:
         pos_bound = min(pos_bound, limit)
 
-    neg_plan: dict[int, list[tuple[int, int, int, float]]] = {}
+    neg_plan: _Plan = {}
+    pos_labelled: _Plan = {}
     neg_candidates = 0
     if negatives == "gt":
         neg_plan, neg_candidates = _plan_gt_negatives(sortie, pos_bound, seed, PATCH_SIZE,
@@ -457,24 +569,12 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
         if neg_candidates == 0:
             raise InputError("negatives='gt' but no frame has a pixel labelled untraversable "
                              "(2) with its patch inside the image", sortie.root)
-    elif label_file is not None:
-        neg_entries = [e for e in labelled if e[3] == LABEL_UNTRAVERSABLE]
-        neg_candidates = len(neg_entries)
-        if not neg_entries:
-            raise InputError("the label file has no untraversable (label 2) entries",
-                             label_file)
-        order = np.random.default_rng([seed, _STREAM_LABELS]).permutation(len(neg_entries))
-        for rank, k in enumerate(order.tolist()):
-            f, u, v, _ = neg_entries[k]
-            neg_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(rank)))
-    pos_labelled: dict[int, list[tuple[int, int]]] = {}
-    for f, u, v, lab in labelled:
-        if lab == LABEL_TRAVERSABLE:
-            pos_labelled.setdefault(f, []).append((u, v))
+    elif labels is not None:
+        neg_candidates = len(labels.rows) - n_label_pos
+        neg_plan, pos_labelled = _label_plans(labels, pos_bound, limit, seed, Path(negatives))
 
     # One pass over the frames: read once, one frame_geometry, cut every patch it gives.
     view_cap = ViewCap(max_views)
-    status = np.full(len(views), -1, dtype=np.int8)  # -1: out of view
     label_pos: list[_Sample] = []
     neg_samples: list[_Sample] = []
     n_dropped = 0
@@ -513,7 +613,8 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
                                 points=parts[2][j].copy(), normals=parts[3][j].copy(),
                                 foothold=int(views.foothold[p]),
                                 hazard=hazs[j], gt_label=labs[j], z_proj=float(views.z[p]),
-                                z_measured=float(measured[k]), rank=float(priority[p]))
+                                z_measured=float(measured[k]), rank=float(priority[p]),
+                                pick=float(select_key[p]))
                     _kept, dropped = view_cap.offer(s.foothold, s.rank, s)
                     n_dropped += dropped is not None
         neg_source = "gt" if negatives == "gt" else "labels"
@@ -532,25 +633,25 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
                     depth=parts[1][j], points=parts[2][j], normals=parts[3][j],
                     hazard=t[2] if is_gt_neg else hazs[j], gt_label=labs[j],
                     z_measured=float(frame.depth[v[j], u[j]]),
-                    rank=t[3] if dest is neg_samples else 0.0))
+                    rank=t[3] if dest is neg_samples else 0.0,
+                    pick=t[3] if dest is label_pos else 0.0))
 
-    # Balance and cap: positives subsampled at random (seeded), negatives by plan order.
+    # Balance and cap: positives by their random selection keys, negatives by plan order.
     positives: list[_Sample] = [s for s in view_cap.kept() if isinstance(s, _Sample)]
     positives += label_pos
-    n_pos = len(positives)
-    n_keep = n_pos if negatives is None else min(n_pos, len(neg_samples))
+    if not positives:
+        raise InputError(_why_no_positives(sortie, views, status, horizon_m), sortie.root)
+    n_keep = len(positives) if negatives is None else min(len(positives), len(neg_samples))
     if limit is not None:
         n_keep = min(n_keep, limit)
-    rng = np.random.default_rng([seed, _STREAM_SELECT_POS])
-    pick = np.sort(rng.choice(n_pos, size=n_keep, replace=False)) if n_keep < n_pos else None
-    if pick is not None:
-        positives = [positives[k] for k in pick.tolist()]
+    positives = sorted(positives, key=lambda s: s.pick)[:n_keep]
     positives.sort(key=lambda s: (s.frame, s.source, s.foothold, s.v, s.u))
     negs = sorted(neg_samples, key=lambda s: s.rank)[:n_keep] if negatives is not None else []
     negs.sort(key=lambda s: (s.frame, s.v, s.u))
 
     summary = _summary(sortie, views, status, positives, negs, n_dropped, neg_candidates,
-                       rules, negatives=negatives, limit=limit, window=window, seed=seed)
+                       rules, labels, negatives=negatives, limit=limit, window=window,
+                       seed=seed)
     with atomic_dir(out) as tmp:
         rows = []
         for cls, samples in (("pos", positives), ("neg", negs)):
@@ -573,7 +674,8 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
 
 
 def _summary(sortie: Sortie, views: Views, status: np.ndarray, positives: list[_Sample],
-             negs: list[_Sample], n_dropped: int, neg_candidates: int, rules: ViewRules, *,
+             negs: list[_Sample], n_dropped: int, neg_candidates: int, rules: ViewRules,
+             labels: LabelEntries | None, *,
              negatives: str | None, limit: int | None, window: int, seed: int
              ) -> dict[str, Any]:
     n_frames = len(sortie)
@@ -633,6 +735,8 @@ def _summary(sortie: Sortie, views: Views, status: np.ndarray, positives: list[_
                       "written": len(written)},
         "views": views_summary,
         "negative_candidates": int(neg_candidates),
+        "label_file": None if labels is None else {
+            "entries": len(labels.rows), "duplicates_dropped": labels.duplicates},
         "ground_truth": gt,
         "per_frame": per_frame,
         "files": {"pos": "pos" if positives else None, "neg": "neg" if negs else None,
