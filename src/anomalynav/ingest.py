@@ -33,7 +33,9 @@ from scipy.spatial.transform import Rotation
 from tqdm import tqdm
 
 from anomalynav import camera
+from anomalynav.atomic import check_replaceable
 from anomalynav.data import rosbag
+from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import SortieWriter
 from anomalynav.errors import InputError
 
@@ -777,14 +779,6 @@ class _FrameSink:
             raise self.error
 
 
-def _check_out(out: Path, bag: Path) -> None:
-    if out.resolve() == bag.resolve() or bag.resolve() in out.resolve().parents:
-        raise InputError("the output sortie must not be the bag or inside it", out)
-    if out.exists() and (not out.is_dir()
-                         or (any(out.iterdir()) and not (out / "sortie.json").exists())):
-        raise InputError("exists and is not a sortie; refusing to replace it", out)
-
-
 def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
                max_frames: int | None = None, progress: bool = True) -> dict[str, Any]:
     """Convert a ROS1 ``.bag``, ROS2 sqlite3 or MCAP bag into a sortie folder.
@@ -813,7 +807,8 @@ def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
     if max_frames is not None and (not isinstance(max_frames, int) or max_frames < 1):
         raise InputError(f"max_frames must be an integer >= 1, not {max_frames!r}")
     cfg = load_config(config)
-    _check_out(out, bag)
+    check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie", source=bag,
+                      source_what="bag")
     warnings: list[str] = []
     with rosbag.BagReader(bag) as reader:
         topics = _check_topics(reader, cfg)
