@@ -8,6 +8,7 @@ place that guards against them; every reader of a JSON input goes through it.
 
 from __future__ import annotations
 
+import gc
 from pathlib import Path
 from typing import Any
 
@@ -44,6 +45,8 @@ def read_json(path: str | Path, *, what: str = "JSON file", max_bytes: int = MAX
     if size > max_bytes:
         raise InputError(f"{what} is {size / 2**20:.0f} MiB, more than the "
                          f"{max_bytes / 2**20:.0f} MiB this reader accepts", path)
+    collecting = gc.isenabled()
+    gc.disable()  # millions of small containers would trigger many futile collections
     try:
         text = path.read_text(encoding="utf-8")
         return json.loads(text, parse_constant=_no_constant)
@@ -57,6 +60,9 @@ def read_json(path: str | Path, *, what: str = "JSON file", max_bytes: int = MAX
         raise InputError(f"not valid JSON ({exc})", path) from None
     except RecursionError:
         raise InputError("not valid JSON (nested too deeply)", path) from None
+    finally:
+        if collecting:
+            gc.enable()
 
 
 def read_json_object(path: str | Path, *, what: str = "JSON file",
