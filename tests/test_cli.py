@@ -181,3 +181,115 @@ def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
                  "--no-progress"]) == 0
     tmap = load_map(tmp_path / "map")
     assert (tmap.count > 0).any() and np.isnan(tmap.prob[tmap.count == 0]).all()
+
+
+def _tree(folder: Path) -> dict[str, bytes]:
+    """Every file under ``folder`` with its bytes: equal trees are byte-identical."""
+    return {p.relative_to(folder).as_posix(): p.read_bytes()
+            for p in sorted(folder.rglob("*")) if p.is_file()}
+
+
+@pytest.mark.parametrize("target", ["notes", "data_root", "train_folder", "dot"])
+def test_train_refuses_an_out_folder_that_is_not_a_run(target: str, dataset: Path,
+                                                       tmp_path: Path, monkeypatch,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    root = _copy_dataset(dataset, tmp_path / "data")
+    (root / "notes.txt").write_text("my notes\n")
+    notes = tmp_path / "notes"
+    notes.mkdir()
+    (notes / "todo.txt").write_text("keep me\n")
+    out = {"notes": notes, "data_root": root, "train_folder": root / "train",
+           "dot": Path(".")}[target]
+    monkeypatch.chdir(notes if target == "dot" else tmp_path)
+    before = {p: _tree(p) for p in (root, notes)}
+    _expect_error(_train_argv(root, out), capsys, str(out))
+    assert {p: _tree(p) for p in (root, notes)} == before
+    assert not [p for p in tmp_path.rglob(".*")], "temporary left"
+
+
+def test_train_replaces_its_own_earlier_run(dataset: Path, run_dir: Path, tmp_path: Path
+                                            ) -> None:
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(run_dir, run)
+    assert main(_train_argv(dataset, run, method="svdd-hard")) == 0
+    assert json.loads((run / "model.json").read_text())["method"] == "svdd-hard"
+
+
+@pytest.mark.parametrize("method", ["nvp", "nvp-fixed", "ae", "svdd-soft"])
+def test_too_few_training_patches_is_one_line(method: str, dataset: Path, tmp_path: Path,
+                                              capsys: pytest.CaptureFixture[str]) -> None:
+    from anomalynav.detector import MIN_TRAIN_PATCHES
+
+    root = tmp_path / "few"
+    write_anna(root / "train", make_patches(2, "flat", seed=7))
+    err = _expect_error(_train_argv(root, tmp_path / "run", method=method), capsys,
+                        str(root), f"at least {MIN_TRAIN_PATCHES}")
+    assert "has 2 patches" in err
+    assert not (tmp_path / "run").exists()
+
+
+def test_divergence_is_one_line_naming_the_data(dataset: Path, tmp_path: Path,
+                                                capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(_train_argv(dataset, tmp_path / "run", method="nvp", lr="1e30"), capsys,
+                  str(dataset), "diverged", "--lr")
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("value", [1e30, 3e38, -5.0])
+def test_values_outside_the_physical_range_are_invalid(value: float, dataset: Path,
+                                                       run_dir: Path, tmp_path: Path,
+                                                       caplog: pytest.LogCaptureFixture
+                                                       ) -> None:
+    """A huge finite or negative depth in a patch is treated like NaN: 0, with a warning
+    naming the sample; evaluate and train then run."""
+    from anomalynav.data.anna import load_anna
+
+    root = _copy_dataset(dataset, tmp_path / "data")
+    ps = make_patches(12, "flat", seed=8)
+    ps.depth[3, 5, 5] = value
+    ps.points[4, 1, 1, 2] = 2e4 if abs(value) < 1e3 else value  # negative points are fine
+    ps.normals[5, 2, 2, 0] = 7.0
+    write_anna(root / "odd", ps)
+    with caplog.at_level("WARNING"):
+        loaded = load_anna(root, "odd", progress=False)
+    assert loaded.depth[3, 5, 5] == 0 and loaded.points[4, 1, 1, 2] == 0
+    assert loaded.normals[5, 2, 2, 0] == 0
+    assert np.array_equal(loaded.depth[0], ps.depth[0])
+    assert "00003" in caplog.text and "3 float values" in caplog.text
+    assert main(["evaluate", str(run_dir), str(root), "--pos", "odd", "--neg", "train",
+                 "--no-progress"]) == 0
+    assert main(_train_argv(root, tmp_path / "run", folder="odd", method="nvp")) == 0
+
+
+def test_train_leaves_nothing_when_terminated(dataset: Path, tmp_path: Path) -> None:
+    """SIGTERM mid-training: exit 143, no run folder, no temporary; a later run clears the
+    temporary a SIGKILLed run left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    out = tmp_path / "run"
+    argv = [sys.executable, "-m", "anomalynav.cli", *_train_argv(dataset, out)]
+    argv[argv.index("3")] = "2000"  # --epochs: long enough to be killed mid-way
+    for sig in (signal.SIGTERM, signal.SIGKILL):
+        proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)
+        deadline = time.monotonic() + 120
+        while not list(tmp_path.glob(".run.*.tmp/logs/*")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        proc.send_signal(sig)
+        _, err = proc.communicate(timeout=60)
+        assert not out.exists()
+        if sig == signal.SIGTERM:
+            assert proc.returncode == 128 + signal.SIGTERM, err
+            assert "Traceback" not in err and "terminated" in err
+            assert not list(tmp_path.glob(".run*")), "temporary left"
+        else:
+            assert list(tmp_path.glob(".run.*.tmp")), "SIGKILL should leave its temporary"
+    assert main(_train_argv(dataset, out)) == 0
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
+    assert os.listdir(out)

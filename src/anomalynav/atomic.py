@@ -143,7 +143,7 @@ def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
     if not out.exists():
         return
     if not out.is_dir():
-        raise InputError("exists and is not a folder", out)
+        raise InputError(f"exists and is a file, not {what}; refusing to replace it", out)
     if any(out.iterdir()):
         try:
             fmt = json.loads((out / marker).read_text(encoding="utf-8")).get("format")

@@ -6,7 +6,9 @@ Bad input ends with one line on stderr naming the file and the problem, and exit
 from __future__ import annotations
 
 import json
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Annotated
@@ -78,13 +80,18 @@ def train(
     _choice(preset, PRESETS, "preset")
     _choice(device, DEVICES, "device")
     ms = ModalitySet.parse(modalities)
-    from anomalynav.atomic import atomic_dir
+    from anomalynav.atomic import atomic_dir, check_apart, check_replaceable
     from anomalynav.data.anna import load_anna
-    from anomalynav.detector import Detector
+    from anomalynav.detector import FORMAT, MODEL_JSON, Detector
 
     _existing_dir(data_root, "data root")
     if (monitor_pos is None) != (monitor_neg is None):
         raise InputError("--monitor-pos and --monitor-neg go together")
+    inputs = [f for f in (*train_folders, monitor_pos, monitor_neg) if f is not None]
+    check_apart(out, data_root, "data root", inside_ok=True)
+    for folder in inputs:
+        check_apart(out, data_root / folder, "training or monitor folder")
+    check_replaceable(out, MODEL_JSON, FORMAT, "a run folder written by 'train'")
     t0 = time.perf_counter()
     train_set = load_anna(data_root, train_folders, modalities=ms, progress=progress)
     monitor = None
@@ -93,7 +100,7 @@ def train(
                    load_anna(data_root, [monitor_neg], modalities=ms, progress=progress))
     det = Detector(method=method, modalities=str(ms), preset=preset, epochs=epochs,
                    ae_epochs=ae_epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
-    with atomic_dir(out) as tmp:
+    with naming(data_root), atomic_dir(out) as tmp:
         det.fit(train_set, monitor=monitor, log_dir=tmp / "logs", progress=progress)
         det.save(tmp)
     typer.echo(f"trained {method} on {ms} ({len(train_set)} patches) in "
@@ -121,6 +128,9 @@ def evaluate(
     _existing_dir(run_dir, "run")
     _existing_dir(data_root, "data root")
     det = Detector.load(run_dir)
+    for path in (json_path, roc):
+        if path is not None and path.is_dir():
+            raise InputError("is a folder; give the name of the file to write", path)
     pos_set = load_anna(data_root, [pos], modalities=det.modalities, progress=progress)
     neg_set = load_anna(data_root, [neg], modalities=det.modalities, progress=progress)
     s_pos, s_neg = det.score(pos_set), det.score(neg_set)
@@ -175,8 +185,9 @@ def simulate(
     size = _resolution(resolution)
     from anomalynav.sim import simulate_sortie
 
-    path = simulate_sortie(out, world=world, condition=condition, frames=frames, seed=seed,
-                           resolution=size, pitch_deg=pitch, progress=progress)
+    with naming(out):
+        path = simulate_sortie(out, world=world, condition=condition, frames=frames,
+                               seed=seed, resolution=size, pitch_deg=pitch, progress=progress)
     typer.echo(f"sortie written to {path}")
 
 
@@ -276,11 +287,12 @@ def infer(
     from anomalynav.detector import Detector
 
     det = Detector.load(run_dir)
-    infer_sortie(det, sortie, out, threshold=threshold, every=every, progress=progress)
-    typer.echo(f"score maps and overlays in {out}")
-    if evaluate:
-        res = evaluate_pixels(det, sortie, every=every, progress=progress)
-        typer.echo(json.dumps(res, indent=1))
+    with naming(sortie):  # --threshold, --every: about what they make of this sortie
+        infer_sortie(det, sortie, out, threshold=threshold, every=every, progress=progress)
+        typer.echo(f"score maps and overlays in {out}")
+        if evaluate:
+            res = evaluate_pixels(det, sortie, every=every, progress=progress)
+            typer.echo(json.dumps(res, indent=1))
 
 
 @app.command("map")
@@ -380,14 +392,36 @@ def main(argv: list[str] | None = None) -> int:
 
     Usage errors (a missing option, say) are click's own: usage, message, exit code 2.
     """
+    previous = signal.getsignal(signal.SIGTERM)
+    in_main_thread = threading.current_thread() is threading.main_thread()
+    if in_main_thread:
+        signal.signal(signal.SIGTERM, _terminated)
     try:
         app(args=argv)
     except InputError as exc:
         print(f"anomalynav: error: {exc}", file=sys.stderr)
         return 2
+    except Terminated:
+        print("anomalynav: terminated (SIGTERM); the command's outputs were not written",
+              file=sys.stderr)
+        return 128 + signal.SIGTERM
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
+    finally:
+        if in_main_thread:
+            signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+class Terminated(BaseException):
+    """SIGTERM arrived. A BaseException, like KeyboardInterrupt, so that no ``except
+    Exception`` swallows it while it unwinds every stage and its atomic outputs."""
+
+
+def _terminated(signum: int, frame: object) -> None:
+    """SIGTERM (timeout, Slurm, docker stop, a launch shutdown) ends a command as Ctrl-C
+    does: every temporary output is removed on the way out."""
+    raise Terminated
 
 
 if __name__ == "__main__":
