@@ -575,6 +575,25 @@ def test_refuses_to_replace_a_non_sortie(source: Sortie, tmp_path: Path) -> None
     assert (out / "notes.txt").read_text() == "keep me"
 
 
+@pytest.mark.parametrize("entry, value, needle", [((0, 1), 3.0, "without skew"),
+                                                   ((0, 2), 1e4, "principal point")])
+def test_camera_info_that_no_sortie_holds_is_refused(entry: tuple[int, int], value: float,
+                                                      needle: str, source: Sortie,
+                                                      tmp_path: Path) -> None:
+    """A CameraInfo that read_sortie would refuse is refused at ingest, naming the bag."""
+    import dataclasses
+
+    K = source.K.copy()
+    K[entry] = value
+    spec = Spec(fmt="ros2")
+    bag = write_bag(tmp_path / "log", dataclasses.replace(source, K=K), spec)
+    with pytest.raises(InputError, match=needle) as info:
+        ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "out",
+                   progress=False)
+    assert str(info.value).startswith(str(bag))
+    assert not (tmp_path / "out").exists()
+
+
 # --------------------------------------------------------------------------- export
 
 

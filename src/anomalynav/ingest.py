@@ -36,7 +36,7 @@ from anomalynav import camera
 from anomalynav.atomic import check_replaceable
 from anomalynav.data import rosbag
 from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
-from anomalynav.data.sortie import SortieWriter
+from anomalynav.data.sortie import SortieWriter, camera_matrix
 from anomalynav.errors import InputError
 
 NS = 1_000_000_000
@@ -618,6 +618,8 @@ def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
                 p.info = rosbag.camera_info(msg)
             except rosbag.DecodeError as exc:
                 raise InputError(f"topic {topic}: {exc}", bag) from None
+            # the same check as read_sortie's: refuse now what could not be read back later
+            camera_matrix(p.info.K.tolist(), p.info.width, p.info.height, bag)
         if topic in tf_dynamic or topic in tf_static:
             for t in rosbag.tf_transforms(msg):
                 tf.add(t, static=topic in tf_static)

@@ -412,7 +412,7 @@ def read_sortie(path: str | Path) -> Sortie:
             1 <= version <= FORMAT_VERSION):
         raise InputError(f"unsupported sortie version {version!r:.40}", meta_path)
     width, height = _image_side(meta, meta_path, "width"), _image_side(meta, meta_path, "height")
-    K = _camera_matrix(_get(meta, meta_path, "camera", "K"), width, height, meta_path)
+    K = camera_matrix(_get(meta, meta_path, "camera", "K"), width, height, meta_path)
     depth_scale = _number(_get(meta, meta_path, "depth_scale"))
     if depth_scale is None or not 0 < depth_scale <= MAX_DEPTH_SCALE:
         raise InputError(f"depth_scale must be the metres per depth unit, in (0, "
@@ -469,8 +469,9 @@ def _image_side(meta: dict[str, Any], path: Path, key: str) -> int:
     return value
 
 
-def _camera_matrix(value: Any, width: int, height: int, path: Path) -> np.ndarray:
-    """camera.K as (3, 3) float64: [[fx, 0, cx], [0, fy, cy], [0, 0, 1]], checked.
+def camera_matrix(value: Any, width: int, height: int, path: Path) -> np.ndarray:
+    """camera.K (nested lists) as (3, 3) float64 [[fx, 0, cx], [0, fy, cy], [0, 0, 1]],
+    checked; InputError naming ``path`` otherwise. Ingest checks a CameraInfo with it too.
 
     Every projection in the package assumes this layout (no skew); fx, fy <= 0 would mirror
     the geometry and a principal point outside the image means the wrong image size or K.
