@@ -16,7 +16,7 @@ from typing import Annotated
 import typer
 
 from anomalynav.cli_study import study_app
-from anomalynav.errors import InputError, naming
+from anomalynav.errors import InputError, Terminated, naming
 
 app = typer.Typer(
     add_completion=False,
@@ -402,7 +402,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"anomalynav: error: {exc}", file=sys.stderr)
         return 2
     except Terminated:
-        print("anomalynav: terminated (SIGTERM); the command's outputs were not written",
+        print("anomalynav: terminated (SIGTERM); no partial output was left",
               file=sys.stderr)
         return 128 + signal.SIGTERM
     except SystemExit as exc:
@@ -411,11 +411,6 @@ def main(argv: list[str] | None = None) -> int:
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
     return 0
-
-
-class Terminated(BaseException):
-    """SIGTERM arrived. A BaseException, like KeyboardInterrupt, so that no ``except
-    Exception`` swallows it while it unwinds every stage and its atomic outputs."""
 
 
 def _terminated(signum: int, frame: object) -> None:

@@ -8,7 +8,7 @@ from typing import Annotated, Any
 
 import typer
 
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, Terminated
 
 study_app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
                         help="Reproduce the paper's study: Table I, incremental, timing.")
@@ -23,10 +23,11 @@ def _backend(value: str) -> str:
 
 
 def _resumable(fn: Callable[..., Path], /, **kwargs: Any) -> Path:
-    """Run a study; Ctrl-C leaves finished runs in the database and says how to resume."""
+    """Run a study; Ctrl-C or SIGTERM leaves finished runs in the database and says how to
+    resume."""
     try:
         return fn(**kwargs)
-    except KeyboardInterrupt:
+    except (KeyboardInterrupt, Terminated):
         raise InputError("interrupted; finished runs are saved, rerun the same command to "
                          "resume", kwargs.get("out")) from None
 

@@ -19,6 +19,12 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
 
+class Terminated(BaseException):
+    """SIGTERM arrived (``anomalynav.cli.main`` raises it). A BaseException, like
+    KeyboardInterrupt, so that no ``except Exception`` swallows it while it unwinds every
+    stage and removes their temporary outputs."""
+
+
 @contextlib.contextmanager
 def naming(path: str | Path) -> Iterator[None]:
     """Give an InputError raised without a path (an option's value, say) the input it is
