@@ -243,8 +243,8 @@ def test_values_outside_the_physical_range_are_invalid(value: float, dataset: Pa
                                                        run_dir: Path, tmp_path: Path,
                                                        caplog: pytest.LogCaptureFixture
                                                        ) -> None:
-    """A huge finite or negative depth in a patch is treated like NaN: 0, with a warning
-    naming the sample; evaluate and train then run."""
+    """A huge finite or negative depth in a patch is treated like NaN: the files round-trip
+    bit for bit, the network sees 0, a warning names the sample; evaluate and train run."""
     from anomalynav.data.anna import load_anna
 
     root = _copy_dataset(dataset, tmp_path / "data")
@@ -254,10 +254,12 @@ def test_values_outside_the_physical_range_are_invalid(value: float, dataset: Pa
     ps.normals[5, 2, 2, 0] = 7.0
     write_anna(root / "odd", ps)
     with caplog.at_level("WARNING"):
-        loaded = load_anna(root, "odd", progress=False)
-    assert loaded.depth[3, 5, 5] == 0 and loaded.points[4, 1, 1, 2] == 0
-    assert loaded.normals[5, 2, 2, 0] == 0
-    assert np.array_equal(loaded.depth[0], ps.depth[0])
+        loaded = load_anna(root, "odd", modalities="RGB+D+G+N", progress=False)
+    assert loaded.depth[3, 5, 5] == np.float32(value)
+    x = loaded.x  # channels R, G, B, D, g_horz, g_vert, n_horz, n_vert
+    assert x[3, 3, 5, 5] == 0 and (x[4, 4:6, 1, 1] == 0).all()
+    assert (x[5, 6:8, 2, 2] == 0).all() and np.isfinite(x).all()
+    assert np.array_equal(x[0], ps.with_modalities("RGB+D+G+N").x[0])
     assert "00003" in caplog.text and "3 float values" in caplog.text
     assert main(["evaluate", str(run_dir), str(root), "--pos", "odd", "--neg", "train",
                  "--no-progress"]) == 0

@@ -31,6 +31,7 @@ from anomalynav.data import rosbag
 from anomalynav.data.rosbag import BagFormat, BagWriter
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import read_json_object
+from anomalynav.pngfile import read_png
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import Sortie
@@ -254,8 +255,8 @@ def _frames(folder: Path, sortie: Sortie) -> list[tuple[int, Path, Path | None]]
 
 
 def _load_overlay(path: Path, shape: tuple[int, int]) -> np.ndarray:
-    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
-    if bgr is None or bgr.shape[:2] != shape:
+    bgr = read_png(path, cv2.IMREAD_COLOR, what="overlay")
+    if bgr.shape[:2] != shape:
         raise InputError(f"unreadable overlay or not {shape[1]}x{shape[0]}", path)
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
 

@@ -93,9 +93,12 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
         normals: (..., H, W, 3) float32 gravity-aligned unit normals towards the camera.
     Returns:
         (..., C, H, W) float32, channels in canonical order; only the raw arrays the
-        modality set needs are required. Non-finite values become 0.
+        modality set needs are required. Raw values outside their physical range
+        (``invalid_raw``: NaN, inf, a 1e30 depth) are invalid and become 0.
     """
     ms = ModalitySet.parse(modalities)
+    depth, points, normals = (None if a is None else _valid_only(kind, a) for kind, a in
+                              (("depth", depth), ("points", points), ("normals", normals)))
     needed = {"RGB": rgb, "D": depth, "G": points, "N": normals, "A": normals}
     for m in ms.names:
         if needed[m] is None:
@@ -164,6 +167,15 @@ def invalid_raw(kind: str, values: np.ndarray) -> np.ndarray:
     with np.errstate(invalid="ignore"):
         ok = (values >= 0) & (values <= limit) if kind == "depth" else np.abs(values) <= limit
     return ~ok
+
+
+def _valid_only(kind: str, values: np.ndarray) -> np.ndarray:
+    """``values`` with the entries outside their physical range set to 0 (a copy if any);
+    for points and normals the whole vector of a pixel with one bad component."""
+    bad = invalid_raw(kind, values)
+    if kind != "depth":
+        bad = bad.any(axis=-1, keepdims=True)
+    return np.where(bad, np.float32(0.0), values) if bad.any() else values
 
 
 def _depth_and_mask(depth: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -38,6 +38,7 @@ from anomalynav.atomic import atomic_dir
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
 from anomalynav.modalities import MAX_RANGE_M, ModalitySet, invalid_raw
+from anomalynav.pngfile import read_png
 
 __all__ = ["FLOAT_SUFFIXES", "REQUIRED_SUFFIXES", "RGB_SUFFIX", "load_anna", "write_anna"]
 
@@ -67,9 +68,7 @@ def _describe(img: np.ndarray) -> str:
 
 def _read_png(path: str, channels: int) -> np.ndarray:
     """Read an 8-bit ``channels``-channel 32x32 PNG exactly as stored; InputError otherwise."""
-    img = cv2.imread(path, cv2.IMREAD_UNCHANGED)
-    if img is None:
-        raise InputError("cannot decode PNG (corrupt, truncated or not a PNG)", path)
+    img = read_png(path)
     if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != channels:
         what = "an 8-bit 3-channel colour PNG" if channels == 3 else (
             "a float32 patch stored as an 8-bit 4-channel PNG")
@@ -197,10 +196,11 @@ def load_anna(root: str | os.PathLike[str],
         progress: show a tqdm bar (only on a terminal).
         workers: reader threads (default: the thread pool's default); cv2 releases the GIL.
     Returns:
-        The raw patches. Float values that are NaN, infinite or outside their physical range
-        (``anomalynav.modalities.invalid_raw``: depth and points within 1000 m, normals
-        within 1) are set to 0 (= invalid), so no network sees them; how many, and the first
-        sample holding one, is logged as a warning.
+        The raw patches. NaN and +-inf in the float files are set to 0 (= invalid); other
+        values are kept bit for bit, and those outside their physical range
+        (``anomalynav.modalities.invalid_raw``: depth 0..1000 m, points within 1000 m,
+        normals within 1), which ``PatchSet.x`` turns into 0 too, are counted in a warning
+        that names the first sample holding one.
     Raises:
         InputError: naming the file or folder: missing folder, folder without samples, a
             sample missing one of its 8 files, an undecodable PNG, a PNG of the wrong kind
@@ -229,10 +229,10 @@ def load_anna(root: str | os.PathLike[str],
         bad = 0
         for kind, arr in (("depth", depth[lo:hi]), ("points", points[lo:hi]),
                           ("normals", normals[lo:hi])):
+            arr[~np.isfinite(arr)] = 0.0
             mask = invalid_raw(kind, arr)
             if mask.any():
                 bad += int(mask.sum())
-                arr[mask] = 0.0
                 first = lo + int(np.flatnonzero(mask.reshape(hi - lo, -1).any(1))[0])
                 with first_bad_lock:
                     first_bad.append(prefixes[first])
@@ -242,9 +242,9 @@ def load_anna(root: str | os.PathLike[str],
     first_bad_lock = threading.Lock()
     n_bad = _run_chunks(n, read, progress, "load_anna", workers)
     if n_bad:
-        log.warning("%s: set %d float values that were NaN, infinite or outside the physical "
-                    "range (depth and points within %g m, normals within 1) to 0 (invalid)",
-                    min(first_bad), n_bad, MAX_RANGE_M)
+        log.warning("%s: %d float values lie outside the physical range (depth 0..%g m, "
+                    "points within %g m, normals within 1); the network sees them as invalid "
+                    "(0)", min(first_bad), n_bad, MAX_RANGE_M, MAX_RANGE_M)
     names = tuple(Path(os.path.relpath(pre, root)).as_posix() for pre in prefixes)
     return PatchSet(rgb=rgb, depth=depth, points=points, normals=normals, names=names,
                     modalities=mods)

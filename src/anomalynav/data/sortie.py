@@ -26,7 +26,6 @@ import csv
 import functools
 import json
 import math
-import zlib
 from collections import deque
 from collections.abc import Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -44,6 +43,7 @@ from anomalynav import camera
 from anomalynav.atomic import atomic_dir
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import read_json_object
+from anomalynav.pngfile import read_png
 
 FORMAT_NAME = "anomalynav.sortie"
 FORMAT_VERSION = 1
@@ -63,7 +63,6 @@ MAX_DEPTH_SCALE = 1.0
 MAX_TRANSLATION_M = 1e7
 #: Largest |stamp| (s) read_sortie accepts: nanoseconds must fit an int64.
 MAX_STAMP_S = 9e9
-_PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
 class Hazard(IntEnum):
@@ -305,39 +304,11 @@ def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np
     """Read a PNG with OpenCV and check its shape and dtype; InputError naming the file."""
     if not path.exists():
         raise InputError("missing frame file", path)
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"unreadable PNG ({exc.strerror})", path) from None
-    if not data.startswith(_PNG_SIGNATURE):
-        raise InputError("unreadable PNG (not a PNG file)", path)
-    if not _png_complete(memoryview(data)):
-        raise InputError("unreadable PNG (truncated or damaged)", path)
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), flags)
-    if img is None:
-        raise InputError("unreadable PNG", path)
+    img = read_png(path, flags)
     if img.shape != shape or img.dtype != dtype:
         raise InputError(f"expected {np.dtype(dtype).name} image of shape {shape}, found "
                          f"{img.dtype.name} {img.shape}", path)
     return img
-
-
-def _png_complete(data: memoryview) -> bool:
-    """Whether every chunk of a PNG is whole with a matching CRC, up to its IEND chunk.
-
-    Checked before decoding because libpng prints its own lines on stderr for a damaged file.
-    """
-    pos = len(_PNG_SIGNATURE)
-    while pos + 12 <= len(data):
-        end = pos + 12 + int.from_bytes(data[pos:pos + 4], "big")
-        if end > len(data):
-            return False
-        if zlib.crc32(data[pos + 4:end - 4]) != int.from_bytes(data[end - 4:end], "big"):
-            return False
-        if data[pos + 4:pos + 8] == b"IEND":
-            return True
-        pos = end
-    return False
 
 
 def _read_json(path: Path) -> dict[str, Any]:
