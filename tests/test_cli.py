@@ -295,3 +295,32 @@ def test_train_leaves_nothing_when_terminated(dataset: Path, tmp_path: Path) -> 
     assert main(_train_argv(dataset, out)) == 0
     assert not [p.name for p in tmp_path.iterdir() if p.name.startswith(".")]
     assert os.listdir(out)
+
+
+@pytest.mark.parametrize(("opts", "needle"), [
+    ({"lr": "inf"}, "lr a finite number"),
+    ({"lr": "nan"}, "lr a finite number"),
+    ({"seed": "-1"}, "seed must be"),
+    ({"seed": str(10**30)}, "seed must be"),
+    ({"epochs": str(10**12)}, "at most"),
+])
+def test_bad_training_options_are_one_line(opts: dict, needle: str, dataset: Path,
+                                           tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(_train_argv(dataset, tmp_path / "run", **opts), capsys, needle)
+    assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.parametrize("target", ["file", "notes"])
+def test_demo_refuses_an_out_folder_that_is_not_its_own(target: str, tmp_path: Path,
+                                                        capsys: pytest.CaptureFixture[str]
+                                                        ) -> None:
+    out = tmp_path / target
+    if target == "file":
+        out.write_text("keep")
+    else:
+        out.mkdir()
+        (out / "thesis.tex").write_text("keep")
+    before = _tree(tmp_path)
+    _expect_error(["demo", "--out", str(out), "--no-progress"], capsys, str(out))
+    assert _tree(tmp_path) == before

@@ -185,6 +185,9 @@ class Detector:
                              f"{self.threshold_quantile}")
         if int(self.n_couplings) < 1:
             raise InputError(f"n_couplings must be >= 1, got {self.n_couplings}")
+        if (isinstance(self.seed, bool) or not isinstance(self.seed, int | np.integer)
+                or not 0 <= self.seed < 2**63):
+            raise InputError(f"seed must be an integer from 0 to 2**63 - 1, got {self.seed!r}")
         try:
             settings = resolve_settings(self.preset, frozen_encoder=spec.frozen,
                                         epochs=self.epochs, ae_epochs=self.ae_epochs,

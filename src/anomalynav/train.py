@@ -38,6 +38,9 @@ from tqdm.auto import tqdm
 
 from anomalynav.errors import InputError
 
+#: Bounds on the schedule: far beyond any real run, they refuse typos like 10**30.
+MAX_EPOCHS = 1_000_000
+MAX_BATCH = 1_000_000
 #: Adam weight decay of the paper (Deep SVDD's value).
 WEIGHT_DECAY = 0.5e-6
 #: Learning-rate factor at every milestone.
@@ -117,8 +120,12 @@ def resolve_settings(preset: str, *, frozen_encoder: bool, epochs: int | None = 
     ae_n = ae_epochs if ae_epochs is not None else p.ae_epochs
     lr = p.lr if lr is None else lr
     bs = p.batch_size if batch_size is None else batch_size
-    if min(main_epochs, ae_n, bs) < 1 or not lr > 0:
-        raise ValueError("epochs, ae_epochs and batch_size must be >= 1 and lr > 0")
+    if min(main_epochs, ae_n, bs) < 1 or not 0 < lr < math.inf:
+        raise ValueError("epochs, ae_epochs and batch_size must be >= 1 and lr a finite "
+                         "number > 0")
+    if max(main_epochs, ae_n) > MAX_EPOCHS or bs > MAX_BATCH:
+        raise ValueError(f"epochs, ae_epochs must be at most {MAX_EPOCHS} and batch_size at "
+                         f"most {MAX_BATCH}")
     return TrainSettings(preset=preset, pretrain=_schedule(ae_n, p.ae_milestone, lr, bs),
                          main=_schedule(main_epochs, p.milestone, lr, bs),
                          svdd_warmup_epochs=round(p.svdd_warmup * main_epochs))
@@ -212,12 +219,14 @@ def run_stage(name: str, params: Iterable[nn.Parameter],
             total += loss.detach() * batch.shape[0]
         sched.step()
         train_loss = float(total) / max(n, 1)
-        if not math.isfinite(train_loss):
-            raise InputError(f"training diverged: the {name} loss became {train_loss} at "
-                             f"epoch {epoch} with learning rate {lr:g}; try a lower --lr")
+        val_loss = None if val_fn is None else float(val_fn())
+        for what, value in (("loss", train_loss), ("held-out loss", val_loss)):
+            if value is not None and not math.isfinite(value):
+                raise InputError(f"training diverged: the {name} {what} became {value} at "
+                                 f"epoch {epoch} with learning rate {lr:g}; try a lower --lr")
         record: dict[str, Any] = {
             "stage": name, "epoch": epoch, "train_loss": train_loss,
-            "val_loss": None if val_fn is None else float(val_fn()),
+            "val_loss": val_loss,
             "monitor_auroc": None if monitor_fn is None else float(monitor_fn()),
             "lr": lr, "seconds": time.perf_counter() - start}
         records.append(record)
