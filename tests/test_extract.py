@@ -331,7 +331,8 @@ def test_extract_label_file(analytic: Path, tmp_path: Path) -> None:
 
 
 def test_extract_bad_options(analytic: Path, tmp_path: Path) -> None:
-    for kwargs in ({"limit": 0}, {"window": 4}, {"horizon_m": -1.0}, {"seed": -1}):
+    for kwargs in ({"limit": 0}, {"window": 4}, {"horizon_m": -1.0}, {"seed": -1},
+                   {"window": 1_000_001}, {"max_views": 10**30}):
         with pytest.raises(InputError):
             extract_sortie(analytic, tmp_path / "z", progress=False, **kwargs)
     with pytest.raises(InputError, match="sortie"):

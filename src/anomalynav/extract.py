@@ -56,7 +56,7 @@ from anomalynav.labels import (
     view_priority,
     visibility,
 )
-from anomalynav.modalities import FrameGeometry, frame_geometry
+from anomalynav.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 
 __all__ = ["FORMAT_NAME", "MAX_LABEL_ENTRIES", "LabelEntries", "cut_patches", "extract_sortie",
            "read_label_file"]
@@ -524,12 +524,14 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
     if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int)
                               or limit < 1):
         raise InputError(f"limit must be a positive integer, got {limit!r}")
-    if not isinstance(window, int) or window < 3 or window % 2 == 0:
-        raise InputError(f"window must be an odd integer >= 3, got {window!r}")
+    if not isinstance(window, int) or not 3 <= window <= MAX_WINDOW or window % 2 == 0:
+        raise InputError(f"window must be an odd integer from 3 to {MAX_WINDOW}, got "
+                         f"{window!r}")
     if not (isinstance(horizon_m, int | float) and math.isfinite(horizon_m) and horizon_m >= 0):
         raise InputError(f"horizon must be a non-negative number of metres, got {horizon_m!r}")
-    if max_views is not None and (not isinstance(max_views, int) or max_views < 1):
-        raise InputError(f"max_views must be a positive integer, got {max_views!r}")
+    if max_views is not None and (not isinstance(max_views, int)
+                                  or not 1 <= max_views <= 1_000_000):
+        raise InputError(f"max_views must be an integer from 1 to 1000000, got {max_views!r}")
     if not isinstance(seed, int) or seed < 0:
         raise InputError(f"seed must be a non-negative integer, got {seed!r}")
     sortie = read_sortie(sortie_path)

@@ -141,6 +141,8 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
 #: Default FALS window (pixels, odd). FACTS.md §3: with D435 noise at 848x480, 11-21 px gives
 #: ~5-1.5 deg of normal noise at 2 m; 15 px gives ~2.8 deg.
 DEFAULT_WINDOW = 15
+#: Largest FALS window accepted (pixels): wider windows smooth away every obstacle.
+MAX_WINDOW = 255
 #: Default depth-jump threshold: two 4-neighbours whose depths differ by more than this
 #: factor (z_far > (1 + max_jump) z_near) are taken to lie on different surfaces.
 DEFAULT_MAX_JUMP = 0.25
