@@ -22,6 +22,7 @@ import numpy as np
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
+from anomalynav.errors import InputError
 
 CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
 
@@ -62,6 +63,24 @@ def model_name(method: str, modalities: str) -> str:
     return f"{method} {modalities}"
 
 
+#: What the demo writes into its folder (each part atomically): an interrupted demo leaves a
+#: subset of these, which a rerun may replace; a folder holding anything else is refused.
+DEMO_ENTRIES = frozenset({"sorties", "patches", "sheets", "runs", "map_site_sun",
+                          "results.json", "report.html"})
+
+
+def _check_out(out: Path) -> None:
+    """Refuse an output folder that is not the demo's own (absent, empty or an earlier demo)."""
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is a file, not a demo output folder", out)
+    if out.is_dir():
+        foreign = sorted(p.name for p in out.iterdir()
+                         if p.name not in DEMO_ENTRIES and not p.name.startswith("."))
+        if foreign:
+            raise InputError(f"exists and holds files the demo does not write ({foreign[0]}, "
+                             "...); refusing to write into it", out)
+
+
 def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool = True
              ) -> Path:
     """Run the whole demo into ``out``; returns the path of ``report.html``."""
@@ -72,6 +91,7 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
     from anomalynav.sim import contact_sheet, simulate_sortie
 
     out = Path(out)
+    _check_out(out)
     out.mkdir(parents=True, exist_ok=True)
     timer = _Timer()
     sorties, patches = out / "sorties", out / "patches"
@@ -162,7 +182,6 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
     """
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.errors import InputError
     from anomalynav.mapping import build_map, map_figure, save_map
     from anomalynav.planning import hazard_cells_crossed, plan, save_plan, truth_shortest_path
 
