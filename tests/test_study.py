@@ -459,3 +459,30 @@ def test_findings_on_the_papers_numbers_and_on_contrary_ones() -> None:
         contrary[r, "svdd-soft"] = 0.995                # another method best
     rows = findings(table(contrary))
     assert [ours.split(":")[0] for _, _, ours in rows] == ["no", "no", "no"]
+
+
+@pytest.mark.parametrize(("kw", "needle"), [
+    ({"runs": -1}, "runs must be at least 1"),
+    ({"jobs": -1}, "--jobs must be at least 1"),
+    ({"threads": 0}, "--threads must be at least 1"),
+    ({"neg": "val/missing"}, "missing"),
+])
+def test_bad_study_options_write_nothing(kw: dict, needle: str, dataset: Path,
+                                         tmp_path: Path) -> None:
+    """Every check runs before the study folder is made: a refused study leaves none."""
+    args = {"pos": "val/sun_pos", "neg": "val/sun_neg", **GRID, **kw}
+    with pytest.raises(InputError, match=needle):
+        run_table(dataset, train=["train"], out=tmp_path / "new", progress=False, **args)
+    assert not (tmp_path / "new").exists()
+
+
+def test_study_refuses_a_file_or_a_foreign_folder(dataset: Path, tmp_path: Path) -> None:
+    (tmp_path / "file.txt").write_text("keep")
+    (tmp_path / "notes").mkdir()
+    (tmp_path / "notes" / "a.txt").write_text("keep")
+    with pytest.raises(InputError, match="is a file"):
+        _table(dataset, tmp_path / "file.txt")
+    with pytest.raises(InputError, match="not a study folder"):
+        _table(dataset, tmp_path / "notes")
+    assert (tmp_path / "file.txt").read_text() == "keep"
+    assert sorted(p.name for p in (tmp_path / "notes").iterdir()) == ["a.txt"]

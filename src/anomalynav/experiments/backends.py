@@ -266,6 +266,15 @@ def make_backend(backend: str, jobs: int = 1, address: str | None = None,
     ``threads``: torch threads per local run (default: CPUs // jobs); Ray runs use
     ``cpus_per_task`` threads.
     """
+    check_backend_options(backend, jobs=jobs, address=address, threads=threads)
+    if backend == "local":
+        return InlineBackend(threads) if jobs == 1 else ProcessBackend(jobs, threads)
+    return RayBackend(address=address, **ray_options)
+
+
+def check_backend_options(backend: str, *, jobs: int = 1, address: str | None = None,
+                          threads: int | None = None) -> None:
+    """Refuse bad backend options before a study writes anything (``make_backend`` checks)."""
     if threads is not None and threads < 1:
         raise InputError(f"--threads must be at least 1, got {threads}")
     if backend == "local":
@@ -273,11 +282,9 @@ def make_backend(backend: str, jobs: int = 1, address: str | None = None,
             raise InputError("--address is for --backend ray")
         if jobs < 1:
             raise InputError(f"--jobs must be at least 1, got {jobs}")
-        return InlineBackend(threads) if jobs == 1 else ProcessBackend(jobs, threads)
-    if backend == "ray":
-        return RayBackend(address=address, **ray_options)
-    raise InputError(f"unknown backend {backend!r}; choose local or ray")
+    elif backend != "ray":
+        raise InputError(f"unknown backend {backend!r}; choose local or ray")
 
 
 __all__ = ["Backend", "InlineBackend", "ProcessBackend", "RayBackend", "RunFailed",
-           "make_backend"]
+           "check_backend_options", "make_backend"]

@@ -371,6 +371,21 @@ def _jsonable(value: Any) -> Any:
     return json.loads(json.dumps(value, sort_keys=True))
 
 
+def check_study_out(study_dir: str | Path) -> Path:
+    """A study folder to write: absent, empty, or one holding a study's ``results.sqlite``.
+
+    A study writes its database and reports into the folder (it is resumable, so not
+    atomically as a whole); a file, or a folder of other files, is refused.
+    """
+    out = Path(study_dir)
+    if out.exists() and not out.is_dir():
+        raise InputError("exists and is a file, not a study folder", out)
+    if out.is_dir() and any(out.iterdir()) and not (out / DB_NAME).is_file():
+        raise InputError(f"exists and is not a study folder (no {DB_NAME}); refusing to write "
+                         "into it", out)
+    return out
+
+
 def open_study_db(study_dir: str | Path, must_exist: bool = False) -> ResultsDB:
     """The results database of a study folder; InputError if ``must_exist`` and it is absent."""
     path = Path(study_dir) / DB_NAME
@@ -380,5 +395,5 @@ def open_study_db(study_dir: str | Path, must_exist: bool = False) -> ResultsDB:
     return ResultsDB(path)
 
 
-__all__ = ["DB_NAME", "LEASE_S", "SCHEMA", "EvalResult", "ResultsDB", "host_id",
-           "open_study_db"]
+__all__ = ["DB_NAME", "LEASE_S", "SCHEMA", "EvalResult", "ResultsDB", "check_study_out",
+           "host_id", "open_study_db"]

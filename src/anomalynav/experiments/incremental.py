@@ -34,8 +34,8 @@ import numpy as np
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
 from anomalynav.errors import InputError
-from anomalynav.experiments.backends import make_backend
-from anomalynav.experiments.db import ResultsDB, open_study_db
+from anomalynav.experiments.backends import check_backend_options, make_backend
+from anomalynav.experiments.db import ResultsDB, check_study_out, open_study_db
 from anomalynav.experiments.grid import RunKey, derive_seed, parse_methods
 from anomalynav.experiments.runner import (
     DataSpec,
@@ -128,25 +128,25 @@ def run_incremental(data_root: str | Path, *, base: str, add: Sequence[str],
         raise InputError(f"runs must be at least 1, got {runs}")
     if train_limit is not None and train_limit < 2:
         raise InputError(f"--train-limit must be at least 2, got {train_limit}")
+    check_backend_options(backend, jobs=jobs, address=address, threads=threads)
     folders = [training_folder(root, f) for f in [base, *add]]
     tests = tuple(TestSpec(c, p, n) for c, (p, n) in test.items())
-    out = Path(out)
+    out = check_study_out(out)
     settings = {"kind": STUDY, "data_root": str(root), "base": folders[0],
                 "add": folders[1:], "test": {c: list(v) for c, v in test.items()},
                 "preset": preset, "epochs": epochs, "ae_epochs": ae_epochs,
                 "train_limit": train_limit, "seed": int(seed), "version": __version__}
+    specs = []
+    for k in range(len(folders)):
+        spec = DataSpec(root=str(root), train=tuple(folders[: k + 1]), tests=tests,
+                        train_limit=train_limit, limit_per_folder=True, limit_seed=int(seed))
+        load_data(spec)  # fail on bad files before the study folder or a worker starts
+        specs.append(spec)
     db = open_study_db(out)
     try:
         db.ensure_study(STUDY, settings, COMPARE)
         db.set_meta(f"request:{STUDY}", json.dumps(
             {"method": method, "modalities": ms, "runs": runs, "add": folders[1:]}))
-        specs = []
-        for k in range(len(folders)):
-            spec = DataSpec(root=str(root), train=tuple(folders[: k + 1]), tests=tests,
-                            train_limit=train_limit, limit_per_folder=True,
-                            limit_seed=int(seed))
-            load_data(spec)  # fail on bad files before any worker starts
-            specs.append(spec)
         be = make_backend(backend, jobs=jobs, address=address, threads=threads,
                           **({"cpus_per_task": cpus_per_task, "num_cpus": ray_num_cpus,
                               "temp_dir": ray_temp_dir} if backend == "ray" else {}))

@@ -25,8 +25,8 @@ from tqdm import tqdm
 
 from anomalynav import __version__
 from anomalynav.errors import InputError
-from anomalynav.experiments.backends import Backend, RunFailed, make_backend
-from anomalynav.experiments.db import LEASE_S, ResultsDB, open_study_db
+from anomalynav.experiments.backends import Backend, RunFailed, check_backend_options, make_backend
+from anomalynav.experiments.db import LEASE_S, ResultsDB, check_study_out, open_study_db
 from anomalynav.experiments.grid import (
     RunKey,
     derive_seed,
@@ -273,20 +273,22 @@ def run_table(data_root: str | Path, *, train: Sequence[str], pos: str, neg: str
     for name, value in (("epochs", epochs), ("ae-epochs", ae_epochs)):
         if value is not None and value < 1:
             raise InputError(f"--{name} must be at least 1, got {value}")
-    out = Path(out)
+    grid = table_grid(method_list, modality_list, runs, TABLE1_STUDY)
+    check_backend_options(backend, jobs=jobs, address=address, threads=threads)
+    out = check_study_out(out)
     settings = {"kind": "table1", "data_root": str(root), "train": list(train_folders),
                 "pos": pos, "neg": neg, "preset": preset, "epochs": epochs,
                 "ae_epochs": ae_epochs, "train_limit": train_limit, "seed": int(seed),
                 "version": __version__}
+    data = DataSpec(root=str(root), train=train_folders,
+                    tests=(TestSpec("test", pos, neg),), train_limit=train_limit,
+                    limit_seed=int(seed))
+    load_data(data)  # bad files fail here, once, before the study folder or a worker starts
     db = open_study_db(out)
     try:
         db.ensure_study(TABLE1_STUDY, settings, TABLE1_COMPARE)
         _request(db, TABLE1_STUDY, methods=list(method_list), modalities=list(modality_list),
                  runs=int(runs))
-        data = DataSpec(root=str(root), train=train_folders,
-                        tests=(TestSpec("test", pos, neg),), train_limit=train_limit,
-                        limit_seed=int(seed))
-        load_data(data)  # bad files fail here, once, before any worker starts
         be = make_backend(backend, jobs=jobs, address=address, threads=threads,
                           **({"cpus_per_task": cpus_per_task, "num_cpus": ray_num_cpus,
                               "temp_dir": ray_temp_dir} if backend == "ray" else {}))
@@ -294,7 +296,7 @@ def run_table(data_root: str | Path, *, train: Sequence[str], pos: str, neg: str
                              threads=be.threads)
         tasks = [RunTask(key=k, seed=derive_seed(seed, k.method, k.modalities, k.run),
                          data=data, config=config)
-                 for k in table_grid(method_list, modality_list, runs, TABLE1_STUDY)]
+                 for k in grid]
         summary = run_grid(db, tasks, be, progress=progress, desc="Table I")
     finally:
         db.close()
