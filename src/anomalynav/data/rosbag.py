@@ -739,6 +739,12 @@ class BagReader:
         except Exception as exc:  # rosbags raises many kinds for a bad file
             raise InputError(f"not a readable bag: {_open_problem(exc, self.path)}",
                              self.path) from None
+        if not all(isinstance(c.topic, str) and isinstance(c.msgtype, str)
+                   and isinstance(c.msgcount, int) for c in reader.connections):
+            with contextlib.suppress(Exception):
+                reader.close()
+            raise InputError("damaged bag index: a connection's topic, type or message count "
+                             "is not what ROS writes (an edited metadata.yaml?)", self.path)
         self._reader = reader
         return self
 
