@@ -23,19 +23,21 @@ def _dead_pid() -> int:
 def test_remove_stale_takes_only_temporaries_of_dead_processes(tmp_path: Path) -> None:
     dead = _dead_pid()
     out = tmp_path / "run"
-    stale_dir = tmp_path / f".run.{dead}.abc123.tmp"
+    stale_dir = tmp_path / f".run.{dead}.abc123de.tmp"
     (stale_dir / "logs").mkdir(parents=True)
-    stale_file = tmp_path / f".run.{dead}.x1.tmp.json"
+    stale_file = tmp_path / f".run.{dead}.x1abcdef.tmp.json"
     stale_file.write_text("{}")
     stale_old = tmp_path / f".run.old-{dead}"
     stale_old.mkdir()
-    keep = [tmp_path / f".run.{os.getpid()}.mine.tmp",   # this process: in use
-            tmp_path / ".run.1.init.tmp",                   # pid 1 is alive
-            tmp_path / f".runs.{dead}.other.tmp",           # another output's
+    keep = [tmp_path / f".run.{os.getpid()}.mineabcd.tmp",   # this process: in use
+            tmp_path / ".run.1.initinit.tmp",                   # pid 1 is alive
+            tmp_path / f".runs.{dead}.otherabc.tmp",           # another output's
             tmp_path / f".run.{dead}.notes",                # not a temporary name
+            tmp_path / f".r.424242.{dead}.abcd1234.tmp",     # output "r.424242"'s
             tmp_path / "run"]
     for path in keep:
         path.mkdir()
+    assert remove_stale(tmp_path / "r") == []  # "r" has no temporaries: r.424242's aren't
     removed = remove_stale(out)
     assert sorted(removed) == sorted([stale_dir, stale_file, stale_old])
     assert all(p.exists() for p in keep)
@@ -44,8 +46,8 @@ def test_remove_stale_takes_only_temporaries_of_dead_processes(tmp_path: Path) -
 
 def test_atomic_outputs_clear_stale_temporaries_and_leave_none(tmp_path: Path) -> None:
     dead = _dead_pid()
-    (tmp_path / f".out.{dead}.zz.tmp").mkdir()
-    (tmp_path / f".m.json.{dead}.zz.tmp.json").write_text("")
+    (tmp_path / f".out.{dead}.zzzzzzzz.tmp").mkdir()
+    (tmp_path / f".m.json.{dead}.zzzzzzzz.tmp.json").write_text("")
     with atomic_dir(tmp_path / "out") as tmp:
         (tmp / "a.txt").write_text("a")
     with atomic_file(tmp_path / "m.json") as tmp:
@@ -64,3 +66,13 @@ def test_atomic_file_refuses_a_folder_and_dot_outputs_resolve(tmp_path: Path,
         (tmp / "x").write_text("x")
     assert (tmp_path / "d" / "x").read_text() == "x"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_an_output_killed_between_its_renames_comes_back(tmp_path: Path) -> None:
+    """SIGKILL after the old output was moved aside, before the new one took its place:
+    the next run restores the old output instead of deleting it."""
+    old = tmp_path / f".run.old-{_dead_pid()}"
+    old.mkdir()
+    (old / "model.json").write_text("{}")
+    assert remove_stale(tmp_path / "run") == []
+    assert (tmp_path / "run" / "model.json").read_text() == "{}" and not old.exists()

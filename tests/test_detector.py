@@ -196,6 +196,8 @@ def _set(path: str, value: object):
     ("architecture.n_couplings", -3, "positive"),
     ("architecture.hidden", 1e300, "integer"),
     ("params.seed", "zero", "params.seed"),
+    ("params.device", 10**400, "params.device"),
+    ("architecture.feature_dim", 100_000, "at most"),
     ("params.bogus", 1, "unknown parameters"),
     ("params.method", "ae", "differs"),
     ("history", {"a": 1}, "history"),

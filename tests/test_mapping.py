@@ -303,6 +303,8 @@ DAMAGED = [
     (_set_json("resolution", "0.1"), "map.json", "resolution must be a finite number"),
     (_set_json("resolution", True), "map.json", "resolution must be a finite number"),
     (_set_json("resolution", None, raw="1e400"), "map.json", "resolution must be a finite number"),
+    (_set_json("resolution", 10**400), "map.json", "resolution must be a finite number"),
+    (_set_json("origin", [10**400, 0]), "map.json", "origin must be a finite number"),
     (_set_json("origin", [0.0]), "map.json", r"origin must be \[x, y\]"),
     (_set_json("origin", [0.0, None]), "map.json", "origin must be a finite number"),
     (_set_json("shape", [30]), "map.json", "shape must be"),

@@ -430,3 +430,19 @@ def test_label_png_values_are_checked(
     with pytest.raises(InputError, match="label image holds the value 7") as err:
         read_sortie(root).frame(0)
     assert err.value.path.name == "000000_label.png"
+
+
+@pytest.mark.parametrize("K", [
+    [[30.0, 1e-17, 19.5], [0, 30.0, 14.5], [0, 0, 1.0000000000000002]],  # rounding noise
+    [[30.0, 0, 40.0], [0, 30.0, 30.0], [0, 0, 1]],                        # principal point at
+])                                                                        # the far edge
+def test_real_camera_matrices_are_accepted(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth], K: list) -> None:
+    """What calibration tools write (float noise in the zeros, cx = width) reads, cleaned."""
+    root = written[0]
+    meta = json.loads((root / "sortie.json").read_text())
+    if K[0][2] == 40.0:
+        K[0][2], K[1][2] = meta["camera"]["width"], meta["camera"]["height"]
+    _edit_meta(root, camera_K=K)
+    got = read_sortie(root).K
+    assert got[0, 1] == 0 and got[2].tolist() == [0.0, 0.0, 1.0] and got[0, 0] == 30.0

@@ -476,6 +476,18 @@ def test_bad_study_options_write_nothing(kw: dict, needle: str, dataset: Path,
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize("content", [b"", b"S", b"SQLite format 2\x00" + bytes(100)])
+def test_a_damaged_results_database_is_refused_untouched(content: bytes, dataset: Path,
+                                                         tmp_path: Path) -> None:
+    """SQLite would take an empty or truncated file for a new database and write over it."""
+    (tmp_path / "s").mkdir()
+    (tmp_path / "s" / DB_NAME).write_bytes(content)
+    with pytest.raises(InputError, match="not an SQLite results database"):
+        _table(dataset, tmp_path / "s")
+    assert (tmp_path / "s" / DB_NAME).read_bytes() == content
+    assert sorted(p.name for p in (tmp_path / "s").iterdir()) == [DB_NAME]
+
+
 def test_study_refuses_a_file_or_a_foreign_folder(dataset: Path, tmp_path: Path) -> None:
     (tmp_path / "file.txt").write_text("keep")
     (tmp_path / "notes").mkdir()

@@ -6,7 +6,6 @@ A crash or a bad input therefore never leaves a half-written file or folder behi
 from __future__ import annotations
 
 import contextlib
-import json
 import os
 import re
 import shutil
@@ -15,6 +14,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json_object
 
 
 def _umask() -> int:
@@ -28,27 +28,36 @@ def _prefix(path: Path) -> str:
     return f".{path.name}.{os.getpid()}."
 
 
-def _alive(pid: int) -> bool:
+def pid_alive(pid: int) -> bool:
+    """Whether process ``pid`` exists on this host and is not a zombie."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
         return False
     except PermissionError:  # someone else's process
         return True
-    return True
+    try:
+        stat = Path(f"/proc/{pid}/stat").read_text()
+        return stat.rsplit(")", 1)[1].split()[0] != "Z"
+    except (OSError, IndexError):
+        return True
 
 
 def remove_stale(path: str | Path) -> list[Path]:
-    """Remove temporaries of ``path`` that earlier, killed runs left beside it; return them.
+    """Clear what earlier, killed runs left beside ``path``; return the temporaries removed.
 
     A temporary is stale when the process that made it (its pid is in the name) is gone:
-    SIGKILL, a power cut or an out-of-memory kill skip every cleanup.
+    SIGKILL, a power cut or an out-of-memory kill skip every cleanup. A run killed between
+    the two renames of ``atomic_dir`` left the earlier output as ``.<name>.old-<pid>`` and
+    no ``path``: that output is renamed back, not removed.
     """
     path = Path(path)
-    pattern = re.compile(rf"\.{re.escape(path.name)}\.(?:(\d+)\..*\.tmp.*|old-(\d+))")
+    # mkstemp/mkdtemp names: 8 characters of [a-z0-9_]; atomic_file adds the suffix.
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(?:(\d+)\.[a-z0-9_]{{8}}\.tmp"
+                         rf"(?:\.[^.]*)?|old-(\d+))")
     removed = []
     try:
-        entries = list(os.scandir(path.parent))
+        entries = sorted(os.scandir(path.parent), key=lambda e: e.name)
     except OSError:
         return removed
     for entry in entries:
@@ -56,7 +65,11 @@ def remove_stale(path: str | Path) -> list[Path]:
         if match is None:
             continue
         pid = int(match.group(1) or match.group(2))
-        if pid == os.getpid() or _alive(pid):
+        if pid == os.getpid() or pid_alive(pid):
+            continue
+        if match.group(2) and not os.path.lexists(path):
+            with contextlib.suppress(OSError):  # if it cannot go back, it stays as it is
+                os.replace(entry.path, path)
             continue
         if entry.is_dir(follow_symlinks=False):
             shutil.rmtree(entry.path, ignore_errors=True)
@@ -123,7 +136,7 @@ def check_apart(out: str | Path, source: str | Path, source_what: str, *,
 
     Replacing such a folder whole would delete the input.
     """
-    o, src = Path(os.path.abspath(out)), Path(os.path.abspath(source))
+    o, src = Path(out).resolve(), Path(source).resolve()  # links lead to the same data
     if o == src or o in src.parents or (not inside_ok and src in o.parents):
         where = "be the {0} or hold it" if inside_ok else "be the {0}, inside it or hold it"
         raise InputError(f"the output folder must not {where.format(source_what)}", out)
@@ -146,8 +159,9 @@ def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,
         raise InputError(f"exists and is a file, not {what}; refusing to replace it", out)
     if any(out.iterdir()):
         try:
-            fmt = json.loads((out / marker).read_text(encoding="utf-8")).get("format")
-        except (OSError, ValueError, AttributeError, RecursionError):
+            fmt = read_json_object(out / marker, what=marker, max_bytes=16 * 2**20
+                                   ).get("format")
+        except InputError:
             fmt = None
         if fmt != format_name:
             raise InputError(f"exists and is not {what}; refusing to replace it", out)

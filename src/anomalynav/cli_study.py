@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any
@@ -27,9 +28,10 @@ def _resumable(fn: Callable[..., Path], /, **kwargs: Any) -> Path:
     resume."""
     try:
         return fn(**kwargs)
-    except (KeyboardInterrupt, Terminated):
-        raise InputError("interrupted; finished runs are saved, rerun the same command to "
-                         "resume", kwargs.get("out")) from None
+    except (KeyboardInterrupt, Terminated):  # exit codes stay those of an interrupt
+        print(f"anomalynav: {kwargs.get('out')}: finished runs are saved; rerun the same "
+              "command to resume", file=sys.stderr)
+        raise
 
 
 @study_app.command("table")

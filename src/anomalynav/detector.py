@@ -29,7 +29,7 @@ from anomalynav import __version__
 from anomalynav.atomic import atomic_file
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
-from anomalynav.jsonfile import read_json
+from anomalynav.jsonfile import finite_number, read_json
 from anomalynav.metrics import evaluate_scores
 from anomalynav.modalities import ModalitySet
 from anomalynav.models import AnomalyModel, AutoEncoder, Decoder, Head, per_sample
@@ -488,12 +488,6 @@ def _checked_type(desc: dict[str, Any], key: str, kind: type) -> Any:
     return value
 
 
-def _finite_number(value: Any, what: str) -> float:
-    if isinstance(value, bool) or not isinstance(value, int | float) or not np.isfinite(value):
-        raise InputError(f"{what} must be a finite number, got {value!r}")
-    return float(value)
-
-
 def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, ModalitySet]:
     """(other hyperparameters, method, modalities), checked against each other.
 
@@ -517,14 +511,22 @@ def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, Mod
         raise InputError(f"unknown parameters {unknown}")
     for key in ("epochs", "ae_epochs", "batch_size", "lr"):
         if params.get(key) is not None:
-            _finite_number(params[key], f"params.{key}")
+            finite_number(params[key], f"params.{key}")
+    for key in ("preset", "device"):
+        if key in params and not isinstance(params[key], str):
+            raise InputError(f"params.{key} must be a string, got {params[key]!r}")
     for key in ("seed", "n_couplings"):
         if key in params and (isinstance(params[key], bool) or not isinstance(params[key], int)):
             raise InputError(f"params.{key} must be an integer, got {params[key]!r}")
     for key in ("val_fraction", "threshold_quantile"):
         if key in params:
-            _finite_number(params[key], f"params.{key}")
+            finite_number(params[key], f"params.{key}")
     return params, spec, modalities
+
+
+#: Largest architecture sizes a model file may ask for: far above the paper's (7 channels,
+#: 128 features, 6 couplings of width 256), small enough to build before the tensors are read.
+_ARCH_MAX = {"in_channels": 64, "feature_dim": 4096, "n_couplings": 64, "hidden": 4096}
 
 
 def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
@@ -542,11 +544,11 @@ def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
     for key, value in arch.items():
         if key == "head" or isinstance(value, bool):
             continue
-        if _finite_number(value, f"architecture.{key}") <= 0 and key != "negative_slope":
+        if finite_number(value, f"architecture.{key}") <= 0 and key != "negative_slope":
             raise InputError(f"architecture.{key} must be positive, got {value!r}")
-        if key in ("in_channels", "feature_dim", "n_couplings", "hidden") and (
-                not isinstance(value, int) or value > 100_000):
-            raise InputError(f"architecture.{key} must be a plausible integer, got {value!r}")
+        if key in _ARCH_MAX and (not isinstance(value, int) or value > _ARCH_MAX[key]):
+            raise InputError(f"architecture.{key} must be an integer of at most "
+                             f"{_ARCH_MAX[key]}, got {value!r}")
     return AnomalyModel.from_architecture(arch)
 
 
@@ -555,12 +557,12 @@ def _checked_threshold(threshold: Any) -> tuple[float, dict[str, Any]]:
     if not isinstance(threshold, dict):
         raise InputError("'threshold' must be a JSON object")
     info = dict(threshold)
-    value = _finite_number(info.pop("value", None), "threshold.value")
+    value = finite_number(info.pop("value", None), "threshold.value")
     quantiles = info.get("score_quantiles", {})
     if not isinstance(quantiles, dict):
         raise InputError("threshold.score_quantiles must be a JSON object")
     for key, q in quantiles.items():
-        _finite_number(q, f"threshold.score_quantiles.{key}")
+        finite_number(q, f"threshold.score_quantiles.{key}")
     if "q50" in quantiles and "q95" in quantiles and quantiles["q95"] < quantiles["q50"]:
         raise InputError("threshold.score_quantiles: q95 is below q50")
     return value, info

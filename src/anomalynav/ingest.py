@@ -618,8 +618,10 @@ def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
                 p.info = rosbag.camera_info(msg)
             except rosbag.DecodeError as exc:
                 raise InputError(f"topic {topic}: {exc}", bag) from None
-            # the same check as read_sortie's: refuse now what could not be read back later
-            camera_matrix(p.info.K.tolist(), p.info.width, p.info.height, bag)
+            try:  # read_sortie's check: refuse now what could not be read back later
+                camera_matrix(p.info.K.tolist(), p.info.width, p.info.height, bag)
+            except InputError as exc:
+                raise InputError(f"topic {topic}: CameraInfo {exc.problem}", bag) from None
         if topic in tf_dynamic or topic in tf_static:
             for t in rosbag.tf_transforms(msg):
                 tf.add(t, static=topic in tf_static)

@@ -9,12 +9,13 @@ place that guards against them; every reader of a JSON input goes through it.
 from __future__ import annotations
 
 import gc
+import math
 from pathlib import Path
 from typing import Any
 
 from anomalynav.errors import InputError
 
-__all__ = ["MAX_JSON_BYTES", "read_json", "read_json_object"]
+__all__ = ["MAX_JSON_BYTES", "finite_number", "read_json", "read_json_object"]
 
 #: Largest JSON input read (bytes); larger files are refused before reading them.
 MAX_JSON_BYTES = 64 * 1024 * 1024
@@ -72,3 +73,18 @@ def read_json_object(path: str | Path, *, what: str = "JSON file",
     if not isinstance(data, dict):
         raise InputError(f"{what} must hold a JSON object, found {type(data).__name__}", path)
     return data
+
+
+def finite_number(value: Any, what: str, path: str | Path | None = None) -> float:
+    """A JSON number (not a bool) as a finite float; InputError saying ``what`` otherwise.
+
+    A 400-digit integer is valid JSON but no float: it is refused here, not overflowed.
+    """
+    if not isinstance(value, bool) and isinstance(value, int | float):
+        try:
+            x = float(value)
+        except OverflowError:
+            x = math.inf
+        if math.isfinite(x):
+            return x
+    raise InputError(f"{what} must be a finite number, got {str(value)[:40]!r}", path)

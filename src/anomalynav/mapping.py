@@ -44,7 +44,7 @@ from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.camera import ray_axes
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError, naming
-from anomalynav.jsonfile import read_json_object
+from anomalynav.jsonfile import finite_number, read_json_object
 from anomalynav.navmap import OccupancyGrid, write_nav2_map
 
 if TYPE_CHECKING:
@@ -551,13 +551,6 @@ def _json_default(obj: Any) -> Any:
     return str(obj)
 
 
-def _finite(value: Any, key: str, path: Path) -> float:
-    """A finite JSON number (not a bool), else InputError naming ``path``."""
-    if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value):
-        raise InputError(f"{key} must be a finite number, got {value!r}", path)
-    return float(value)
-
-
 def _read_map_json(path: Path) -> dict[str, Any]:
     """map.json checked for everything ``load_map`` uses; InputError naming it otherwise."""
     info = read_json_object(path, what="map description")
@@ -566,13 +559,13 @@ def _read_map_json(path: Path) -> dict[str, Any]:
     if info.get("version") != FORMAT_VERSION:
         raise InputError(f"map format version {info.get('version')!r} is not the "
                          f"{FORMAT_VERSION} this anomalynav reads", path)
-    if not _finite(info.get("resolution"), "resolution", path) > 0:
+    if not finite_number(info.get("resolution"), "resolution", path) > 0:
         raise InputError(f"resolution must be > 0, got {info['resolution']!r}", path)
     origin = info.get("origin")
     if not isinstance(origin, list) or len(origin) != 2:
         raise InputError(f"origin must be [x, y], got {origin!r}", path)
     for v in origin:
-        _finite(v, "origin", path)
+        finite_number(v, "origin", path)
     shape = info.get("shape")
     if (not isinstance(shape, list) or len(shape) != 2
             or not all(type(v) is int and v >= 1 for v in shape)):

@@ -97,8 +97,13 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
         (``invalid_raw``: NaN, inf, a 1e30 depth) are invalid and become 0.
     """
     ms = ModalitySet.parse(modalities)
-    depth, points, normals = (None if a is None else _valid_only(kind, a) for kind, a in
-                              (("depth", depth), ("points", points), ("normals", normals)))
+    names = set(ms.names)
+    if depth is not None and "D" in names:
+        depth = _valid_only("depth", depth)
+    if points is not None and "G" in names:
+        points = _valid_only("points", points)
+    if normals is not None and names & {"N", "A"}:
+        normals = _valid_only("normals", normals)
     needed = {"RGB": rgb, "D": depth, "G": points, "N": normals, "A": normals}
     for m in ms.names:
         if needed[m] is None:
@@ -174,6 +179,10 @@ def invalid_raw(kind: str, values: np.ndarray) -> np.ndarray:
 def _valid_only(kind: str, values: np.ndarray) -> np.ndarray:
     """``values`` with the entries outside their physical range set to 0 (a copy if any);
     for points and normals the whole vector of a pixel with one bad component."""
+    limit = MAX_RANGE_M if kind != "normals" else MAX_NORMAL_COMPONENT
+    lo, hi = float(np.min(values)), float(np.max(values))  # NaN fails both tests below
+    if (lo >= 0 if kind == "depth" else lo >= -limit) and hi <= limit:
+        return values  # the usual case: one pass, no temporaries
     bad = invalid_raw(kind, values)
     if kind != "depth":
         bad = bad.any(axis=-1, keepdims=True)

@@ -15,7 +15,7 @@ import numpy as np
 
 from anomalynav.errors import InputError
 
-__all__ = ["read_png"]
+__all__ = ["damaged_png", "read_png"]
 
 _SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
@@ -33,6 +33,13 @@ def _complete(data: memoryview) -> bool:
             return True
         pos = end
     return False
+
+
+def damaged_png(data: bytes | np.ndarray) -> bool:
+    """Whether ``data`` starts like a PNG but is truncated or fails a CRC (libpng would
+    print on stderr while decoding it); other data (a JPEG, say) is not judged here."""
+    view = memoryview(np.ascontiguousarray(np.frombuffer(data, np.uint8)))
+    return bytes(view[:len(_SIGNATURE)]) == _SIGNATURE and not _complete(view)
 
 
 def read_png(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED, *, what: str = "PNG"

@@ -41,6 +41,7 @@ from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
 from anomalynav.errors import InputError
+from anomalynav.pngfile import damaged_png
 
 BagFormat = Literal["ros1", "ros2", "mcap"]
 BAG_FORMATS: tuple[str, ...] = ("ros1", "ros2", "mcap")
@@ -211,6 +212,8 @@ def compressed_to_rgb(msg: Any) -> np.ndarray:
     if "compresseddepth" in fmt.lower():
         raise DecodeError(f"compressed format {fmt!r} is depth, not colour")
     data = _bytes(msg.data)
+    if damaged_png(data):
+        raise DecodeError(f"damaged PNG data (format {fmt!r})")
     bgr = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if bgr is None:
         raise DecodeError(f"cannot decode compressed image (format {fmt!r})")
@@ -274,6 +277,8 @@ def compressed_to_depth(msg: Any, scale: float = 0.001) -> np.ndarray:
     elif data[:8].tobytes() != _PNG_MAGIC:
         raise DecodeError(f"unknown compressed depth format {fmt!r} (expected compressedDepth "
                           "png or a 16-bit png)")
+    if damaged_png(data):
+        raise DecodeError(f"damaged PNG data (format {fmt!r})")
     img = cv2.imdecode(data, cv2.IMREAD_UNCHANGED) if data.size else None
     if img is None or img.ndim != 2 or img.dtype != np.uint16:
         raise DecodeError(f"cannot decode a 16-bit depth PNG (format {fmt!r})")

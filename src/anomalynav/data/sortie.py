@@ -454,14 +454,17 @@ def camera_matrix(value: Any, width: int, height: int, path: Path) -> np.ndarray
         raise InputError(f"camera.K must be a 3x3 list of finite numbers, got {value!r:.60}",
                          path)
     K = np.array(nums, dtype=np.float64).reshape(3, 3)
-    if K[0, 1] != 0 or K[1, 0] != 0 or K[2].tolist() != [0.0, 0.0, 1.0]:
-        raise InputError("camera.K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (a pinhole "
-                         f"camera without skew), got {K.tolist()}", path)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
     if not (0 < fx <= MAX_FOCAL_PX and 0 < fy <= MAX_FOCAL_PX):
         raise InputError(f"camera.K: focal lengths must be in (0, {MAX_FOCAL_PX:g}] px, got "
                          f"fx = {fx:g}, fy = {fy:g}", path)
-    if not (-0.5 <= cx <= width - 0.5 and -0.5 <= cy <= height - 0.5):
+    zeros = np.abs([K[0, 1], K[1, 0], K[2, 0], K[2, 1], K[2, 2] - 1.0])
+    if (zeros > 1e-9 * np.array([fx, fy, 1.0, 1.0, 1.0])).any():  # rounding noise is fine
+        raise InputError("camera.K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] (a pinhole "
+                         f"camera without skew), got {K.tolist()}", path)
+    K[0, 1] = K[1, 0] = K[2, 0] = K[2, 1] = 0.0
+    K[2, 2] = 1.0
+    if not (-0.5 <= cx <= width + 0.5 and -0.5 <= cy <= height + 0.5):
         raise InputError(f"camera.K: principal point (cx, cy) = ({cx:g}, {cy:g}) lies outside "
                          f"the {width}x{height} image", path)
     return K

@@ -44,6 +44,7 @@ from typing import Any
 
 import numpy as np
 
+from anomalynav.atomic import pid_alive
 from anomalynav.errors import InputError
 from anomalynav.experiments.grid import RunKey
 
@@ -97,21 +98,6 @@ def host_id() -> str:
     return f"{socket.gethostname()}/{boot}" if boot else socket.gethostname()
 
 
-def _pid_alive(pid: int) -> bool:
-    """Whether process ``pid`` exists on this host and is not a zombie."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    try:
-        stat = Path(f"/proc/{pid}/stat").read_text()
-        return stat.rsplit(")", 1)[1].split()[0] != "Z"
-    except (OSError, IndexError):
-        return True
-
-
 @dataclass(frozen=True)
 class EvalResult:
     """Metrics and scores of one finished run on one test set."""
@@ -134,6 +120,21 @@ def _unblob(data: bytes | None) -> np.ndarray:
     return np.frombuffer(data or b"", dtype="<f8").copy()
 
 
+def _check_existing(path: Path) -> None:
+    """Refuse an existing file that is not an SQLite database before SQLite opens it: SQLite
+    would take an empty or truncated file as a new database and write over it."""
+    try:
+        with path.open("rb") as f:
+            header = f.read(16)
+    except FileNotFoundError:
+        return
+    except OSError as exc:
+        raise InputError(f"cannot read the results database ({exc.strerror})", path) from None
+    if header != b"SQLite format 3\x00":
+        raise InputError("not an SQLite results database (empty, truncated or another "
+                         "file); move it away to start a new study here", path)
+
+
 class ResultsDB:
     """A study's ``results.sqlite``; one connection, used from one thread.
 
@@ -148,6 +149,7 @@ class ResultsDB:
         self.host = host_id()
         self.pid = os.getpid()
         self.owner = owner or f"{self.host}:{self.pid}:{uuid.uuid4().hex[:8]}"
+        _check_existing(self.path)
         try:
             self._con = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
             self._con.row_factory = sqlite3.Row
@@ -165,8 +167,8 @@ class ResultsDB:
                 if row is None:
                     con.execute("INSERT INTO meta VALUES ('schema_version', ?)",
                                 (str(SCHEMA_VERSION),))
-                elif int(row[0]) > SCHEMA_VERSION:
-                    raise InputError(f"results database has schema version {row[0]}; this "
+                elif not str(row[0]).isdigit() or int(row[0]) > SCHEMA_VERSION:
+                    raise InputError(f"results database has schema version {row[0]!r}; this "
                                      f"anomalynav reads up to {SCHEMA_VERSION}", self.path)
         except sqlite3.DatabaseError as exc:
             raise InputError(f"not a usable results database ({exc})", self.path) from exc
@@ -242,7 +244,7 @@ class ResultsDB:
         con.execute("DELETE FROM claims WHERE expires_at < ?", (now,))
         for row in con.execute("SELECT owner, pid FROM claims WHERE host = ? AND owner != ?",
                                (self.host, self.owner)).fetchall():
-            if not _pid_alive(int(row["pid"])):
+            if not pid_alive(int(row["pid"])):
                 con.execute("DELETE FROM claims WHERE owner = ?", (row["owner"],))
 
     def claim(self, key: RunKey, lease_s: float = LEASE_S) -> bool:
