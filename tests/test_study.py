@@ -488,6 +488,34 @@ def test_a_damaged_results_database_is_refused_untouched(content: bytes, dataset
     assert sorted(p.name for p in (tmp_path / "s").iterdir()) == [DB_NAME]
 
 
+def test_damaged_contents_are_one_error_and_leave_no_journal(local_study: Path,
+                                                            dataset: Path,
+                                                            tmp_path: Path) -> None:
+    """A stored value that is not JSON, or a page that fails SQLite's quick_check: one
+    InputError naming the database, and no -wal / -shm files left beside it."""
+    import shutil
+
+    bad_json = tmp_path / "json"
+    shutil.copytree(local_study, bad_json)
+    con = sqlite3.connect(bad_json / DB_NAME)
+    con.execute("UPDATE studies SET settings = '[[[' || settings")
+    con.commit()
+    con.close()
+    pages = tmp_path / "pages"
+    shutil.copytree(local_study, pages)
+    data = bytearray((pages / DB_NAME).read_bytes())
+    for k in range(4096 + 200, len(data), 997):  # every page but the header's
+        data[k] ^= 0x5A
+    (pages / DB_NAME).write_bytes(bytes(data))
+    for study, needle in ((bad_json, "not JSON"), (pages, "damaged|not a usable")):
+        before = (study / DB_NAME).read_bytes()
+        with pytest.raises(InputError, match=needle) as info:
+            _table(dataset, study)
+        assert str(info.value).startswith(str(study / DB_NAME))
+        assert sorted(p.name for p in study.iterdir() if p.name.startswith(DB_NAME)) == [DB_NAME]
+        assert (study / DB_NAME).read_bytes() == before
+
+
 def test_study_refuses_a_file_or_a_foreign_folder(dataset: Path, tmp_path: Path) -> None:
     (tmp_path / "file.txt").write_text("keep")
     (tmp_path / "notes").mkdir()

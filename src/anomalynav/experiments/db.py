@@ -120,19 +120,20 @@ def _unblob(data: bytes | None) -> np.ndarray:
     return np.frombuffer(data or b"", dtype="<f8").copy()
 
 
-def _check_existing(path: Path) -> None:
-    """Refuse an existing file that is not an SQLite database before SQLite opens it: SQLite
-    would take an empty or truncated file as a new database and write over it."""
+def _check_existing(path: Path) -> bool:
+    """Whether the database file exists; refuse one that is not an SQLite database before
+    SQLite opens it: SQLite would take an empty file as a new database and write over it."""
     try:
         with path.open("rb") as f:
             header = f.read(16)
     except FileNotFoundError:
-        return
+        return False
     except OSError as exc:
         raise InputError(f"cannot read the results database ({exc.strerror})", path) from None
     if header != b"SQLite format 3\x00":
         raise InputError("not an SQLite results database (empty, truncated or another "
                          "file); move it away to start a new study here", path)
+    return True
 
 
 class ResultsDB:
@@ -149,11 +150,14 @@ class ResultsDB:
         self.host = host_id()
         self.pid = os.getpid()
         self.owner = owner or f"{self.host}:{self.pid}:{uuid.uuid4().hex[:8]}"
-        _check_existing(self.path)
+        existed = _check_existing(self.path)
+        self._con = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
         try:
-            self._con = sqlite3.connect(self.path, timeout=60.0, isolation_level=None)
             self._con.row_factory = sqlite3.Row
             self._con.execute("PRAGMA busy_timeout = 60000")
+            if existed and self._con.execute("PRAGMA quick_check").fetchone()[0] != "ok":
+                raise InputError("damaged results database (SQLite's quick_check fails); move "
+                                 "it away to start a new study here", self.path)
             mode = self._con.execute("PRAGMA journal_mode = WAL").fetchone()[0]
             if str(mode).lower() != "wal":
                 raise InputError(f"cannot use SQLite's WAL journal here (got {mode!r}; a "
@@ -170,8 +174,21 @@ class ResultsDB:
                 elif not str(row[0]).isdigit() or int(row[0]) > SCHEMA_VERSION:
                     raise InputError(f"results database has schema version {row[0]!r}; this "
                                      f"anomalynav reads up to {SCHEMA_VERSION}", self.path)
-        except sqlite3.DatabaseError as exc:
-            raise InputError(f"not a usable results database ({exc})", self.path) from exc
+        except (sqlite3.DatabaseError, UnicodeDecodeError, InputError) as exc:
+            self._con.close()  # removes the -wal and -shm files it made
+            if isinstance(exc, InputError):
+                raise
+            raise InputError(f"not a usable results database ({exc})", self.path) from None
+
+    def stored_json(self, text: str | None, default: Any = None) -> Any:
+        """A JSON value stored in the database; InputError naming it if it is damaged."""
+        if text is None:
+            return default
+        try:
+            return json.loads(text)
+        except (ValueError, RecursionError):
+            raise InputError("damaged results database: a stored value is not JSON",
+                             self.path) from None
 
     def close(self) -> None:
         """Close the connection (the WAL is checkpointed by SQLite)."""
@@ -210,7 +227,10 @@ class ResultsDB:
                 con.execute("INSERT INTO studies VALUES (?, ?, ?)",
                             (study, json.dumps(settings, sort_keys=True), time.time()))
                 return settings
-        recorded = json.loads(row[0])
+        recorded = self.stored_json(row[0], {})
+        if not isinstance(recorded, dict):
+            raise InputError("damaged results database: study settings are not an object",
+                             self.path)
         diff = [k for k in compare if _jsonable(recorded.get(k)) != _jsonable(settings.get(k))]
         if diff:
             shown = "; ".join(f"{k}: recorded {recorded.get(k)!r}, now {settings.get(k)!r}"
@@ -223,7 +243,7 @@ class ResultsDB:
         """The settings recorded for ``study`` (None if it has none)."""
         row = self._con.execute("SELECT settings FROM studies WHERE study = ?", (study,)
                                 ).fetchone()
-        return None if row is None else json.loads(row[0])
+        return None if row is None else self.stored_json(row[0])
 
     def studies(self) -> list[str]:
         """Names of the studies in this file."""
@@ -334,7 +354,7 @@ class ResultsDB:
         out = []
         for r in rows:
             d = dict(r)
-            d["settings"] = json.loads(d["settings"] or "{}")
+            d["settings"] = self.stored_json(d["settings"] or "{}")
             out.append(d)
         return out
 

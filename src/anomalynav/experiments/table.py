@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import csv
 import io
-import json
 import math
 import tempfile
 from collections.abc import Iterable, Mapping
@@ -114,7 +113,10 @@ def collect(db: ResultsDB, study: str = _STUDY) -> Table1:
     if settings is None:
         raise InputError(f"no {study} study in this database", db.path)
     runs = db.runs(study)
-    request = json.loads(db.get_meta(f"request:{study}") or "{}")
+    request = db.stored_json(db.get_meta(f"request:{study}"), {})
+    if not isinstance(request, dict):
+        raise InputError("damaged results database: the study request is not an object",
+                         db.path)
     by_cell: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in runs:
         by_cell.setdefault((r["modalities"], r["method"]), []).append(r)
