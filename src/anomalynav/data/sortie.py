@@ -42,7 +42,7 @@ import numpy as np
 from anomalynav import camera
 from anomalynav.atomic import atomic_dir
 from anomalynav.errors import InputError
-from anomalynav.jsonfile import read_json_object
+from anomalynav.jsonfile import finite_number, read_json_object
 from anomalynav.pngfile import read_png
 
 FORMAT_NAME = "anomalynav.sortie"
@@ -421,14 +421,11 @@ def read_sortie(path: str | Path) -> Sortie:
 
 
 def _number(value: Any) -> float | None:
-    """A JSON number as a finite float; None for anything else (bools are not numbers)."""
-    if isinstance(value, bool) or not isinstance(value, int | float):
-        return None
+    """A JSON number as a finite float (``finite_number``); None for anything else."""
     try:
-        x = float(value)
-    except OverflowError:  # an int beyond float range
+        return finite_number(value, "value")
+    except InputError:
         return None
-    return x if math.isfinite(x) else None
 
 
 def _image_side(meta: dict[str, Any], path: Path, key: str) -> int:
