@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from anomalynav.extract import extract_sortie
+from anomalynav.pipeline.extract import extract_sortie
 
 
 def main() -> None:

@@ -14,7 +14,7 @@ same function as ours (checked).
 
 FLOPs are 2 x multiply-adds of the convolutions and matrix products actually executed
 (element-wise work is not counted): the ae decodes every cell on its own (see
-anomalynav.dense), the paper-style full-image decode is timed for reference.
+anomalynav.pipeline.infer), the paper-style full-image decode is timed for reference.
 
     .venv/bin/python benchmarks/bench_inference.py [--reps 7] [--threads N] [--compile]
 """
@@ -33,11 +33,11 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from anomalynav.dense import FLOW_BLOCK, encode_dense, flow_nll_rows, score_cells
-from anomalynav.detector import METHODS, Detector
-from anomalynav.modalities import ModalitySet
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.models import AnomalyModel
+from anomalynav.models.detector import METHODS, Detector
 from anomalynav.models.encoder import feature_map_size
+from anomalynav.pipeline.infer import FLOW_BLOCK, encode_dense, flow_nll_rows, score_cells
 
 MODS = ModalitySet.parse("RGB+G+N")
 

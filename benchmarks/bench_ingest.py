@@ -24,10 +24,10 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from anomalynav import camera
-from anomalynav.data import rosbag
-from anomalynav.data.rosbag import BagWriter, Transform
 from anomalynav.data.sortie import read_sortie
-from anomalynav.ingest import ingest_bag
+from anomalynav.ros import rosbag
+from anomalynav.ros.ingest import ingest_bag
+from anomalynav.ros.rosbag import BagWriter, Transform
 from anomalynav.sim import simulate_sortie
 
 NS = 1_000_000_000

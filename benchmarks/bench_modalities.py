@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 
 from anomalynav.camera import R_LINK_OPTICAL, intrinsics, pixel_rays
-from anomalynav.modalities import frame_stack
+from anomalynav.data.modalities import frame_stack
 
 
 def synthetic_frame(width: int = 848, height: int = 480, seed: int = 0

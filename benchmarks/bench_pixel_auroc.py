@@ -26,12 +26,12 @@ import numpy as np
 
 from anomalynav.data.anna import load_anna
 from anomalynav.data.sortie import read_sortie
-from anomalynav.dense import PixelEvaluation, infer_frames
-from anomalynav.detector import Detector
 from anomalynav.errors import InputError
-from anomalynav.extract import extract_sortie
-from anomalynav.mapping import build_map, map_figure
-from anomalynav.planning import hazard_cells_crossed, plan, truth_shortest_path
+from anomalynav.models.detector import Detector
+from anomalynav.pipeline.extract import extract_sortie
+from anomalynav.pipeline.infer import PixelEvaluation, infer_frames
+from anomalynav.pipeline.mapping import build_map, map_figure
+from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
 from anomalynav.sim import simulate_sortie
 
 BANDS = ((0.0, 3.0), (3.0, 6.0), (6.0, 20.0))
@@ -98,7 +98,7 @@ def main() -> None:
     bands = {b: PixelEvaluation(args.stride) for b in BANDS}
     t1 = time.perf_counter()
     n = 0
-    from anomalynav.modalities import frame_stack
+    from anomalynav.data.modalities import frame_stack
 
     for _, frame, scores in infer_frames(det, sortie, every=args.every):
         overall.add(scores, frame.label, frame.hazard)

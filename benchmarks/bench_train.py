@@ -22,8 +22,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 from synthetic import make_patches, make_split
 
-from anomalynav.detector import METHODS, Detector
 from anomalynav.metrics import evaluate_scores
+from anomalynav.models.detector import METHODS, Detector
 
 
 def _per_epoch(history: list[dict], stage: str) -> float | None:

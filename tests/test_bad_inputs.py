@@ -7,7 +7,7 @@ bytes flipped, a file or row deleted, a JSON/YAML/CSV value set to NaN, inf, 1e3
 5000-digit int, a string, null, a list or a 100k-deep nested list, huge floats in a float
 patch or an array, a PNG of the wrong size or bit depth, a file of another kind) or passes a
 bad option (NaN/inf/negative/zero/huge numbers, an output that is '.', an input folder, or a
-folder of someone else's files), and runs ``anomalynav.cli.main(argv)``. The contract:
+folder of someone else's files), and runs ``anomalynav.apps.cli.main(argv)``. The contract:
 
 - exit 0 with a correct result (readable by the project's own reader, finite), or exit 2
   with exactly one stderr line that names a path of the case (option errors may name the
@@ -91,7 +91,7 @@ class World:
 
 def _cli(*argv: object) -> None:
     """Run the CLI in this process for the world's valid inputs; fail loudly if it fails."""
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     err = io.StringIO()
     with contextlib.redirect_stderr(err), contextlib.redirect_stdout(io.StringIO()):
@@ -101,8 +101,8 @@ def _cli(*argv: object) -> None:
 
 def _plan_endpoints(map_dir: Path) -> tuple[str, str]:
     """Two traversable cells of the map far apart that ``plan`` connects."""
-    from anomalynav.mapping import load_map
-    from anomalynav.planning import plan
+    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.pipeline.planning import plan
 
     tmap = load_map(map_dir)
     rows, cols = np.nonzero((tmap.count > 0) & (np.nan_to_num(tmap.prob) > 0.6))
@@ -596,7 +596,7 @@ class Case:
     usage_ok: bool = False  # click's usage error is an acceptable answer
     marker_dir: str | None = None  # a folder of someone else's files (must survive)
     timeout: float = CASE_TIMEOUT_S
-    entry: str = "anomalynav.cli:main"
+    entry: str = "anomalynav.apps.cli:main"
     description: str = ""
 
     def resolved(self, root: Path) -> list[str]:
@@ -992,11 +992,12 @@ def _child(entry: str, argv: list[str], cwd: str, hdir: str, mem_bytes: int) -> 
 
 
 _PRELOAD = ["numpy", "cv2", "torch", "matplotlib.pyplot", "torch.utils.tensorboard",
-            "scipy.ndimage", "skimage", "anomalynav.cli", "anomalynav.detector",
-            "anomalynav.data.anna", "anomalynav.data.sortie", "anomalynav.data.rosbag",
-            "anomalynav.dense", "anomalynav.mapping", "anomalynav.planning",
-            "anomalynav.extract", "anomalynav.ingest", "anomalynav.export", "anomalynav.sim",
-            "anomalynav.metrics", "anomalynav.experiments", "anomalynav.train", __name__]
+            "scipy.ndimage", "skimage", "anomalynav.apps.cli", "anomalynav.models.detector",
+            "anomalynav.data.anna", "anomalynav.data.sortie", "anomalynav.ros.rosbag",
+            "anomalynav.pipeline.infer", "anomalynav.pipeline.mapping",
+            "anomalynav.pipeline.planning", "anomalynav.pipeline.extract",
+            "anomalynav.ros.ingest", "anomalynav.ros.export", "anomalynav.sim",
+            "anomalynav.metrics", "anomalynav.experiments", "anomalynav.models.train", __name__]
 #: Set while the forkserver starts: importing this module there warms it up (_warm_up).
 WARM_ENV = "_ANOMALYNAV_BAD_INPUT_FORKSERVER"
 
@@ -1223,7 +1224,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
                 ps = load_anna(out, [sub], modalities="RGB+D+G+N", progress=False)
                 problems += _finite(f"{sub} patches", ps.x)
     elif check == "run":
-        from anomalynav.detector import Detector
+        from anomalynav.models.detector import Detector
 
         det = Detector.load(out)
         if not np.isfinite(det.threshold_):
@@ -1244,7 +1245,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
         for f in files[:3]:
             problems += _finite(f"scores/{f.name}", np.load(f, allow_pickle=False), True)
     elif check == "map":
-        from anomalynav.mapping import load_map
+        from anomalynav.pipeline.mapping import load_map
 
         tmap = load_map(out)
         known = tmap.count > 0
@@ -1255,7 +1256,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
             problems.append(f"resolution {tmap.resolution}")
         problems += _finite("origin", tmap.origin)
     elif check == "plan":
-        from anomalynav.planning import read_path_csv
+        from anomalynav.pipeline.planning import read_path_csv
 
         base = out if out.is_dir() else out.parent
         xy = read_path_csv(base / "path.csv")
@@ -1263,7 +1264,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
             problems.append("an empty path")
         problems += _finite("path", xy)
     elif check == "bag":
-        from anomalynav.data.rosbag import BagReader
+        from anomalynav.ros.rosbag import BagReader
 
         with BagReader(out) as bag:
             n = sum(1 for _ in bag.messages(bag.topics))

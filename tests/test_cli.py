@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from synthetic import make_patches
 
-from anomalynav.cli import main
+from anomalynav.apps.cli import main
 from anomalynav.data.anna import write_anna
 from anomalynav.data.patchset import PatchSet
 
@@ -154,8 +154,8 @@ def test_damaged_model_folder(damage: str, run_dir: Path, dataset: Path, tmp_pat
 
 
 def test_model_refuses_other_modalities(run_dir: Path) -> None:
-    from anomalynav.detector import Detector
     from anomalynav.errors import InputError
+    from anomalynav.models.detector import Detector
 
     det = Detector.load(run_dir)
     rgb_only = make_patches(4, "flat", seed=5).with_modalities("RGB")
@@ -166,7 +166,7 @@ def test_model_refuses_other_modalities(run_dir: Path) -> None:
 
 
 def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
-    from anomalynav.mapping import load_map
+    from anomalynav.pipeline.mapping import load_map
 
     sortie = tmp_path / "sortie"
     assert main(["simulate", "--world", "site", "--frames", "3", "--resolution", "160x120",
@@ -221,7 +221,7 @@ def test_train_replaces_its_own_earlier_run(dataset: Path, run_dir: Path, tmp_pa
 @pytest.mark.parametrize("method", ["nvp", "nvp-fixed", "ae", "svdd-soft"])
 def test_too_few_training_patches_is_one_line(method: str, dataset: Path, tmp_path: Path,
                                               capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.detector import MIN_TRAIN_PATCHES
+    from anomalynav.models.detector import MIN_TRAIN_PATCHES
 
     root = tmp_path / "few"
     write_anna(root / "train", make_patches(2, "flat", seed=7))
@@ -276,7 +276,7 @@ def test_train_leaves_nothing_when_terminated(dataset: Path, tmp_path: Path) -> 
     import time
 
     out = tmp_path / "run"
-    argv = [sys.executable, "-m", "anomalynav.cli", *_train_argv(dataset, out)]
+    argv = [sys.executable, "-m", "anomalynav.apps.cli", *_train_argv(dataset, out)]
     argv[argv.index("3")] = "2000"  # --epochs: long enough to be killed mid-way
     for sig in (signal.SIGTERM, signal.SIGKILL):
         proc = subprocess.Popen(argv, stderr=subprocess.PIPE, text=True)

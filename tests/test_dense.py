@@ -10,8 +10,13 @@ import numpy as np
 import pytest
 import torch
 
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.data.sortie import Hazard
-from anomalynav.dense import (
+from anomalynav.errors import InputError
+from anomalynav.models import AnomalyModel
+from anomalynav.models.detector import METHODS, Detector
+from anomalynav.models.encoder import feature_map_size
+from anomalynav.pipeline.infer import (
     PixelEvaluation,
     cell_centres,
     cells_to_pixels,
@@ -19,11 +24,6 @@ from anomalynav.dense import (
     infer_sortie,
     score_cells,
 )
-from anomalynav.detector import METHODS, Detector
-from anomalynav.errors import InputError
-from anomalynav.modalities import ModalitySet
-from anomalynav.models import AnomalyModel
-from anomalynav.models.encoder import feature_map_size
 
 MODS = "RGB+G+N"
 #: Channel of N_horz in an RGB+G+N stack: 0 on level ground, 1 on a vertical wall.

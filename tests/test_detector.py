@@ -11,9 +11,9 @@ import torch
 from synthetic import make_patches, make_split
 
 from anomalynav.data.patchset import PatchSet
-from anomalynav.detector import METHODS, Detector
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
+from anomalynav.models.detector import METHODS, Detector
 
 TINY = {"epochs": 2, "ae_epochs": 2}
 

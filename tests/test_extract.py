@@ -1,4 +1,4 @@
-"""Foothold labels and patch extraction (``anomalynav.labels``, ``anomalynav.extract``).
+"""Foothold labels and patch extraction (``pipeline.footholds``, ``pipeline.extract``).
 
 Two kinds of sorties: a tiny analytic one (ground plane, one box, a depth hole, and two
 "footholds" hidden behind the box), where the exact answer is known, and simulated site
@@ -20,6 +20,7 @@ import pytest
 
 from anomalynav import camera
 from anomalynav.data.anna import load_anna
+from anomalynav.data.modalities import frame_geometry
 from anomalynav.data.sortie import (
     LABEL_TRAVERSABLE,
     LABEL_UNTRAVERSABLE,
@@ -28,8 +29,8 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
-from anomalynav.extract import cut_patches, extract_sortie
-from anomalynav.labels import (
+from anomalynav.pipeline.extract import cut_patches, extract_sortie
+from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
     VISIBLE,
@@ -38,7 +39,6 @@ from anomalynav.labels import (
     candidate_views,
     visibility,
 )
-from anomalynav.modalities import frame_geometry
 
 W, H = 320, 240
 K = camera.intrinsics(160.0, 160.0, 159.5, 119.5)
@@ -201,7 +201,7 @@ def test_view_cap_keeps_lowest_keys() -> None:
 
 
 def test_round_robin_quota() -> None:
-    from anomalynav.extract import _round_robin_quota
+    from anomalynav.pipeline.extract import _round_robin_quota
 
     # rounds over piles (5, 1, 3): 2 full rounds give (2, 1, 2); the 6th item goes to the
     # first pile (in rank order) that still has items
@@ -357,7 +357,7 @@ def test_gt_negatives_need_labels(analytic: Path, tmp_path: Path) -> None:
 def test_checker_catches_a_missing_occlusion_test(analytic: Path, tmp_path: Path,
                                                    monkeypatch: pytest.MonkeyPatch) -> None:
     """The independent re-check fails if the extractor skips the occlusion test."""
-    import anomalynav.extract as ex
+    import anomalynav.pipeline.extract as ex
 
     monkeypatch.setattr(ex, "visibility",
                         lambda z, zm, rules: np.where(zm > 0, VISIBLE, NO_DEPTH).astype(np.int8))
@@ -459,7 +459,7 @@ def test_empty_extraction_is_an_error(analytic: Path, tmp_path: Path, edit: obje
 
 def test_empty_extraction_exit_code(analytic: Path, tmp_path: Path,
                                     capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     root = _copy(analytic, tmp_path / "s")
     _footholds("")(root)  # type: ignore[operator]
@@ -490,7 +490,7 @@ def test_gt_label_values_are_checked(analytic: Path, tmp_path: Path) -> None:
 def test_label_file_duplicates_are_dropped(analytic: Path, tmp_path: Path,
                                            capsys: pytest.CaptureFixture[str]) -> None:
     """50 identical entries used to give 50 identical negatives."""
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     lab = tmp_path / "labels.json"
     lab.write_text(json.dumps([[3, 160, 120, 2]] * 50 + [[5, 100, 200, 2], [4, 50, 60, 1],
@@ -538,7 +538,7 @@ def test_hostile_label_files(analytic: Path, tmp_path: Path, text: str, needle: 
 
 def test_label_file_entry_count_is_bounded(analytic: Path, tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    import anomalynav.extract as ex
+    import anomalynav.pipeline.extract as ex
 
     monkeypatch.setattr(ex, "MAX_LABEL_ENTRIES", 10)
     lab = tmp_path / "labels.json"
@@ -550,7 +550,7 @@ def test_label_file_entry_count_is_bounded(analytic: Path, tmp_path: Path,
 def test_limit_applies_before_cutting(analytic: Path, tmp_path: Path,
                                       monkeypatch: pytest.MonkeyPatch) -> None:
     """Only what --limit can keep is cut: memory no longer grows with the label file."""
-    import anomalynav.extract as ex
+    import anomalynav.pipeline.extract as ex
 
     n_cut = []
     real = ex.cut_patches

@@ -11,7 +11,7 @@ import pytest
 
 from anomalynav.camera import intrinsics
 from anomalynav.errors import InputError
-from anomalynav.mapping import (
+from anomalynav.pipeline.mapping import (
     FusionParams,
     ScoreRamp,
     TraversabilityMap,
@@ -20,7 +20,7 @@ from anomalynav.mapping import (
     map_figure,
     save_map,
 )
-from anomalynav.navmap import OccupancyGrid, read_nav2_map, write_nav2_map
+from anomalynav.ros.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
 
 K = intrinsics(50.0, 50.0, 31.5, 23.5)
 H, W = 48, 64
@@ -210,7 +210,7 @@ def test_map_figure_is_a_png() -> None:
 def test_build_map_from_a_sortie(tmp_path: Path) -> None:
     from test_dense import random_model, wrap, write_sortie
 
-    from anomalynav.mapping import build_map
+    from anomalynav.pipeline.mapping import build_map
 
     det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)
     sortie = write_sortie(tmp_path / "s", n_frames=2)
@@ -237,7 +237,7 @@ def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
     centre depths (the map's default range); both survive save / load."""
     from synthetic import make_patches
 
-    from anomalynav.detector import Detector
+    from anomalynav.models.detector import Detector
 
     train = make_patches(60, "flat", seed=0, modalities="D")
     det = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
@@ -329,7 +329,7 @@ def test_load_map_refuses_damaged_files(tmp_path: Path, mutate: object, name: st
 
 def test_plan_command_on_a_map_with_p_7(tmp_path: Path,
                                         capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     out = save_map(example_map(), tmp_path / "map")
     _set_array("prob")(out)  # type: ignore[operator]
@@ -388,7 +388,7 @@ def depth_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A small fitted D model saved as a run folder."""
     from synthetic import make_patches
 
-    from anomalynav.detector import Detector
+    from anomalynav.models.detector import Detector
 
     train = make_patches(40, "flat", seed=0, modalities="D")
     det = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
@@ -399,7 +399,7 @@ def test_build_map_names_the_sortie(tmp_path: Path, depth_run: Path) -> None:
     """ "no pixel could be projected" and a bad --every name the sortie folder."""
     from test_dense import write_sortie
 
-    from anomalynav.mapping import build_map
+    from anomalynav.pipeline.mapping import build_map
 
     sortie = write_sortie(tmp_path / "s", n_frames=2)
     near = FusionParams(min_range_m=0.0, max_range_m=0.05)   # the ground is farther
@@ -429,7 +429,7 @@ def test_map_command_refuses_bad_options(tmp_path: Path, depth_run: Path,
 
     from test_dense import write_sortie
 
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     sortie = write_sortie(tmp_path / "sortie", n_frames=2)
     run = shutil.copytree(depth_run, tmp_path / "run")
@@ -449,8 +449,8 @@ def test_export_refuses_bad_maps_and_places(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
     from test_dense import write_sortie
 
-    from anomalynav.cli import main
-    from anomalynav.export import export_folders
+    from anomalynav.apps.cli import main
+    from anomalynav.ros.export import export_folders
 
     sortie = write_sortie(tmp_path / "sortie", n_frames=2)
     tmap = example_map()

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from anomalynav import modalities as mod
 from anomalynav.camera import R_LINK_OPTICAL, intrinsics, pixel_rays
-from anomalynav.modalities import (
+from anomalynav.data import modalities as mod
+from anomalynav.data.modalities import (
     FrameGeometry,
     ModalitySet,
     fals_normals,

@@ -11,8 +11,8 @@ import pytest
 
 from anomalynav.data.sortie import Sortie
 from anomalynav.errors import InputError
-from anomalynav.mapping import FusionParams, TraversabilityMap, fuse_observations
-from anomalynav.planning import (
+from anomalynav.pipeline.mapping import FusionParams, TraversabilityMap, fuse_observations
+from anomalynav.pipeline.planning import (
     cost_grid,
     hazard_cells_crossed,
     plan,
@@ -163,7 +163,7 @@ def disk_dilation(blocked: np.ndarray, radius_cells: float) -> np.ndarray:
 def test_inflation_keeps_its_definition(inflate_m: float) -> None:
     """The distance transform blocks exactly the cells the disk dilation blocked,
     including cells at exactly inflate_m (e.g. the diagonal neighbour at 0.1 sqrt 2)."""
-    from anomalynav.planning import inflate
+    from anomalynav.pipeline.planning import inflate
 
     rng = np.random.default_rng(1)
     blocked = rng.uniform(size=(40, 50)) < 0.03
@@ -229,7 +229,7 @@ def test_save_plan_replaces_only_a_plan(tmp_path: Path) -> None:
 
 def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
     """Run the CLI expecting bad input: exit 2 and one stderr line, returned."""
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     capsys.readouterr()
     assert main(argv) == 2
@@ -255,7 +255,7 @@ def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 @pytest.mark.filterwarnings("error")  # a RuntimeWarning would be a second stderr line
 def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                     extra: list[str], message: str) -> None:
-    from anomalynav.mapping import save_map
+    from anomalynav.pipeline.mapping import save_map
 
     m = save_map(corridor_map(), tmp_path / "map")
     argv = ["plan", str(m), "--start", "2,2", "--goal", "8,2", "--out", str(tmp_path / "p"),
@@ -267,7 +267,7 @@ def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_plan_command_no_path_names_the_map(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.mapping import save_map
+    from anomalynav.pipeline.mapping import save_map
 
     closed = corridor_map()
     closed.prob[:, 48:52] = 0.05

@@ -11,9 +11,9 @@ import numpy as np
 from browser import render
 from synthetic import make_patches
 
-from anomalynav.demo import DemoConfig
-from anomalynav.demo_report import map_section, write_demo_report
-from anomalynav.report import auroc_color
+from anomalynav.apps.demo import DemoConfig
+from anomalynav.apps.demo_report import map_section, write_demo_report
+from anomalynav.viz.html import auroc_color
 
 
 def _fake_inputs(tmp: Path) -> dict:

@@ -21,13 +21,13 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from anomalynav import camera
-from anomalynav.data import rosbag
-from anomalynav.data.rosbag import BagReader, BagWriter, Transform
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
-from anomalynav.export import export_results, occupancy_from_probability
-from anomalynav.extract import extract_sortie
-from anomalynav.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
+from anomalynav.pipeline.extract import extract_sortie
+from anomalynav.ros import rosbag
+from anomalynav.ros.export import export_results, occupancy_from_probability
+from anomalynav.ros.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
+from anomalynav.ros.rosbag import BagReader, BagWriter, Transform
 from anomalynav.sim import simulate_sortie
 
 NS = 1_000_000_000
@@ -545,7 +545,7 @@ def test_sigterm_mid_ingest_leaves_nothing(tmp_path: Path) -> None:
     _write_slow_bag(bag, frames=120, width=320, height=240)
     cfg = write_config(tmp_path / "t.yaml", Spec(fmt="ros2"), footholds={"source": "none"})
     out = tmp_path / "out"
-    proc = subprocess.Popen([sys.executable, "-m", "anomalynav.cli", "ingest", str(bag),
+    proc = subprocess.Popen([sys.executable, "-m", "anomalynav.apps.cli", "ingest", str(bag),
                              "--config", str(cfg), "--out", str(out), "--no-progress"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
@@ -686,9 +686,9 @@ def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: P
     """Acceptance (issue 7): bag -> ingest -> extract -> train -> infer + map -> export, all
     through the CLI; the exported masks, overlays and map read back identical, stamped with
     the input images' exact (epoch-scale) header stamps, in the input's frames."""
-    from anomalynav.cli import main
-    from anomalynav.dense import iter_score_maps
-    from anomalynav.mapping import load_map
+    from anomalynav.apps.cli import main
+    from anomalynav.pipeline.infer import iter_score_maps
+    from anomalynav.pipeline.mapping import load_map
 
     spec = Spec(fmt="ros2", gap_frame=None, unpaired=False, epoch_ns=1_700_000_000_987_654_321)
     bag = write_bag(tmp_path / "log", source, spec)
@@ -736,7 +736,7 @@ def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: P
 
 def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.CaptureFixture
                            ) -> None:
-    from anomalynav.cli import main
+    from anomalynav.apps.cli import main
 
     (tmp_path / "junk").mkdir()
     cases = [
@@ -745,7 +745,7 @@ def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.Captur
         (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a"), "--format", "ros3"],
          "unknown --format"),
     ]
-    from anomalynav.mapping import TraversabilityMap, save_map
+    from anomalynav.pipeline.mapping import TraversabilityMap, save_map
 
     infer = tmp_path / "infer"
     infer.mkdir()

@@ -411,8 +411,8 @@ def test_incremental_study(incremental_data: Path, tmp_path: Path) -> None:
 
 # ---------------------------------------------------------------------- timing
 def test_timing_table(monkeypatch: pytest.MonkeyPatch) -> None:
-    from anomalynav.detector import Detector
     from anomalynav.experiments.timing import run_timing
+    from anomalynav.models.detector import Detector
 
     if callable(getattr(Detector, "score_image", None)):
         table = run_timing(methods=["svdd-hard"], size=(96, 64), repeats=2, warmup=1,

@@ -13,11 +13,11 @@ from typing import Any
 __version__ = "0.1.0"
 
 _EXPORTS = {
-    "Detector": "anomalynav.detector",
+    "Detector": "anomalynav.models.detector",
     "PatchSet": "anomalynav.data.patchset",
     "load_anna": "anomalynav.data.anna",
     "write_anna": "anomalynav.data.anna",
-    "ModalitySet": "anomalynav.modalities",
+    "ModalitySet": "anomalynav.data.modalities",
     "InputError": "anomalynav.errors",
     "evaluate_scores": "anomalynav.metrics",
 }

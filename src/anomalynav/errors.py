@@ -20,7 +20,7 @@ class InputError(Exception):
 
 
 class Terminated(BaseException):
-    """SIGTERM arrived (``anomalynav.cli.main`` raises it). A BaseException, like
+    """SIGTERM arrived (``anomalynav.apps.cli.main`` raises it). A BaseException, like
     KeyboardInterrupt, so that no ``except Exception`` swallows it while it unwinds every
     stage and removes their temporary outputs."""
 

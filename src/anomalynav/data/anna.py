@@ -35,9 +35,9 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir
+from anomalynav.data.modalities import MAX_RANGE_M, ModalitySet, invalid_raw
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
-from anomalynav.modalities import MAX_RANGE_M, ModalitySet, invalid_raw
 from anomalynav.pngfile import read_png
 
 __all__ = ["FLOAT_SUFFIXES", "REQUIRED_SUFFIXES", "RGB_SUFFIX", "load_anna", "write_anna"]
@@ -198,7 +198,7 @@ def load_anna(root: str | os.PathLike[str],
     Returns:
         The raw patches. NaN and +-inf in the float files are set to 0 (= invalid); other
         values are kept bit for bit, and those outside their physical range
-        (``anomalynav.modalities.invalid_raw``: depth 0..1000 m, points within 1000 m,
+        (``anomalynav.data.modalities.invalid_raw``: depth 0..1000 m, points within 1000 m,
         normals within 1), which ``PatchSet.x`` turns into 0 too, are counted in a warning
         that names the first sample holding one.
     Raises:

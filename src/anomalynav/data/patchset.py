@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from anomalynav.modalities import ModalitySet, stack
+from anomalynav.data.modalities import ModalitySet, stack
 
 PATCH_SIZE = 32
 

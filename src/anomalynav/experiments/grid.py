@@ -13,9 +13,9 @@ import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
-from anomalynav.detector import METHODS
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.errors import InputError
-from anomalynav.modalities import ModalitySet
+from anomalynav.models.detector import METHODS
 
 #: The paper's Table I rows, in its order.
 TABLE1_MODALITIES: tuple[str, ...] = (

@@ -33,6 +33,7 @@ import numpy as np
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.errors import InputError
 from anomalynav.experiments.backends import check_backend_options, make_backend
 from anomalynav.experiments.db import ResultsDB, check_study_out, open_study_db
@@ -48,7 +49,6 @@ from anomalynav.experiments.runner import (
 )
 from anomalynav.experiments.study import _report_summary, run_grid
 from anomalynav.metrics import FPR_TARGET
-from anomalynav.modalities import ModalitySet
 
 STUDY = "incremental"
 COMPARE = ("kind", "base", "test", "preset", "epochs", "ae_epochs", "train_limit", "seed")
@@ -205,7 +205,7 @@ def _row_label(model: tuple[str, str], step: str, several: bool) -> str:
 
 def _figures(c: dict[str, Any], folder: Path) -> dict[str, Path]:
     """One ROC PNG per condition (run 0 of each step), written to ``folder``."""
-    from anomalynav.report import roc_figure
+    from anomalynav.viz.html import roc_figure
 
     paths = {}
     several = len(c["models"]) > 1
@@ -232,7 +232,7 @@ def _figures(c: dict[str, Any], folder: Path) -> dict[str, Path]:
 
 def render_incremental(db: ResultsDB, fmt: str, out: Path | None, study_dir: Path) -> str:
     """The incremental study's tables and ROC figures (written to ``study_dir/figures``)."""
-    from anomalynav.report import Cell, Figure, Section, Table
+    from anomalynav.viz.html import Cell, Figure, Section, Table
 
     c = _collect(db)
     figs = _figures(c, study_dir / "figures")

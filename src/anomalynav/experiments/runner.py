@@ -64,7 +64,7 @@ class DataSpec:
 
 @dataclass(frozen=True)
 class TrainConfig:
-    """Detector settings shared by every run of a study (see ``anomalynav.train``)."""
+    """Detector settings shared by every run of a study (see ``anomalynav.models.train``)."""
 
     preset: str = "fast"
     epochs: int | None = None
@@ -172,8 +172,8 @@ def execute(task: RunTask, data: LoadedData | None = None) -> RunOutcome:
     import torch
 
     from anomalynav import __version__
-    from anomalynav.detector import Detector
     from anomalynav.metrics import evaluate_scores
+    from anomalynav.models.detector import Detector
 
     started = time.time()
     cpu0 = time.process_time()

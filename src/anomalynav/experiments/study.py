@@ -246,7 +246,7 @@ def run_table(data_root: str | Path, *, train: Sequence[str], pos: str, neg: str
         jobs: local worker processes.
         address: Ray cluster address (None: start a local Ray instance).
         epochs, ae_epochs: override the preset's main-stage / autoencoder epochs
-            (``anomalynav.train``); ``epochs`` is also the flow's epochs for nvp-fixed.
+            (``anomalynav.models.train``); ``epochs`` is also the flow's epochs for nvp-fixed.
         train_limit: train on a seeded subsample of this many patches (the same for every
             run of the study; None: all).
         seed: study seed; each run's seed derives from (seed, method, modalities, run).

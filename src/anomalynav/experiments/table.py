@@ -200,7 +200,7 @@ def _col_index(method: str) -> int:
 
 def _stage_epochs(method: str, training: Mapping[str, Any]) -> str:
     """``nvp-pre: 30+30``: the epochs of a method's autoencoder and main stages."""
-    from anomalynav.detector import METHODS
+    from anomalynav.models.detector import METHODS
 
     pre = training.get("pretrain", {}).get("epochs")
     main = training.get("main", {}).get("epochs")
@@ -371,7 +371,7 @@ def render_latex(t: Table1) -> str:
 
 
 def _html_sections(t: Table1) -> list[Any]:
-    from anomalynav.report import Cell, Section, Table
+    from anomalynav.viz.html import Cell, Section, Table
 
     def table(metric: str, paper: bool, color: bool) -> Table:
         cells = getattr(t, metric)
@@ -425,7 +425,7 @@ def _html_sections(t: Table1) -> list[Any]:
 
 def _write_or_render_html(title: str, sections: list[Any], out: Path | None,
                           intro: list[str]) -> str:
-    from anomalynav.report import write_html
+    from anomalynav.viz.html import write_html
 
     if out is not None:
         write_html(out, title, sections, intro=intro)

@@ -92,8 +92,8 @@ def run_timing(*, methods: Sequence[str] | str = DEFAULT_METHODS, modalities: st
     """
     import torch
 
-    from anomalynav.detector import METHODS, Detector
-    from anomalynav.modalities import ModalitySet
+    from anomalynav.data.modalities import ModalitySet
+    from anomalynav.models.detector import METHODS, Detector
 
     if not callable(getattr(Detector, "score_image", None)):
         raise InputError("timing needs Detector.score_image (dense scoring of a full frame), "

@@ -6,7 +6,7 @@
 the footholds (PointStamped topics, or foot frames in TF plus contact topics). It pairs
 colour and depth by header stamp, looks up ``T_odom_camera`` at each colour stamp
 (interpolated: linear translation, slerp rotation), and writes the sortie with
-``SortieWriter``. Message decoding is ``anomalynav.data.rosbag``'s; this module sees arrays.
+``SortieWriter``. Message decoding is ``anomalynav.ros.rosbag``'s; this module sees arrays.
 
 Two passes over the bag: the first reads stamps, poses, calibration and footholds (images
 are deserialised, which is a zero-copy view, but not decoded); the second decodes and
@@ -34,10 +34,10 @@ from tqdm import tqdm
 
 from anomalynav import camera
 from anomalynav.atomic import check_replaceable
-from anomalynav.data import rosbag
 from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import SortieWriter, camera_matrix
 from anomalynav.errors import InputError
+from anomalynav.ros import rosbag
 
 NS = 1_000_000_000
 #: Largest topics YAML read (bytes); a real one is a few kilobytes.

@@ -1,6 +1,6 @@
 """From dense score maps to a 2D traversability grid: projection, fusion, map files.
 
-Pipeline (``build_map``): every frame is scored densely (``anomalynav.dense``); each pixel
+Pipeline (``build_map``): every frame is scored densely (``anomalynav.pipeline.infer``); each pixel
 with a finite score and a depth in ``[min_range_m, max_range_m]`` is back-projected with
 the sortie's K and the frame's ``T_world_camera`` into the world frame (z up); its (x, y)
 falls into a square cell of side ``resolution``; the score becomes a probability of being
@@ -45,12 +45,12 @@ from anomalynav.camera import ray_axes
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError, naming
 from anomalynav.jsonfile import finite_number, read_json_object
-from anomalynav.navmap import OccupancyGrid, write_nav2_map
+from anomalynav.ros.nav2 import OccupancyGrid, write_nav2_map
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import WorldTruth
-    from anomalynav.detector import Detector
-    from anomalynav.planning import PlannedPath
+    from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.planning import PlannedPath
 
 __all__ = ["FORMAT_NAME", "MAX_CELLS", "FusionParams", "ScoreRamp", "TraversabilityMap",
            "build_map", "check_map_out", "fuse_observations", "load_array", "load_map",
@@ -445,7 +445,7 @@ def build_map(run_dir_or_detector: str | Path | Detector, sortie_path: str | Pat
     Returns:
         The fused ``TraversabilityMap``; ``meta`` records the model, ramp and fusion.
     """
-    from anomalynav.dense import _detector, infer_frames
+    from anomalynav.pipeline.infer import _detector, infer_frames
 
     run = Path(run_dir_or_detector) if isinstance(run_dir_or_detector, str | Path) else None
     det = _detector(run_dir_or_detector)

@@ -12,7 +12,7 @@ new ROS1 ``.bag``, ROS2 sqlite3 bag or MCAP with:
 
 Use the frames and stamps of the input log (the sortie keeps both), so the results line up
 with the log when both are played. ``export_folders`` (``anomalynav export``) does that for
-an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.data.rosbag``'s.
+an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.ros.rosbag``'s.
 """
 
 from __future__ import annotations
@@ -27,11 +27,11 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import check_apart
-from anomalynav.data import rosbag
-from anomalynav.data.rosbag import BagFormat, BagWriter
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import read_json_object
 from anomalynav.pngfile import read_png
+from anomalynav.ros import rosbag
+from anomalynav.ros.rosbag import BagFormat, BagWriter
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import Sortie
@@ -70,7 +70,7 @@ class GridResult:
 
 def as_grid(grid: Any, stamp_ns: int | None = None) -> GridResult:
     """A GridResult from a GridResult, a dict or any object with its fields (e.g.
-    ``anomalynav.mapping.TraversabilityMap``); checks shapes and values.
+    ``anomalynav.pipeline.mapping.TraversabilityMap``); checks shapes and values.
 
     The stamp is the grid's ``stamp_ns``, else its ``stamp`` (float seconds), else
     ``stamp_ns``; ``frame_id`` defaults to ``"odom"`` only if the object has none.
@@ -286,7 +286,7 @@ def export_folders(inputs: Sequence[str | Path], out: str | Path, *,
         A summary: output, format, sortie, frames, overlays written, whether a map was.
     """
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.mapping import load_array, load_map
+    from anomalynav.pipeline.mapping import load_array, load_map
 
     if not inputs:
         raise InputError("nothing to export: give an infer output and/or a map folder")

@@ -85,9 +85,9 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
              ) -> Path:
     """Run the whole demo into ``out``; returns the path of ``report.html``."""
     from anomalynav.data.anna import load_anna
-    from anomalynav.detector import Detector
-    from anomalynav.extract import extract_sortie
     from anomalynav.metrics import evaluate_scores
+    from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.extract import extract_sortie
     from anomalynav.sim import contact_sheet, simulate_sortie
 
     out = Path(out)
@@ -157,7 +157,7 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
                "route_map": {k: v for k, v in route_map.items() if k != "figure"}}
     with atomic_file(out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
-    from anomalynav.demo_report import map_section, write_demo_report
+    from anomalynav.apps.demo_report import map_section, write_demo_report
 
     report = write_demo_report(out / "report.html", results=results, scores=scores,
                                test_sets=test_sets, sheets=sheets, timings=timer.seconds,
@@ -182,8 +182,13 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
     """
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.mapping import build_map, map_figure, save_map
-    from anomalynav.planning import hazard_cells_crossed, plan, save_plan, truth_shortest_path
+    from anomalynav.pipeline.mapping import build_map, map_figure, save_map
+    from anomalynav.pipeline.planning import (
+        hazard_cells_crossed,
+        plan,
+        save_plan,
+        truth_shortest_path,
+    )
 
     sortie = read_sortie(sortie_dir)
     tmap = build_map(run, sortie, progress=progress)

@@ -27,13 +27,13 @@ import torch
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json
 from anomalynav.metrics import evaluate_scores
-from anomalynav.modalities import ModalitySet
 from anomalynav.models import AnomalyModel, AutoEncoder, Decoder, Head, per_sample
-from anomalynav.train import (
+from anomalynav.models.train import (
     Schedule,
     TrainLog,
     TrainSettings,
@@ -128,7 +128,7 @@ class Detector:
         method: one of ``METHODS``: ae, svdd-soft, svdd-hard, svdd-soft-pre,
             svdd-hard-pre, nvp, nvp-pre, nvp-fixed.
         modalities: e.g. ``"RGB+G+N"``; training and scoring data must have exactly these.
-        preset: ``"fast"`` (default, CPU-friendly) or ``"paper"`` (see anomalynav.train).
+        preset: ``"fast"`` (default, CPU-friendly) or ``"paper"`` (see anomalynav.models.train).
         epochs, ae_epochs, batch_size, lr: override the preset. ``epochs``: the main stage
             (for ``nvp-fixed`` the flow on cached features); ``ae_epochs``: the autoencoder
             stage, i.e. the pretraining of ``-pre`` / ``nvp-fixed`` and the whole of ``ae``.
@@ -348,22 +348,22 @@ class Detector:
         The networks are fully convolutional: one pass gives a score per 32x32 receptive
         field at a stride of 4 px (output stride 4), identical to ``score`` of the patch
         cut at that centre. Cell (i, j) is placed at pixel (u, v) = (4j + 16, 4i + 16), the
-        centre pixel of its patch as ``anomalynav.extract.cut_patches`` cuts patches, and
-        the cells are upsampled bilinearly to pixels (``anomalynav.dense``). Pixels without
+        centre pixel of its patch as ``anomalynav.pipeline.extract.cut_patches`` cuts patches, and
+        the cells are upsampled bilinearly to pixels (``anomalynav.pipeline.infer``). Pixels without
         a full 32x32 patch around them (the image border: 16 px top/left, 15 px bottom/
         right, up to 3 px more if H or W is not a multiple of 4) are NaN = unknown, and so
         are the pixels where ``valid`` is False (pass the depth mask: invalid depth is
         unknown, never traversable). Runs under ``torch.inference_mode``, channels-last, on
-        the fast dense paths of ``anomalynav.dense.score_cells``.
+        the fast dense paths of ``anomalynav.pipeline.infer.score_cells``.
 
         Args:
             stack: (C, H, W) float32 frame stack with this model's modalities
-                (``anomalynav.modalities.frame_stack``), finite, H and W >= 32.
+                (``anomalynav.data.modalities.frame_stack``), finite, H and W >= 32.
             valid: optional (H, W) bool mask; False pixels become NaN.
         Returns:
             (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
         """
-        from anomalynav.dense import cells_to_pixels, score_cells
+        from anomalynav.pipeline.infer import cells_to_pixels, score_cells
 
         self._check_fitted()
         ms: ModalitySet = self.modalities_
@@ -396,7 +396,7 @@ class Detector:
             "method": self.method_.name, "method_title": self.method_.title,
             "modalities": str(ms), "n_channels": ms.n_channels,
             "channel_names": list(ms.channel_names),
-            "scaling": "anomalynav.modalities.stack (ANNA loader): RGB/255, D/10 m, "
+            "scaling": "anomalynav.data.modalities.stack (ANNA loader): RGB/255, D/10 m, "
                        "G=[horz, vert]/10 m (0 outside [0, 1] / above 1), N=[horz, vert]",
             "architecture": model.architecture,
             "score": {"ae": "mean squared reconstruction error",
@@ -569,7 +569,7 @@ def _checked_threshold(threshold: Any) -> tuple[float, dict[str, Any]]:
 
 
 #: Quantiles of the held-out scores recorded in ``threshold_info_`` (their spread sets the
-#: probability ramp of anomalynav.mapping).
+#: probability ramp of anomalynav.pipeline.mapping).
 SCORE_QUANTILES = (0.05, 0.25, 0.5, 0.75, 0.95, 0.99)
 
 

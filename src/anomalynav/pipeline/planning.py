@@ -32,7 +32,7 @@ from anomalynav.jsonfile import read_json_object
 
 if TYPE_CHECKING:
     from anomalynav.data.sortie import WorldTruth
-    from anomalynav.mapping import TraversabilityMap
+    from anomalynav.pipeline.mapping import TraversabilityMap
 
 __all__ = ["PlannedPath", "check_inflation", "cost_grid", "hazard_cells_crossed", "inflate",
            "plan", "save_plan", "truth_shortest_path"]
@@ -277,7 +277,7 @@ def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *
     ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
     Returns ``out_dir``.
     """
-    from anomalynav.mapping import map_figure
+    from anomalynav.pipeline.mapping import map_figure
 
     out = Path(out_dir)
     _check_plan_out(out)

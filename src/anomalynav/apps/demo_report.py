@@ -9,7 +9,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from anomalynav.report import (
+from anomalynav.viz.html import (
     Cell,
     Figure,
     Section,
@@ -21,8 +21,8 @@ from anomalynav.report import (
 )
 
 if TYPE_CHECKING:
+    from anomalynav.apps.demo import DemoConfig
     from anomalynav.data.patchset import PatchSet
-    from anomalynav.demo import DemoConfig
 
 
 def _results_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[str]) -> Table:

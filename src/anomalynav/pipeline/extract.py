@@ -1,7 +1,7 @@
 """Patch extraction: from a sortie to ANNA-layout positive (and negative) 32x32 patches.
 
 ``extract_sortie`` is the ``anomalynav extract`` stage (paper Sec. III-A). Positives come for
-free from the footholds (``anomalynav.labels`` decides which frames see which foothold);
+free from the footholds (``anomalynav.pipeline.footholds`` decides which frames see which foothold);
 negatives, for test sorties, come from the ground-truth label images or from a person's
 label file. The output folder::
 
@@ -34,6 +34,7 @@ from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.anna import write_anna
+from anomalynav.data.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.data.sortie import (
     HAZARD_NAMES,
@@ -45,7 +46,7 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import read_json
-from anomalynav.labels import (
+from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
     VISIBLE,
@@ -56,7 +57,6 @@ from anomalynav.labels import (
     view_priority,
     visibility,
 )
-from anomalynav.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 
 __all__ = ["FORMAT_NAME", "MAX_LABEL_ENTRIES", "LabelEntries", "cut_patches", "extract_sortie",
            "read_label_file"]
@@ -482,7 +482,8 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
     with the sortie's K and ``R_oc = T_world_camera[:3, :3]``); (2) every foothold projected
     into the frames taken up to ``horizon_m`` of travel before its touchdown, kept if in
     front of the camera (z > 0.3 m), with the patch inside the image and visible by the
-    occlusion test (``anomalynav.labels``), at most ``max_views`` views per foothold; (3)
+    occlusion test (``anomalynav.pipeline.footholds``), at most ``max_views`` views per
+    foothold; (3)
     those patches (raw rgb, depth, points, normals; centre at the rounded projected pixel)
     written to ``out/pos/``; (4) negatives to ``out/neg/``. Positives and negatives are then
     balanced (the larger side subsampled to the smaller, seeded) and each capped at ``limit``.

@@ -5,7 +5,7 @@ padding, so an H x W frame gives an h x w grid of cells, ``h = feature_map_size(
 H/4 - 7), one per 32x32 receptive field at a stride of 4 pixels: cell (i, j) sees rows
 ``4i .. 4i + 31`` and columns ``4j .. 4j + 31``. Its value is exactly the score of the 32x32
 patch cut there, and it is placed at the pixel ``(u, v) = (4j + 16, 4i + 16)``, the centre
-pixel of that patch under the convention of ``anomalynav.extract.cut_patches`` (a patch cut
+pixel of that patch under the convention of ``anomalynav.pipeline.extract.cut_patches`` (a patch cut
 "at centre (u, v)" spans ``v - 16 .. v + 15``), so a dense value equals the patch score at
 the same centre, as the training patches were cut. The cell grid is upsampled to pixels by
 bilinear interpolation between cell centres (``cells_to_pixels``). Pixels without a full
@@ -44,6 +44,7 @@ import torch
 import torch.nn.functional as F
 
 from anomalynav.atomic import atomic_dir, check_replaceable
+from anomalynav.data.modalities import frame_stack
 from anomalynav.data.sortie import (
     HAZARD_NAMES,
     LABEL_TRAVERSABLE,
@@ -55,12 +56,11 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
-from anomalynav.modalities import frame_stack
 from anomalynav.models import AnomalyModel
 from anomalynav.models.encoder import PATCH, STRIDE, feature_map_size
 
 if TYPE_CHECKING:
-    from anomalynav.detector import Detector
+    from anomalynav.models.detector import Detector
 
 __all__ = ["CENTRE_OFFSET", "FORMAT_NAME", "PATCH", "STRIDE", "PixelEvaluation",
            "cell_centres", "cells_to_pixels", "evaluate_pixels", "infer_frames",
@@ -493,7 +493,7 @@ def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie
 # --------------------------------------------------------------------------------------------
 
 def _detector(det: Detector | str | Path) -> Detector:
-    from anomalynav.detector import Detector
+    from anomalynav.models.detector import Detector
 
     return det if isinstance(det, Detector) else Detector.load(det)
 

@@ -15,7 +15,7 @@ from typing import Annotated
 
 import typer
 
-from anomalynav.cli_study import study_app
+from anomalynav.apps.study_cli import study_app
 from anomalynav.errors import InputError, Terminated, naming
 
 app = typer.Typer(
@@ -74,7 +74,7 @@ def train(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
-    from anomalynav.modalities import ModalitySet
+    from anomalynav.data.modalities import ModalitySet
 
     _choice(method, METHODS, "method")
     _choice(preset, PRESETS, "preset")
@@ -82,7 +82,7 @@ def train(
     ms = ModalitySet.parse(modalities)
     from anomalynav.atomic import atomic_dir, check_apart, check_replaceable
     from anomalynav.data.anna import load_anna
-    from anomalynav.detector import FORMAT, MODEL_JSON, Detector
+    from anomalynav.models.detector import FORMAT, MODEL_JSON, Detector
 
     _existing_dir(data_root, "data root")
     if (monitor_pos is None) != (monitor_neg is None):
@@ -122,8 +122,8 @@ def evaluate(
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
-    from anomalynav.detector import Detector
     from anomalynav.metrics import evaluate_scores, plot_roc
+    from anomalynav.models.detector import Detector
 
     _existing_dir(run_dir, "run")
     _existing_dir(data_root, "data root")
@@ -226,7 +226,7 @@ def extract(
     _existing_dir(sortie, "sortie")
     if limit is not None and limit < 1:
         raise InputError(f"--limit must be at least 1, got {limit}")
-    from anomalynav.extract import extract_sortie
+    from anomalynav.pipeline.extract import extract_sortie
 
     summary = extract_sortie(sortie, out, negatives=negatives, limit=limit, horizon_m=horizon,
                              window=window, seed=seed, progress=progress, max_views=max_views)
@@ -249,7 +249,7 @@ def ingest(
     """Turn a robot's bag into a sortie: paired colour+depth, poses from TF, footholds."""
     if every < 1:
         raise InputError(f"--every must be at least 1, got {every}")
-    from anomalynav.ingest import ingest_bag
+    from anomalynav.ros.ingest import ingest_bag
 
     summary = ingest_bag(bag, config, out, every=every, max_frames=max_frames,
                          progress=progress)
@@ -283,8 +283,8 @@ def infer(
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
     _existing_dir(run_dir, "run")
     _existing_dir(sortie, "sortie")
-    from anomalynav.dense import evaluate_pixels, infer_sortie
-    from anomalynav.detector import Detector
+    from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.infer import evaluate_pixels, infer_sortie
 
     det = Detector.load(run_dir)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
@@ -309,7 +309,7 @@ def map_(
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
     _existing_dir(run_dir, "run")
     _existing_dir(sortie, "sortie")
-    from anomalynav.mapping import build_map, check_map_out, save_map
+    from anomalynav.pipeline.mapping import build_map, check_map_out, save_map
 
     check_map_out(out, sortie)  # before the slow part
     with naming(sortie):  # --resolution, --every: what they make of this sortie
@@ -332,9 +332,9 @@ def plan(
                        ] = 0.0,
 ) -> None:
     """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
-    from anomalynav.mapping import load_map
-    from anomalynav.planning import plan as plan_path
-    from anomalynav.planning import save_plan
+    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.pipeline.planning import plan as plan_path
+    from anomalynav.pipeline.planning import save_plan
 
     tmap = load_map(map_dir)
     with naming(map_dir):  # options, start, goal, "no path": all about this map
@@ -362,8 +362,8 @@ def export(
 ) -> None:
     """Results back to a bag: score masks and overlays (Image), the map (OccupancyGrid,
     GridMap), with the input log's frames and stamps, for RViz, Foxglove and nav2."""
-    from anomalynav.data.rosbag import BAG_FORMATS
-    from anomalynav.export import export_folders
+    from anomalynav.ros.export import export_folders
+    from anomalynav.ros.rosbag import BAG_FORMATS
 
     with naming(to):  # --format and the like: about the bag to write
         fmt = None if bag_format is None else _choice(bag_format, BAG_FORMATS, "--format")
@@ -382,7 +382,7 @@ def demo(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Simulate, extract, train three models, evaluate on five conditions, write a report."""
-    from anomalynav.demo import DemoConfig, run_demo
+    from anomalynav.apps.demo import DemoConfig, run_demo
 
     run_demo(out, DemoConfig(seed=seed), progress=progress)
 
