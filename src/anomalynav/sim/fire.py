@@ -11,7 +11,7 @@ import math
 
 from numba import njit
 
-from anomalynav.sim.raycast import _slab, ray_direction
+from anomalynav.sim.raycast import clip_to_slab, ray_direction
 
 FLAME_HEIGHT = 1.8  #: metres, for a pit of radius 1 m
 SMOKE_TOP = 9.0  #: metres above the pit where the plume has thinned out
@@ -88,7 +88,7 @@ def fire_volumes(origin, R, xs, ys, depth, fires, wind, tex, time,
                 cx, cy, r, z0 = fires[k, 0], fires[k, 1], fires[k, 2], fires[k, 3]
                 hf = FLAME_HEIGHT * (0.7 + 0.3 * r)
                 t0, t1 = _cylinder(px, py, dx, dy, cx, cy, r)
-                t0, t1 = _slab(pz, dz, z0, z0 + hf, max(t0, 0.05), min(t1, surface))
+                t0, t1 = clip_to_slab(pz, dz, z0, z0 + hf, max(t0, 0.05), min(t1, surface))
                 if t0 < t1:
                     dt = (t1 - t0) / _SAMPLES
                     for s in range(_SAMPLES):
@@ -118,7 +118,7 @@ def fire_volumes(origin, R, xs, ys, depth, fires, wind, tex, time,
                     rise = max(0.5 * (z_lo + z_hi) - z0 - 0.8, 0.0)
                     br = 2.2 * (0.4 * r + 0.35 * (z_hi - z0)) + wl * _SLAB
                     t0, t1 = _cylinder(px, py, dx, dy, cx + wx * rise, cy + wy * rise, br)
-                    t0, t1 = _slab(pz, dz, z_lo, z_hi, max(t0, 0.05), min(t1, surface))
+                    t0, t1 = clip_to_slab(pz, dz, z_lo, z_hi, max(t0, 0.05), min(t1, surface))
                     if t0 >= t1:
                         continue
                     dt = (t1 - t0) / _SMOKE_SAMPLES

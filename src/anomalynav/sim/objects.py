@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 
 from anomalynav.data.sortie import Hazard
+from anomalynav.sim.canvas import Canvas
 from anomalynav.sim.materials import Mat
-from anomalynav.sim.world import Canvas
 
 
 def footprint(kind: str, rng: np.random.Generator) -> dict[str, float]:

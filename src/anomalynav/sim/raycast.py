@@ -74,7 +74,7 @@ def _patch_root(h, i, j, px, py, pz, dx, dy, dz, ta, tb, ox, oy, res):
 
 
 @njit(cache=True)
-def _slab(o, d, lo, hi, t0, t1):
+def clip_to_slab(o, d, lo, hi, t0, t1):
     """Clip the ray interval [t0, t1] to lo <= o + t d <= hi (empty: t0 >= t1)."""
     if d == 0.0:
         if o < lo or o > hi:
@@ -94,8 +94,8 @@ def _cast(h, cmax, bmax, zmax, ox, oy, res, px, py, pz, dx, dy, dz, t0, t1):
     nby, nbx = bmax.shape
     size = res * BLOCK
     # clip to the grid's xy extent and to below the highest cell
-    t0, t1 = _slab(px, dx, ox, ox + ncx * res, t0, t1)
-    t0, t1 = _slab(py, dy, oy, oy + ncy * res, t0, t1)
+    t0, t1 = clip_to_slab(px, dx, ox, ox + ncx * res, t0, t1)
+    t0, t1 = clip_to_slab(py, dy, oy, oy + ncy * res, t0, t1)
     if dz > 0.0:
         t1 = min(t1, (zmax - pz) / dz)
     elif dz < 0.0:

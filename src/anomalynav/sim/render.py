@@ -16,12 +16,12 @@ import numpy as np
 from anomalynav import camera
 from anomalynav.data.sortie import Hazard, WorldTruth, label_from_hazard
 from anomalynav.sim import fire, raycast
+from anomalynav.sim.canvas import World
 from anomalynav.sim.conditions import Condition
 from anomalynav.sim.materials import Mat, texture_bank
 from anomalynav.sim.noise import periodic_noise
 from anomalynav.sim.sensor import CameraModel, DepthCues, ideal_depth, measure_depth, rgb_sensor
 from anomalynav.sim.shading import GBuffer, shade, tonemap
-from anomalynav.sim.world import World
 
 T_MAX = 80.0  #: metres of z-depth beyond which rays see the sky
 FLAME_RADIANCE = 2.0

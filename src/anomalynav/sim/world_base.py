@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from anomalynav.data.sortie import Hazard
+from anomalynav.sim.canvas import Canvas, World
 from anomalynav.sim.materials import Mat
 from anomalynav.sim.objects import footprint, place
-from anomalynav.sim.world import Canvas, World
 
 SIZE = (36.0, 28.0)
 PARK, FOREST, FARM = 0, 1, 2

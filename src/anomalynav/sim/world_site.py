@@ -10,9 +10,9 @@ from __future__ import annotations
 import numpy as np
 
 from anomalynav.data.sortie import Hazard
+from anomalynav.sim.canvas import CLEARANCE, Canvas, World
 from anomalynav.sim.materials import Mat
 from anomalynav.sim.objects import footprint, place
-from anomalynav.sim.world import CLEARANCE, Canvas, World
 
 SIZE = (40.0, 32.0)
 ROUTE = np.array([(4.5, 6.0), (12.0, 6.5), (19.0, 9.0), (27.0, 7.0), (33.0, 10.5),
