@@ -141,24 +141,18 @@ def _odometry_error(track: _Track, amount: float, rng: np.random.Generator
     return s, err, np.column_stack([est - rotated, z])
 
 
-def walk(truth: WorldTruth, route: np.ndarray, robot: Robot, frames: int,
-         rng: np.random.Generator, drift: float = 0.0) -> Walk:
-    """Walk the route once: N evenly timed camera poses and all touchdowns.
+def _body_at(track: _Track, robot: Robot, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(K, 2) body positions (world m) and (K,) headings (rad) at times t (s)."""
+    return track.at(np.asarray(t, dtype=np.float64) * robot.speed)
 
-    The sortie's rng sets a small lateral offset from the route (<= 0.15 m) and the gait
-    phase; the route itself belongs to the world.
+
+def _touchdowns(track: _Track, robot: Robot, duration: float
+                ) -> tuple[np.ndarray, list[str], np.ndarray]:
+    """Trot touchdowns: diagonal pairs every half period, each under its hip at mid-stance.
+
+    Returns (M,) stamps (s), M foot names and (M, 2) float64 world xy (m).
     """
-    n_route = len(route)
-    lat_amp, lat_wave, lat_phase = rng.uniform(0, 0.15), rng.uniform(6, 14), rng.uniform(0, 6.3)
-    s_route = np.arange(n_route) * np.linalg.norm(route[1] - route[0])
-    track = _Track(route, lat_amp * np.sin(2 * np.pi * s_route / lat_wave + lat_phase))
-    duration = track.length / robot.speed
     period = robot.gait_period
-
-    def body(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return track.at(np.asarray(t, dtype=np.float64) * robot.speed)
-
-    # footholds: diagonal pairs touch down every half period
     stamps, feet, xyz = [], [], []
     n_cycles = int(np.ceil(duration / period)) + 1
     for k in range(n_cycles):
@@ -166,7 +160,8 @@ def walk(truth: WorldTruth, route: np.ndarray, robot: Robot, frames: int,
             t_td = (k + 0.5 * half) * period
             if t_td > duration:
                 continue
-            xy, yaw = body(np.array([min(t_td + robot.duty * period / 2, duration)]))
+            xy, yaw = _body_at(track, robot,
+                               np.array([min(t_td + robot.duty * period / 2, duration)]))
             for f in pair:
                 c, s = np.cos(yaw[0]), np.sin(yaw[0])
                 p = xy[0] + np.array([c * HIPS[f, 0] - s * HIPS[f, 1],
@@ -174,15 +169,19 @@ def walk(truth: WorldTruth, route: np.ndarray, robot: Robot, frames: int,
                 stamps.append(t_td)
                 feet.append(FEET[f])
                 xyz.append((p[0], p[1]))
-    foot_xy = np.array(xyz)
-    foot_true = np.column_stack([foot_xy, truth.height_at(foot_xy)])
-    foot_stamps = np.array(stamps)
+    return np.array(stamps), feet, np.array(xyz)
 
-    # camera poses at evenly spaced frame times
-    frame_stamps = (np.arange(frames) + 0.5) * duration / max(frames, 1)
-    xy, yaw = body(frame_stamps)
+
+def _camera_poses(truth: WorldTruth, track: _Track, robot: Robot, frame_stamps: np.ndarray,
+                  phase: float) -> np.ndarray:
+    """(N, 4, 4) float64 true optical-frame camera poses at (N,) frame times (s).
+
+    The body rests on the ground under its four hips (pitch and roll from their heights) and
+    sways with the gait, whose phase (rad) is ``phase``.
+    """
+    frames = len(frame_stamps)
+    xy, yaw = _body_at(track, robot, frame_stamps)
     poses = np.zeros((frames, 4, 4))
-    phase = rng.uniform(0, 2 * np.pi)
     mount = np.eye(4)
     mount[:3, :3] = _rot_y(np.radians(robot.pitch_deg)) @ R_LINK_OPTICAL
     mount[:3, 3] = robot.mount
@@ -192,36 +191,75 @@ def walk(truth: WorldTruth, route: np.ndarray, robot: Robot, frames: int,
         fh = truth.height_at(feet_xy)
         pitch = np.arctan2((fh[2] + fh[3]) - (fh[0] + fh[1]), 2 * (HIPS[0, 0] - HIPS[2, 0]))
         roll = np.arctan2((fh[0] + fh[2]) - (fh[1] + fh[3]), 2 * (HIPS[0, 1] - HIPS[1, 1]))
-        gait = 2 * np.pi * frame_stamps[n] / period + phase
+        gait = 2 * np.pi * frame_stamps[n] / robot.gait_period + phase
         T_wb = np.eye(4)
         T_wb[:3, :3] = (_rot_z(yaw[n]) @ _rot_y(pitch + np.radians(0.6) * np.sin(2 * gait))
                         @ _rot_x(roll + np.radians(1.2) * np.sin(gait)))
         T_wb[:3, 3] = (xy[n, 0], xy[n, 1],
                        fh.mean() + robot.body_height + 0.012 * np.cos(2 * gait))
         poses[n] = T_wb @ mount
+    return poses
 
-    # drift: the same odometry error moves the camera and the footholds
-    foot_est = foot_true.copy()
-    true_poses = poses.copy()
-    if drift > 0.0:
-        s_err, yaw_err, t_err = _odometry_error(track, drift, rng)
 
-        def error_at(t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            s_t = np.clip(t * robot.speed, 0.0, track.length)
-            return (np.interp(s_t, s_err, yaw_err),
-                    np.stack([np.interp(s_t, s_err, t_err[:, k]) for k in range(3)], axis=1))
+class _Drift:
+    """A drifting odometry's error as a function of time: yaw (rad) and translation (m)."""
 
-        e_yaw, e_t = error_at(frame_stamps)
-        for n in range(frames):
+    def __init__(self, track: _Track, robot: Robot, amount: float,
+                 rng: np.random.Generator) -> None:
+        self.s, self.yaw, self.t = _odometry_error(track, amount, rng)
+        self.speed = robot.speed
+        self.length = track.length
+
+    def at(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(K,) yaw errors and (K, 3) translation errors at (K,) times t (s)."""
+        s_t = np.clip(t * self.speed, 0.0, self.length)
+        return (np.interp(s_t, self.s, self.yaw),
+                np.stack([np.interp(s_t, self.s, self.t[:, k]) for k in range(3)], axis=1))
+
+    def poses(self, stamps: np.ndarray, poses: np.ndarray) -> np.ndarray:
+        """(N, 4, 4) poses as the odometry reports the true (N, 4, 4) ``poses`` at stamps."""
+        e_yaw, e_t = self.at(stamps)
+        out = np.empty_like(poses)
+        for n in range(len(poses)):
             D = np.eye(4)
             D[:3, :3] = _rot_z(e_yaw[n])
             D[:3, 3] = e_t[n]
-            poses[n] = D @ poses[n]
-        e_yaw, e_t = error_at(foot_stamps)
+            out[n] = D @ poses[n]
+        return out
+
+    def points(self, stamps: np.ndarray, xyz: np.ndarray) -> np.ndarray:
+        """(M, 3) world points as the odometry reports the true (M, 3) ``xyz`` at stamps."""
+        e_yaw, e_t = self.at(stamps)
         ce, se = np.cos(e_yaw), np.sin(e_yaw)
-        foot_est[:, 0] = ce * foot_true[:, 0] - se * foot_true[:, 1] + e_t[:, 0]
-        foot_est[:, 1] = se * foot_true[:, 0] + ce * foot_true[:, 1] + e_t[:, 1]
-        foot_est[:, 2] = foot_true[:, 2] + e_t[:, 2]
+        out = xyz.copy()
+        out[:, 0] = ce * xyz[:, 0] - se * xyz[:, 1] + e_t[:, 0]
+        out[:, 1] = se * xyz[:, 0] + ce * xyz[:, 1] + e_t[:, 1]
+        out[:, 2] = xyz[:, 2] + e_t[:, 2]
+        return out
+
+
+def walk(truth: WorldTruth, route: np.ndarray, robot: Robot, frames: int,
+         rng: np.random.Generator, drift: float = 0.0) -> Walk:
+    """Walk the route once: N evenly timed camera poses and all touchdowns.
+
+    The sortie's rng sets a small lateral offset from the route (<= 0.15 m) and the gait
+    phase; the route itself belongs to the world. With ``drift`` > 0 the same odometry error
+    moves the reported camera poses and footholds.
+    """
+    n_route = len(route)
+    lat_amp, lat_wave, lat_phase = rng.uniform(0, 0.15), rng.uniform(6, 14), rng.uniform(0, 6.3)
+    s_route = np.arange(n_route) * np.linalg.norm(route[1] - route[0])
+    track = _Track(route, lat_amp * np.sin(2 * np.pi * s_route / lat_wave + lat_phase))
+    duration = track.length / robot.speed
+    foot_stamps, feet, foot_xy = _touchdowns(track, robot, duration)
+    foot_true = np.column_stack([foot_xy, truth.height_at(foot_xy)])
+    frame_stamps = (np.arange(frames) + 0.5) * duration / max(frames, 1)
+    true_poses = _camera_poses(truth, track, robot, frame_stamps, rng.uniform(0, 2 * np.pi))
+    poses, foot_est = true_poses.copy(), foot_true.copy()
+    if drift > 0.0:
+        odometry = _Drift(track, robot, drift, rng)
+        poses = odometry.poses(frame_stamps, true_poses)
+        foot_est = odometry.points(foot_stamps, foot_true)
     return Walk(duration=duration, frame_stamps=frame_stamps, T_world_camera=poses,
                 true_T_world_camera=true_poses, foot_stamps=foot_stamps, feet=np.array(feet),
                 foot_xyz=foot_est, true_foot_xyz=foot_true)
