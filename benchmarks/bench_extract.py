@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from anomalynav.pipeline.extract import extract_sortie
+from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 
 
 def main() -> None:
@@ -44,8 +44,8 @@ def main() -> None:
                   f"{time.perf_counter() - t0:.1f} s (not counted)")
         negatives = None if args.negatives == "none" else args.negatives
         t0, c0 = time.perf_counter(), time.process_time()
-        summary = extract_sortie(sortie, Path(tmp) / "patches", negatives=negatives,
-                                 limit=args.limit, seed=args.seed, progress=False)
+        settings = ExtractSettings(negatives=negatives, limit=args.limit, seed=args.seed)
+        summary = extract_sortie(sortie, Path(tmp) / "patches", settings, progress=False)
         dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     n = summary["frames"]
     c, v = summary["counts"], summary["views"]

@@ -28,7 +28,7 @@ from anomalynav.data.anna import load_anna
 from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.models.detector import Detector
-from anomalynav.pipeline.extract import extract_sortie
+from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.pipeline.infer import PixelEvaluation, infer_frames
 from anomalynav.pipeline.mapping import build_map, map_figure
 from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
@@ -67,7 +67,7 @@ def main() -> None:
                             seed=args.seed + i, progress=False)
         p = w / "patches" / f"base_{i}"
         if not (p / "summary.json").exists():
-            extract_sortie(s, p, seed=args.seed, progress=False)
+            extract_sortie(s, p, ExtractSettings(seed=args.seed), progress=False)
         bases.append(f"base_{i}/pos")
     site = w / "sorties" / "site_sun"
     if not (site / "sortie.json").exists():

@@ -29,7 +29,7 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
-from anomalynav.pipeline.extract import cut_patches, extract_sortie
+from anomalynav.pipeline.extract import ExtractSettings, cut_patches, extract_sortie
 from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
@@ -227,7 +227,7 @@ def test_cut_patches_centre() -> None:
 
 def test_extract_analytic(analytic: Path, tmp_path: Path) -> None:
     out = tmp_path / "ext"
-    s = extract_sortie(analytic, out, negatives="gt", seed=3, progress=False)
+    s = extract_sortie(analytic, out, ExtractSettings(negatives="gt", seed=3), progress=False)
     assert json.loads((out / "summary.json").read_text()) == s
     sortie = read_sortie(analytic)
     n, n_trav, n_occ = check_positives(analytic, out)
@@ -262,14 +262,16 @@ def test_extract_analytic(analytic: Path, tmp_path: Path) -> None:
 
 def test_extract_limit_deterministic_and_replace(analytic: Path, tmp_path: Path) -> None:
     a, b = tmp_path / "a", tmp_path / "b"
-    sa = extract_sortie(analytic, a, negatives="gt", limit=7, seed=1, progress=False)
+    sa = extract_sortie(analytic, a, ExtractSettings(negatives="gt", limit=7, seed=1),
+                        progress=False)
     assert sa["counts"]["pos"] == sa["counts"]["neg"] == 7
-    extract_sortie(analytic, b, negatives="gt", limit=7, seed=1, progress=False)
+    extract_sortie(analytic, b, ExtractSettings(negatives="gt", limit=7, seed=1), progress=False)
     assert _tree_hash(a) == _tree_hash(b)
-    sc = extract_sortie(analytic, b, negatives="gt", limit=7, seed=2, progress=False)  # replaces
+    sc = extract_sortie(analytic, b, ExtractSettings(negatives="gt", limit=7, seed=2),
+                        progress=False)  # replaces
     assert sc["counts"]["pos"] == 7 and _tree_hash(a) != _tree_hash(b)
     # positives only: capped by limit, no neg folder
-    sp = extract_sortie(analytic, b, limit=5, progress=False)
+    sp = extract_sortie(analytic, b, ExtractSettings(limit=5), progress=False)
     assert sp["counts"] == {"pos": 5, "neg": 0, "pos_by_source": {"foothold": 5},
                             "neg_by_hazard": {}}
     assert not (b / "neg").exists()
@@ -290,7 +292,8 @@ def test_extract_label_file(analytic: Path, tmp_path: Path) -> None:
     entries: list[object] = [[3, 160, 120, 2], {"frame": 5, "u": 100, "v": 200, "label": 2},
                              [4, 50, 60, 1]]
     lab.write_text(json.dumps(entries))
-    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    s = extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
     rows = _rows(tmp_path / "o")
     negs = sorted((int(r["frame"]), int(r["u"]), int(r["v"])) for r in rows if r["class"] == "neg")
     assert negs == [(3, 160, 120), (5, 100, 200)]
@@ -300,7 +303,8 @@ def test_extract_label_file(analytic: Path, tmp_path: Path) -> None:
     entries += [[int(rng.integers(16)), int(rng.integers(16, W - 15)),
                  int(rng.integers(16, H - 15)), 2] for _ in range(200)]
     lab.write_text(json.dumps(entries))
-    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    s = extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
     rows = _rows(tmp_path / "o")
     assert s["counts"]["pos_by_source"]["labels"] == 1
     assert [(r["frame"], r["u"], r["v"]) for r in rows if r["source"] == "labels"
@@ -322,19 +326,20 @@ def test_extract_label_file(analytic: Path, tmp_path: Path) -> None:
         path = tmp_path / f"bad{i}.json"
         path.write_text(text)
         with pytest.raises(InputError, match=msg) as err:
-            extract_sortie(analytic, tmp_path / f"x{i}", negatives=str(path), progress=False)
+            extract_sortie(analytic, tmp_path / f"x{i}", ExtractSettings(negatives=str(path)),
+                           progress=False)
         assert str(path) in str(err.value)
         assert not (tmp_path / f"x{i}").exists()
     with pytest.raises(InputError, match="not found"):
-        extract_sortie(analytic, tmp_path / "y", negatives=str(tmp_path / "nope.json"),
-                       progress=False)
+        extract_sortie(analytic, tmp_path / "y",
+                       ExtractSettings(negatives=str(tmp_path / "nope.json")), progress=False)
 
 
 def test_extract_bad_options(analytic: Path, tmp_path: Path) -> None:
     for kwargs in ({"limit": 0}, {"window": 4}, {"horizon_m": -1.0}, {"seed": -1},
                    {"window": 1_000_001}, {"max_views": 10**30}):
         with pytest.raises(InputError):
-            extract_sortie(analytic, tmp_path / "z", progress=False, **kwargs)
+            extract_sortie(analytic, tmp_path / "z", ExtractSettings(**kwargs), progress=False)
     with pytest.raises(InputError, match="sortie"):
         extract_sortie(tmp_path / "missing", tmp_path / "z", progress=False)
 
@@ -347,7 +352,7 @@ def test_gt_negatives_need_labels(analytic: Path, tmp_path: Path) -> None:
     for p in (copy / "frames").glob("*_label.png"):
         p.unlink()
     with pytest.raises(InputError, match="ground-truth label"):
-        extract_sortie(copy, tmp_path / "o", negatives="gt", progress=False)
+        extract_sortie(copy, tmp_path / "o", ExtractSettings(negatives="gt"), progress=False)
     # positives still work without ground truth (real data)
     s = extract_sortie(copy, tmp_path / "o", progress=False)
     assert s["counts"]["pos"] > 0 and s["ground_truth"] == {}
@@ -361,7 +366,7 @@ def test_checker_catches_a_missing_occlusion_test(analytic: Path, tmp_path: Path
 
     monkeypatch.setattr(ex, "visibility",
                         lambda z, zm, rules: np.where(zm > 0, VISIBLE, NO_DEPTH).astype(np.int8))
-    extract_sortie(analytic, tmp_path / "o", progress=False, max_views=None)
+    extract_sortie(analytic, tmp_path / "o", ExtractSettings(max_views=None), progress=False)
     _n, _trav, n_occ = check_positives(analytic, tmp_path / "o")
     assert n_occ > 0
 
@@ -384,7 +389,7 @@ def sim_sortie(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPath
 
 def test_sim_acceptance(sim_sortie: Path, tmp_path: Path) -> None:
     out = tmp_path / "ext"
-    s = extract_sortie(sim_sortie, out, negatives="gt", seed=0, progress=False)
+    s = extract_sortie(sim_sortie, out, ExtractSettings(negatives="gt", seed=0), progress=False)
     n, n_trav, n_occ = check_positives(sim_sortie, out)
     assert n >= 100
     assert n_trav / n >= 0.95, f"only {n_trav}/{n} positive centres on traversable pixels"
@@ -409,9 +414,9 @@ def test_sim_acceptance(sim_sortie: Path, tmp_path: Path) -> None:
 
 
 def test_sim_limit_and_seed(sim_sortie: Path, tmp_path: Path) -> None:
-    a = extract_sortie(sim_sortie, tmp_path / "a", negatives="gt", limit=50, seed=5,
-                       progress=False)
-    extract_sortie(sim_sortie, tmp_path / "b", negatives="gt", limit=50, seed=5,
+    a = extract_sortie(sim_sortie, tmp_path / "a",
+                       ExtractSettings(negatives="gt", limit=50, seed=5), progress=False)
+    extract_sortie(sim_sortie, tmp_path / "b", ExtractSettings(negatives="gt", limit=50, seed=5),
                    progress=False)
     assert a["counts"]["pos"] == a["counts"]["neg"] == 50
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
@@ -452,7 +457,8 @@ def test_empty_extraction_is_an_error(analytic: Path, tmp_path: Path, edit: obje
     edit(root)  # type: ignore[operator]
     for negatives in (None, "gt"):
         with pytest.raises(InputError, match=needle) as err:
-            extract_sortie(root, tmp_path / "o", negatives=negatives, progress=False)
+            extract_sortie(root, tmp_path / "o", ExtractSettings(negatives=negatives),
+                           progress=False)
         assert err.value.path == root and "\n" not in str(err.value)
         assert not (tmp_path / "o").exists()
 
@@ -474,7 +480,7 @@ def test_gt_negatives_need_an_untraversable_pixel(analytic: Path, tmp_path: Path
     for p in (root / "frames").glob("*_label.png"):
         cv2.imwrite(str(p), np.ones((H, W), np.uint8))
     with pytest.raises(InputError, match="no frame has a pixel labelled untraversable"):
-        extract_sortie(root, tmp_path / "o", negatives="gt", progress=False)
+        extract_sortie(root, tmp_path / "o", ExtractSettings(negatives="gt"), progress=False)
     assert not (tmp_path / "o").exists()
 
 
@@ -483,7 +489,7 @@ def test_gt_label_values_are_checked(analytic: Path, tmp_path: Path) -> None:
     path = root / "frames" / "000004_label.png"
     cv2.imwrite(str(path), np.full((H, W), 3, np.uint8))
     with pytest.raises(InputError, match="label image holds the value 3") as err:
-        extract_sortie(root, tmp_path / "o", negatives="gt", progress=False)
+        extract_sortie(root, tmp_path / "o", ExtractSettings(negatives="gt"), progress=False)
     assert err.value.path == path
 
 
@@ -496,7 +502,8 @@ def test_label_file_duplicates_are_dropped(analytic: Path, tmp_path: Path,
     lab.write_text(json.dumps([[3, 160, 120, 2]] * 50 + [[5, 100, 200, 2], [4, 50, 60, 1],
                                                           {"frame": 4, "u": 50, "v": 60,
                                                            "label": 1}]))
-    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+    s = extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
     negs = [(r["frame"], r["u"], r["v"]) for r in _rows(tmp_path / "o") if r["class"] == "neg"]
     assert sorted(negs) == [("3", "160", "120"), ("5", "100", "200")]
     assert s["label_file"] == {"entries": 3, "duplicates_dropped": 50}
@@ -512,7 +519,8 @@ def test_label_file_conflicting_labels(analytic: Path, tmp_path: Path) -> None:
                                [3, 160, 120, 1]]))
     with pytest.raises(InputError, match=r"entry 3: frame 3 pixel \(u=160, v=120\) is labelled "
                                          r"1 here but 2 in entry 1") as err:
-        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+        extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
     assert err.value.path == lab
 
 
@@ -531,20 +539,22 @@ def test_hostile_label_files(analytic: Path, tmp_path: Path, text: str, needle: 
     lab = tmp_path / "labels.json"
     lab.write_text(text)
     with pytest.raises(InputError, match=needle) as err:
-        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+        extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
     assert err.value.path == lab and "\n" not in str(err.value)
     assert not (tmp_path / "o").exists()
 
 
 def test_label_file_entry_count_is_bounded(analytic: Path, tmp_path: Path,
                                            monkeypatch: pytest.MonkeyPatch) -> None:
-    import anomalynav.pipeline.extract as ex
+    import anomalynav.pipeline.labelfile as labelfile
 
-    monkeypatch.setattr(ex, "MAX_LABEL_ENTRIES", 10)
+    monkeypatch.setattr(labelfile, "MAX_LABEL_ENTRIES", 10)
     lab = tmp_path / "labels.json"
     lab.write_text(json.dumps([[3, 20 + k, 120, 2] for k in range(11)]))
     with pytest.raises(InputError, match="has 11 entries, more than the 10 accepted"):
-        extract_sortie(analytic, tmp_path / "o", negatives=str(lab), progress=False)
+        extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab)),
+                       progress=False)
 
 
 def test_limit_applies_before_cutting(analytic: Path, tmp_path: Path,
@@ -565,11 +575,12 @@ def test_limit_applies_before_cutting(analytic: Path, tmp_path: Path,
                 int(rng.integers(16, H - 15))) for _ in range(200)}
     lab = tmp_path / "labels.json"
     lab.write_text(json.dumps([[f, u, v, 1 + k % 2] for k, (f, u, v) in enumerate(entries)]))
-    s = extract_sortie(analytic, tmp_path / "o", negatives=str(lab), limit=5, progress=False)
+    s = extract_sortie(analytic, tmp_path / "o", ExtractSettings(negatives=str(lab), limit=5),
+                       progress=False)
     assert s["counts"]["pos"] == s["counts"]["neg"] == 5
     assert sum(n_cut) <= s["views"]["visible"] + 5 + 5
     # the negatives kept are a prefix of the plan: the first of those kept without a limit
-    extract_sortie(analytic, tmp_path / "p", negatives=str(lab), progress=False)
+    extract_sortie(analytic, tmp_path / "p", ExtractSettings(negatives=str(lab)), progress=False)
     few, all_ = ({(r["frame"], r["u"], r["v"]) for r in _rows(out) if r["class"] == "neg"}
                  for out in (tmp_path / "o", tmp_path / "p"))
     assert len(few) == 5 and few < all_

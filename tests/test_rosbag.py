@@ -23,7 +23,7 @@ from scipy.spatial.transform import Rotation
 from anomalynav import camera
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
-from anomalynav.pipeline.extract import extract_sortie
+from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.ros import rosbag
 from anomalynav.ros.export import export_results, occupancy_from_probability
 from anomalynav.ros.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
@@ -325,8 +325,8 @@ def test_ingested_sortie_feeds_extract(source: Sortie, tmp_path: Path) -> None:
     spec = Spec(fmt="ros2", gap_frame=None, unpaired=False)
     bag = write_bag(tmp_path / "log", source, spec)
     ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "in", progress=False)
-    a = extract_sortie(tmp_path / "in", tmp_path / "pa", seed=0, progress=False)
-    b = extract_sortie(source.root, tmp_path / "pb", seed=0, progress=False)
+    a = extract_sortie(tmp_path / "in", tmp_path / "pa", ExtractSettings(seed=0), progress=False)
+    b = extract_sortie(source.root, tmp_path / "pb", ExtractSettings(seed=0), progress=False)
     assert a["counts"]["pos"] == b["counts"]["pos"] > 0
 
 

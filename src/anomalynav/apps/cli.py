@@ -226,10 +226,11 @@ def extract(
     _existing_dir(sortie, "sortie")
     if limit is not None and limit < 1:
         raise InputError(f"--limit must be at least 1, got {limit}")
-    from anomalynav.pipeline.extract import extract_sortie
+    from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 
-    summary = extract_sortie(sortie, out, negatives=negatives, limit=limit, horizon_m=horizon,
-                             window=window, seed=seed, progress=progress, max_views=max_views)
+    settings = ExtractSettings(negatives=negatives, limit=limit, horizon_m=horizon,
+                               window=window, seed=seed, max_views=max_views)
+    summary = extract_sortie(sortie, out, settings, progress=progress)
     labels = summary["label_file"]
     dropped = f"; {labels['duplicates_dropped']} duplicate label entries dropped" if labels else ""
     typer.echo(f"patches written to {out}: {json.dumps(summary['counts'])}{dropped}")

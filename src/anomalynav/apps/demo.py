@@ -87,7 +87,7 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
     from anomalynav.data.anna import load_anna
     from anomalynav.metrics import evaluate_scores
     from anomalynav.models.detector import Detector
-    from anomalynav.pipeline.extract import extract_sortie
+    from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
     from anomalynav.sim import contact_sheet, simulate_sortie
 
     out = Path(out)
@@ -111,10 +111,12 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
     with timer.stage("extract"):
         for name in base_names:
             summaries[name] = extract_sortie(sorties / name, patches / name,
-                                             seed=config.seed, progress=progress)
+                                             ExtractSettings(seed=config.seed),
+                                             progress=progress)
         for name in site_names:
-            summaries[name] = extract_sortie(sorties / name, patches / name, negatives="gt",
-                                             limit=config.test_limit, seed=config.seed,
+            settings = ExtractSettings(negatives="gt", limit=config.test_limit,
+                                       seed=config.seed)
+            summaries[name] = extract_sortie(sorties / name, patches / name, settings,
                                              progress=progress)
     with timer.stage("contact sheets"):
         sheets = {name: contact_sheet(sorties / name, out / "sheets" / f"{name}.png")

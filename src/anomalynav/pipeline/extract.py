@@ -1,9 +1,13 @@
 """Patch extraction: from a sortie to ANNA-layout positive (and negative) 32x32 patches.
 
-``extract_sortie`` is the ``anomalynav extract`` stage (paper Sec. III-A). Positives come for
-free from the footholds (``anomalynav.pipeline.footholds`` decides which frames see which foothold);
+``extract_sortie`` is the ``anomalynav extract`` stage (paper Sec. III-A), in four steps over
+plain data: *plan* (``plan_extract``: which views and label pixels to cut, from poses,
+footholds and label images, before any frame is read), *cut* (``cut_sortie``: one pass over
+the frames, ``cut_frame`` cutting each frame's patches), *select* (``select_samples``: the
+balance and ``limit``) and *write* (``write_extract``). Positives come for free from the
+footholds (``anomalynav.pipeline.footholds`` decides which frames see which foothold);
 negatives, for test sorties, come from the ground-truth label images or from a person's
-label file. The output folder::
+label file (``anomalynav.pipeline.labelfile``). The output folder::
 
     pos/                 positive samples (ANNA layout, raw values: rgb, depth, depth_3d_*,
                          normals_*), numbered 00000, 00001, ... in (frame, foothold) order
@@ -16,8 +20,8 @@ is written atomically (it appears complete or not at all).
 
 from __future__ import annotations
 
-import contextlib
 import csv
+import functools
 import itertools
 import json
 import math
@@ -45,7 +49,6 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
-from anomalynav.jsonfile import read_json
 from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
@@ -57,14 +60,14 @@ from anomalynav.pipeline.footholds import (
     view_priority,
     visibility,
 )
+from anomalynav.pipeline.labelfile import LabelEntries, centre_bounds, read_label_file
 
-__all__ = ["FORMAT_NAME", "MAX_LABEL_ENTRIES", "LabelEntries", "cut_patches", "extract_sortie",
-           "read_label_file"]
+__all__ = ["FORMAT_NAME", "CutPlan", "Cuts", "ExtractPlan", "ExtractSettings", "FrameCuts",
+           "PatchSample", "Selection", "cut_frame", "cut_patches", "cut_sortie", "extract_sortie",
+           "extract_summary", "plan_extract", "select_samples", "write_extract"]
 
 FORMAT_NAME = "anomalynav.extract"
 FORMAT_VERSION = 1
-#: Most entries a label file may hold (each may become a 32 KB patch in memory).
-MAX_LABEL_ENTRIES = 1_000_000
 #: Class key of negatives whose frame has a label image but no hazard image.
 UNKNOWN_HAZARD = -1
 #: Independent random streams (combined with the seed).
@@ -72,14 +75,79 @@ _STREAM_NEG_PIXELS, _STREAM_NEG_ORDER, _STREAM_SELECT_POS, _STREAM_LABELS = 11, 
 #: Threads reading frames and computing their geometry ahead of the patch cutting.
 _WORKERS = 2
 #: Planned cuts per frame position: (u, v, hazard class, rank or selection key).
-_Plan = dict[int, list[tuple[int, int, int, float]]]
+CutPlan = dict[int, list[tuple[int, int, int, float]]]
 _CSV_COLUMNS = ["sample", "class", "source", "frame", "u", "v", "foothold", "hazard",
                 "gt_label", "z_proj", "z_measured"]
 
 
-@dataclass
-class _Sample:
-    """One cut patch and where it came from (frame = position in the sortie)."""
+@dataclass(frozen=True)
+class ExtractSettings:
+    """What ``extract_sortie`` extracts; validated once here (InputError one-liners).
+
+    Attributes:
+        negatives: None (positives only, for training sorties); ``"gt"``: pixels labelled
+            untraversable (2) in the sortie's ground-truth label images, patch centred on
+            the hazard and inside the image, spread evenly over hazard classes (per-pixel
+            hazard images) and over frames; or the path of a JSON label file of ``(frame,
+            u, v, label)`` entries made by a person (``read_label_file``): label 2 entries
+            become negatives, label 1 entries join the foothold positives. Only entries that
+            balance and ``limit`` can keep are cut, so memory follows what is written.
+        limit: at most this many positives and at most this many negatives (None: no cap).
+        horizon_m: metres of travel before a touchdown within which a frame may view the
+            foothold (default 3 m).
+        window: FALS normal window in pixels (odd; 15 suits 848x480).
+        seed: seeds every random choice; the same seed gives byte-identical output.
+        max_views: visible views kept per foothold (before-touchdown views first, then at
+            random); None keeps all.
+    """
+
+    negatives: str | None = None
+    limit: int | None = None
+    horizon_m: float = 3.0
+    window: int = 15
+    seed: int = 0
+    max_views: int | None = 3
+
+    def __post_init__(self) -> None:
+        limit, window, horizon_m = self.limit, self.window, self.horizon_m
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int)
+                                  or limit < 1):
+            raise InputError(f"limit must be a positive integer, got {limit!r}")
+        if not isinstance(window, int) or not 3 <= window <= MAX_WINDOW or window % 2 == 0:
+            raise InputError(f"window must be an odd integer from 3 to {MAX_WINDOW}, got "
+                             f"{window!r}")
+        if not (isinstance(horizon_m, int | float) and math.isfinite(horizon_m)
+                and horizon_m >= 0):
+            raise InputError(f"horizon must be a non-negative number of metres, got "
+                             f"{horizon_m!r}")
+        if self.max_views is not None and (not isinstance(self.max_views, int)
+                                           or not 1 <= self.max_views <= 1_000_000):
+            raise InputError(f"max_views must be an integer from 1 to 1000000, got "
+                             f"{self.max_views!r}")
+        if not isinstance(self.seed, int) or self.seed < 0:
+            raise InputError(f"seed must be a non-negative integer, got {self.seed!r}")
+
+    @property
+    def rules(self) -> ViewRules:
+        """The foothold view rules these settings give (patch side ``PATCH_SIZE``)."""
+        return ViewRules(horizon_m=float(self.horizon_m), max_views=self.max_views,
+                         patch=PATCH_SIZE)
+
+    @property
+    def label_file(self) -> Path | None:
+        """The label file named by ``negatives``; None for no negatives or ``"gt"``."""
+        return None if self.negatives in (None, "gt") else Path(self.negatives)
+
+
+@dataclass(frozen=True, eq=False)
+class PatchSample:
+    """One cut patch and where it came from (frame = position in the sortie).
+
+    ``rgb``: (p, p, 3) uint8; ``depth``: (p, p) float32 m; ``points``, ``normals``:
+    (p, p, 3) float32 (gravity-aligned, see ``frame_geometry``). ``rank`` orders the view
+    cap (positives) or the plan (negatives), lower first; ``pick`` is a positive's random
+    key for the balance / limit selection, lower first.
+    """
 
     frame: int
     u: int
@@ -94,8 +162,8 @@ class _Sample:
     gt_label: int | None = None
     z_proj: float | None = None
     z_measured: float | None = None
-    rank: float = 0.0  # view cap (positives) or plan (negatives) order, lower first
-    pick: float = 0.0  # positives: random key of the balance / limit selection, lower first
+    rank: float = 0.0
+    pick: float = 0.0
 
 
 def cut_patches(rgb: np.ndarray, depth: np.ndarray, points: np.ndarray, normals: np.ndarray,
@@ -119,147 +187,6 @@ def cut_patches(rgb: np.ndarray, depth: np.ndarray, points: np.ndarray, normals:
     rows = (np.asarray(v, dtype=np.intp)[:, None] + off)[:, :, None]
     cols = (np.asarray(u, dtype=np.intp)[:, None] + off)[:, None, :]
     return rgb[rows, cols], depth[rows, cols], points[rows, cols], normals[rows, cols]
-
-
-# --------------------------------------------------------------------------------------------
-# Label files (a person's labels for real data)
-# --------------------------------------------------------------------------------------------
-
-def _patch_bounds(sortie: Sortie, patch: int) -> tuple[int, int, int, int]:
-    """Inclusive (u_min, u_max, v_min, v_max) of centres whose patch fits in the image."""
-    half = patch // 2
-    return half, sortie.width - patch + half, half, sortie.height - patch + half
-
-
-@dataclass(frozen=True, eq=False)
-class LabelEntries:
-    """A label file's distinct entries and how many exact repeats of an entry were dropped.
-
-    ``rows``: (n, 4) int64 (frame position in the sortie, u, v, label), in file order of
-    first appearance.
-    """
-
-    rows: np.ndarray
-    duplicates: int
-
-
-_ENTRY_KEYS = ("frame", "u", "v", "label")
-_INT64_MAX = int(np.iinfo(np.int64).max)
-
-
-def read_label_file(path: str | Path, sortie: Sortie, patch: int = PATCH_SIZE
-                    ) -> LabelEntries:
-    """Read and validate a label file of ``(frame, u, v, label)`` entries.
-
-    Format: a JSON list (or an object with a ``"labels"`` list) whose entries are either
-    ``[frame, u, v, label]`` or ``{"frame": ..., "u": ..., "v": ..., "label": ...}``: frame is
-    the sortie's frame number (as in ``frames/<frame>_rgb.png``), (u, v) the pixel column and
-    row of the patch centre, label 1 (traversable -> positive) or 2 (untraversable ->
-    negative). The patch around (u, v) must lie inside the image. At most
-    ``MAX_LABEL_ENTRIES`` (1,000,000) entries: a person labels thousands, and every entry
-    may become a 32x32 patch. Entries are checked with numpy, so a large file is quick.
-    An entry repeated exactly counts once (``duplicates`` says how many were dropped).
-
-    Raises:
-        InputError naming the file: unreadable or invalid JSON, too many entries, a malformed
-        entry, an unknown frame, a pixel outside the image or too near its border, a label
-        other than 1 or 2, one pixel labelled both 1 and 2.
-    """
-    path = Path(path)
-    data = read_json(path, what="label file")
-    if isinstance(data, dict):
-        data = data.get("labels")
-    if not isinstance(data, list):
-        raise InputError("expected a JSON list of (frame, u, v, label) entries "
-                         "(or an object with a 'labels' list)", path)
-    if len(data) > MAX_LABEL_ENTRIES:
-        raise InputError(f"the label file has {len(data):,} entries, more than the "
-                         f"{MAX_LABEL_ENTRIES:,} accepted", path)
-    table = _entry_table(data, path)
-    position = _check_entries(table, sortie, patch, path)
-    keep = _first_of_each_pixel(table, position, path)
-    rows = np.column_stack([position, table[:, 1:]])[keep]
-    return LabelEntries(rows=rows, duplicates=int(len(table) - keep.sum()))
-
-
-def _entry_values(n: int, entry: object, path: Path) -> list[int]:
-    """[frame, u, v, label] of entry n; InputError if it is malformed."""
-    if isinstance(entry, dict):
-        missing = [k for k in _ENTRY_KEYS if k not in entry]
-        if missing:
-            raise InputError(f"entry {n}: missing {', '.join(missing)}", path)
-        values = [entry[k] for k in _ENTRY_KEYS]
-    elif isinstance(entry, list) and len(entry) == 4:
-        values = entry
-    else:
-        raise InputError(f"entry {n}: expected [frame, u, v, label] or an object with "
-                         "frame, u, v, label", path)
-    if not all(type(x) is int and abs(x) <= _INT64_MAX for x in values):
-        raise InputError(f"entry {n}: frame, u, v and label must be integers, got "
-                         f"{values!r:.80}", path)
-    return values
-
-
-def _entry_table(data: list[object], path: Path) -> np.ndarray:
-    """(n, 4) int64 [frame, u, v, label] of the entries; InputError naming a malformed one.
-
-    Fast path for well-formed files (one pass of type checks, one array conversion); the
-    per-entry path finds and names the first malformed entry.
-    """
-    rows = [[e.get(k) for k in _ENTRY_KEYS] if type(e) is dict else e for e in data]
-    if (set(map(type, rows)) <= {list} and set(map(len, rows)) <= {4}
-            and set(map(type, itertools.chain.from_iterable(rows))) <= {int}):
-        with contextlib.suppress(OverflowError):  # beyond int64: the per-entry path says so
-            flat = np.fromiter(itertools.chain.from_iterable(rows), np.int64, 4 * len(rows))
-            return flat.reshape(-1, 4)
-    values = [_entry_values(n, e, path) for n, e in enumerate(data)]
-    return np.array(values, dtype=np.int64).reshape(-1, 4)
-
-
-def _check_entries(table: np.ndarray, sortie: Sortie, patch: int, path: Path) -> np.ndarray:
-    """(n,) frame positions of the entries; InputError naming the first invalid entry."""
-    frame, u, v, label = table.T
-    order = np.argsort(sortie.indices)
-    k = np.minimum(np.searchsorted(sortie.indices[order], frame), len(order) - 1)
-    position = order[k]
-    u_min, u_max, v_min, v_max = _patch_bounds(sortie, patch)
-    checks = [
-        (sortie.indices[position] != frame,
-         lambda n: f"frame {frame[n]} is not in the sortie (frames "
-                   f"{int(sortie.indices.min())}..{int(sortie.indices.max())})"),
-        ((u < 0) | (u >= sortie.width) | (v < 0) | (v >= sortie.height),
-         lambda n: f"pixel (u={u[n]}, v={v[n]}) outside the {sortie.width}x{sortie.height} "
-                   "image"),
-        ((u < u_min) | (u > u_max) | (v < v_min) | (v > v_max),
-         lambda n: f"the {patch}x{patch} patch around (u={u[n]}, v={v[n]}) leaves the image; "
-                   f"centres must have {u_min} <= u <= {u_max} and {v_min} <= v <= {v_max}"),
-        ((label != LABEL_TRAVERSABLE) & (label != LABEL_UNTRAVERSABLE),
-         lambda n: f"label must be 1 (traversable) or 2 (untraversable), got {label[n]}"),
-    ]
-    bad = np.logical_or.reduce([mask for mask, _ in checks])
-    if bad.any():
-        n = int(np.argmax(bad))
-        message = next(describe for mask, describe in checks if mask[n])
-        raise InputError(f"entry {n}: {message(n)}", path)
-    return position
-
-
-def _first_of_each_pixel(table: np.ndarray, position: np.ndarray, path: Path) -> np.ndarray:
-    """(n,) bool: the first entry of each (frame, u, v); InputError if one has two labels."""
-    # u, v < 2**15 (image side); positions < 2**31
-    pixel = (position.astype(np.int64) << 32) | (table[:, 1] << 16) | table[:, 2]
-    order = np.argsort(pixel, kind="stable")  # stable: a pixel's entries stay in file order
-    same = pixel[order][1:] == pixel[order][:-1]
-    clash = same & (table[order, 3][1:] != table[order, 3][:-1])
-    if clash.any():
-        j = int(np.argmax(clash))
-        a, b = sorted((int(order[j]), int(order[j + 1])))
-        f, u, v, lab = table[b].tolist()
-        raise InputError(f"entry {b}: frame {f} pixel (u={u}, v={v}) is labelled {lab} here "
-                         f"but {table[a, 3]} in entry {a}", path)
-    keep = np.ones(len(table), dtype=bool)
-    keep[order[1:][same]] = False
-    return keep
 
 
 # --------------------------------------------------------------------------------------------
@@ -291,7 +218,7 @@ def _round_robin_quota(counts: np.ndarray, total: int, rank: np.ndarray) -> np.n
 
 
 def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progress: bool
-                       ) -> tuple[dict[int, list[tuple[int, int, int, float]]], int]:
+                       ) -> tuple[CutPlan, int]:
     """Choose up to ``budget`` negative centres, spread over hazard classes and frames.
 
     Reads every frame's label (and hazard) image once. Candidates are pixels labelled 2 whose
@@ -307,7 +234,7 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
         {frame position: [(u, v, hazard class, rank), ...]} and the number of candidate
         pixels in all frames.
     """
-    u_min, u_max, v_min, v_max = _patch_bounds(sortie, patch)
+    u_min, u_max, v_min, v_max = centre_bounds(sortie.width, sortie.height, patch)
     draws: list[tuple[int, int, np.ndarray]] = []  # (frame, class, (n, 2) int16 u, v)
     n_candidates = 0
     for i in tqdm(range(len(sortie)), desc="plan negatives", unit="frame",
@@ -358,7 +285,7 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
     pos_in_class = np.empty(len(sel), dtype=np.int64)
     pos_in_class[in_class] = np.arange(len(sel)) - starts[c_arr[in_class]]
     order = np.lexsort((c_arr, pos_in_class))
-    plan: dict[int, list[tuple[int, int, int, float]]] = {}
+    plan: CutPlan = {}
     for rank, k in enumerate(order.tolist()):
         m, r = int(m_arr[k]), int(r_arr[k])
         i, c, uv = draws[m]
@@ -366,9 +293,233 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
     return plan, n_candidates
 
 
+def _label_plans(labels: LabelEntries, pos_bound: int, limit: int | None, seed: int,
+                 path: Path) -> tuple[CutPlan, CutPlan]:
+    """Label-file entries to cut, per frame: negatives (by rank) and positives (by key).
+
+    Only entries that balance and limit can keep are planned, so memory is bounded by what
+    is written however long the file: the first ``pos_bound`` negatives of a seeded random
+    order (the selection takes a prefix of it), and the ``min(limit, negatives)`` positives
+    with the lowest seeded random keys (the selection takes the lowest keys).
+    """
+    neg = labels.rows[labels.rows[:, 3] == LABEL_UNTRAVERSABLE]
+    if not len(neg):
+        raise InputError("the label file has no untraversable (label 2) entries", path)
+    neg_plan: CutPlan = {}
+    order = np.random.default_rng([seed, _STREAM_LABELS]).permutation(len(neg))
+    for rank, k in enumerate(order[:pos_bound].tolist()):
+        f, u, v, _ = neg[k].tolist()
+        neg_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(rank)))
+    pos = labels.rows[labels.rows[:, 3] == LABEL_TRAVERSABLE]
+    key = np.random.default_rng([seed, _STREAM_SELECT_POS, 1]).random(len(pos))
+    n_pos = len(neg) if limit is None else min(limit, len(neg))
+    pos_plan: CutPlan = {}
+    for k in np.argsort(key, kind="stable")[:n_pos].tolist():
+        f, u, v, _ = pos[k].tolist()
+        pos_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(key[k])))
+    return neg_plan, pos_plan
+
+
 # --------------------------------------------------------------------------------------------
-# The stage
+# Plan: what to cut, before any frame is read
 # --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class ExtractPlan:
+    """What ``cut_sortie`` cuts, decided from poses, footholds and label images.
+
+    Attributes:
+        views: every (foothold, frame) view within the horizon (``candidate_views``), P long.
+        priority: (P,) float64 view cap keys (``view_priority``), lower kept first.
+        select_key: (P,) float64 random keys of the balance / limit selection, lower first.
+        by_frame: (N + 1,) view index bounds: frame i's views are
+            ``by_frame[i]:by_frame[i + 1]``.
+        labels: the label file's entries, or None.
+        negatives: negative centres per frame position (``CutPlan``, rank in the plan).
+        label_positives: label-file positive centres per frame position (selection key).
+        negative_candidates: pixels or entries negatives were drawn from.
+        frames: (sorted) frame positions that give a patch, the only frames read.
+    """
+
+    views: Views
+    priority: np.ndarray
+    select_key: np.ndarray
+    by_frame: np.ndarray
+    labels: LabelEntries | None
+    negatives: CutPlan
+    label_positives: CutPlan
+    negative_candidates: int
+    frames: list[int]
+
+
+def plan_extract(sortie: Sortie, settings: ExtractSettings, progress: bool = False
+                 ) -> ExtractPlan:
+    """Plan the cuts of ``sortie``; InputError for a bad label file or nothing to extract.
+
+    Negatives are budgeted by an upper bound on the positives (views in the image, capped
+    per foothold, plus label-file positives, capped by ``limit``), so the negatives cut are
+    at most as many as the balance can keep.
+    """
+    seed, n_frames = settings.seed, len(sortie)
+    label_file = settings.label_file
+    labels = None if label_file is None else read_label_file(label_file, sortie, PATCH_SIZE)
+    n_label_pos = 0 if labels is None else int((labels.rows[:, 3] == LABEL_TRAVERSABLE).sum())
+    views = candidate_views(sortie.poses, sortie.stamps, sortie.K, sortie.width, sortie.height,
+                            sortie.footholds.xyz, sortie.footholds.stamp, settings.rules)
+    priority = view_priority(views, seed)
+    select_key = np.random.default_rng([seed, _STREAM_SELECT_POS]).random(len(views))
+    by_frame = np.searchsorted(views.frame, np.arange(n_frames + 1))
+    if not views.in_view.any() and n_label_pos == 0:  # fail before reading any frame
+        status = np.full(len(views), -1, dtype=np.int8)
+        raise InputError(_why_no_positives(sortie, views, status, settings.horizon_m),
+                         sortie.root)
+    in_view_per_foothold = np.bincount(views.foothold[views.in_view],
+                                       minlength=len(sortie.footholds))
+    cap = (in_view_per_foothold if settings.max_views is None
+           else np.minimum(in_view_per_foothold, settings.max_views))
+    pos_bound = int(cap.sum()) + n_label_pos
+    if settings.limit is not None:
+        pos_bound = min(pos_bound, settings.limit)
+    neg_plan: CutPlan = {}
+    pos_labelled: CutPlan = {}
+    neg_candidates = 0
+    if settings.negatives == "gt":
+        neg_plan, neg_candidates = _plan_gt_negatives(sortie, pos_bound, seed, PATCH_SIZE,
+                                                      progress)
+        if neg_candidates == 0:
+            raise InputError("negatives='gt' but no frame has a pixel labelled untraversable "
+                             "(2) with its patch inside the image", sortie.root)
+    elif labels is not None and label_file is not None:
+        neg_candidates = len(labels.rows) - n_label_pos
+        neg_plan, pos_labelled = _label_plans(labels, pos_bound, settings.limit, seed,
+                                              label_file)
+    frames = [i for i in range(n_frames)
+              if views.in_view[by_frame[i]:by_frame[i + 1]].any() or i in neg_plan
+              or i in pos_labelled]
+    return ExtractPlan(views=views, priority=priority, select_key=select_key,
+                       by_frame=by_frame, labels=labels, negatives=neg_plan,
+                       label_positives=pos_labelled, negative_candidates=neg_candidates,
+                       frames=frames)
+
+
+# --------------------------------------------------------------------------------------------
+# Cut: one pass over the frames
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class FrameCuts:
+    """What one frame gives: its in-view views' occlusion codes and its patches.
+
+    Attributes:
+        views: (k,) indices into the plan's views (those of the frame that are in view).
+        status: (k,) int8 ``visibility`` codes of those views.
+        footholds: a sample per visible view, in view order (copies: a view the cap drops
+            must not keep its frame's batch alive).
+        label_positives, negatives: the planned label-file positives and negatives.
+    """
+
+    views: np.ndarray
+    status: np.ndarray
+    footholds: list[PatchSample]
+    label_positives: list[PatchSample]
+    negatives: list[PatchSample]
+
+
+def _truth_at(frame: Frame, u: np.ndarray, v: np.ndarray
+              ) -> tuple[list[int | None], list[int | None]]:
+    """Ground-truth label and hazard class at pixels (u, v), None without the image."""
+    lab = [None] * len(u) if frame.label is None else frame.label[v, u].tolist()
+    haz = [None] * len(u) if frame.hazard is None else frame.hazard[v, u].tolist()
+    return lab, haz
+
+
+def _foothold_samples(i: int, frame: Frame, raw: tuple[np.ndarray, ...], plan: ExtractPlan,
+                      rules: ViewRules) -> tuple[np.ndarray, np.ndarray, list[PatchSample]]:
+    """Occlusion test of frame i's in-view views, and a patch per visible one."""
+    views = plan.views
+    lo, hi = int(plan.by_frame[i]), int(plan.by_frame[i + 1])
+    sel = lo + np.flatnonzero(views.in_view[lo:hi])
+    if not len(sel):
+        return sel, np.zeros(0, dtype=np.int8), []
+    u, v = views.u[sel], views.v[sel]
+    measured = frame.depth[v, u]
+    status = visibility(views.z[sel], measured, rules)
+    ok = np.flatnonzero(status == VISIBLE)
+    if not len(ok):
+        return sel, status, []
+    parts = cut_patches(*raw, u[ok], v[ok])
+    labs, hazs = _truth_at(frame, u[ok], v[ok])
+    samples = []
+    for j, k in enumerate(ok.tolist()):
+        p = int(sel[k])
+        samples.append(PatchSample(
+            frame=i, u=int(u[k]), v=int(v[k]), source="foothold", rgb=parts[0][j].copy(),
+            depth=parts[1][j].copy(), points=parts[2][j].copy(), normals=parts[3][j].copy(),
+            foothold=int(views.foothold[p]), hazard=hazs[j], gt_label=labs[j],
+            z_proj=float(views.z[p]), z_measured=float(measured[k]),
+            rank=float(plan.priority[p]), pick=float(plan.select_key[p])))
+    return sel, status, samples
+
+
+def _planned_samples(i: int, frame: Frame, raw: tuple[np.ndarray, ...],
+                     todo: list[tuple[int, int, int, float]], source: str, negative: bool
+                     ) -> list[PatchSample]:
+    """Patches at frame i's planned centres: negatives ranked by the plan (a ``"gt"``
+    negative keeps its planned hazard class), label-file positives keyed for selection."""
+    if not todo:
+        return []
+    u = np.array([t[0] for t in todo], dtype=np.intp)
+    v = np.array([t[1] for t in todo], dtype=np.intp)
+    parts = cut_patches(*raw, u, v)
+    labs, hazs = _truth_at(frame, u, v)
+    return [PatchSample(
+        frame=i, u=int(u[j]), v=int(v[j]), source=source, rgb=parts[0][j],
+        depth=parts[1][j], points=parts[2][j], normals=parts[3][j],
+        hazard=t[2] if negative and source == "gt" else hazs[j], gt_label=labs[j],
+        z_measured=float(frame.depth[v[j], u[j]]),
+        rank=t[3] if negative else 0.0, pick=0.0 if negative else t[3])
+        for j, t in enumerate(todo)]
+
+
+def cut_frame(i: int, frame: Frame, geo: FrameGeometry, plan: ExtractPlan,
+              settings: ExtractSettings) -> FrameCuts:
+    """Every patch frame i (position in the sortie) gives: foothold views that pass the
+    occlusion test, and the plan's label-file positives and negatives."""
+    raw = (frame.rgb, frame.depth, geo.points, geo.normals)
+    sel, status, footholds = _foothold_samples(i, frame, raw, plan, settings.rules)
+    neg_source = "gt" if settings.negatives == "gt" else "labels"
+    return FrameCuts(
+        views=sel, status=status, footholds=footholds,
+        label_positives=_planned_samples(i, frame, raw, plan.label_positives.get(i, []),
+                                         "labels", negative=False),
+        negatives=_planned_samples(i, frame, raw, plan.negatives.get(i, []), neg_source,
+                                   negative=True))
+
+
+@dataclass(frozen=True, eq=False)
+class Cuts:
+    """What ``cut_sortie`` cut from the whole sortie.
+
+    Attributes:
+        status: (P,) int8 per planned view: a ``visibility`` code, or -1 (out of view).
+        positives: foothold samples the view cap kept (by foothold, then rank), then the
+            label-file positives (in frame order).
+        negatives: negative samples in frame order.
+        dropped_by_cap: visible views the view cap dropped.
+    """
+
+    status: np.ndarray
+    positives: list[PatchSample]
+    negatives: list[PatchSample]
+    dropped_by_cap: int
+
+
+def _load_frame(sortie: Sortie, window: int, i: int) -> tuple[int, Frame, FrameGeometry]:
+    """Frame i and its ``frame_geometry`` (gravity-aligned points and FALS normals)."""
+    frame = sortie.frame(i)
+    return i, frame, frame_geometry(frame.depth, sortie.K, frame.T_world_camera[:3, :3],
+                                    window)
+
 
 def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
                           ) -> Iterator[tuple[int, Frame, FrameGeometry]]:
@@ -378,11 +529,7 @@ def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
     decoding, OpenCV and the numba FALS kernels release the GIL); results come back in
     order, so the output does not depend on the thread timing.
     """
-    def load(i: int) -> tuple[int, Frame, FrameGeometry]:
-        frame = sortie.frame(i)
-        return i, frame, frame_geometry(frame.depth, sortie.K, frame.T_world_camera[:3, :3],
-                                        window)
-
+    load = functools.partial(_load_frame, sortie, window)
     workers = max(1, min(_WORKERS, os.cpu_count() or 1))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         pending: deque[Future[tuple[int, Frame, FrameGeometry]]] = deque()
@@ -401,32 +548,96 @@ def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
                 fut.cancel()
 
 
-def _label_plans(labels: LabelEntries, pos_bound: int, limit: int | None, seed: int,
-                 path: Path) -> tuple[_Plan, _Plan]:
-    """Label-file entries to cut, per frame: negatives (by rank) and positives (by key).
+def cut_sortie(sortie: Sortie, plan: ExtractPlan, settings: ExtractSettings,
+               progress: bool = False) -> Cuts:
+    """Read each planned frame once (one ``frame_geometry``) and cut every patch it gives;
+    at most ``max_views`` foothold views are kept per foothold as the frames go by."""
+    view_cap = ViewCap(settings.max_views)
+    status = np.full(len(plan.views), -1, dtype=np.int8)  # -1: out of view
+    label_pos: list[PatchSample] = []
+    negatives: list[PatchSample] = []
+    n_dropped = 0
+    frames = _frames_with_geometry(sortie, plan.frames, settings.window)
+    for i, frame, geo in tqdm(frames, total=len(plan.frames), desc="extract", unit="frame",
+                              disable=None if progress else True):
+        cuts = cut_frame(i, frame, geo, plan, settings)
+        status[cuts.views] = cuts.status
+        for s in cuts.footholds:
+            _kept, dropped = view_cap.offer(s.foothold, s.rank, s)
+            n_dropped += dropped is not None
+        label_pos += cuts.label_positives
+        negatives += cuts.negatives
+    positives = [s for s in view_cap.kept() if isinstance(s, PatchSample)] + label_pos
+    return Cuts(status=status, positives=positives, negatives=negatives,
+                dropped_by_cap=n_dropped)
 
-    Only entries that balance and limit can keep are planned, so memory is bounded by what
-    is written however long the file: the first ``pos_bound`` negatives of a seeded random
-    order (the selection takes a prefix of it), and the ``min(limit, negatives)`` positives
-    with the lowest seeded random keys (the selection takes the lowest keys).
-    """
-    neg = labels.rows[labels.rows[:, 3] == LABEL_UNTRAVERSABLE]
-    if not len(neg):
-        raise InputError("the label file has no untraversable (label 2) entries", path)
-    neg_plan: _Plan = {}
-    order = np.random.default_rng([seed, _STREAM_LABELS]).permutation(len(neg))
-    for rank, k in enumerate(order[:pos_bound].tolist()):
-        f, u, v, _ = neg[k].tolist()
-        neg_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(rank)))
-    pos = labels.rows[labels.rows[:, 3] == LABEL_TRAVERSABLE]
-    key = np.random.default_rng([seed, _STREAM_SELECT_POS, 1]).random(len(pos))
-    n_pos = len(neg) if limit is None else min(limit, len(neg))
-    pos_plan: _Plan = {}
-    for k in np.argsort(key, kind="stable")[:n_pos].tolist():
-        f, u, v, _ = pos[k].tolist()
-        pos_plan.setdefault(f, []).append((u, v, UNKNOWN_HAZARD, float(key[k])))
-    return neg_plan, pos_plan
 
+# --------------------------------------------------------------------------------------------
+# Select and write
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True, eq=False)
+class Selection:
+    """The samples written: positives in (frame, source, foothold, v, u) order, negatives
+    in (frame, v, u) order."""
+
+    positives: list[PatchSample]
+    negatives: list[PatchSample]
+
+
+def select_samples(cuts: Cuts, settings: ExtractSettings) -> Selection:
+    """Balance and cap: as many positives as negatives (when there are negatives), each at
+    most ``limit``; positives by their random selection keys, negatives by plan order."""
+    positives = cuts.positives
+    with_negatives = settings.negatives is not None
+    n_keep = min(len(positives), len(cuts.negatives)) if with_negatives else len(positives)
+    if settings.limit is not None:
+        n_keep = min(n_keep, settings.limit)
+    positives = sorted(positives, key=lambda s: s.pick)[:n_keep]
+    positives.sort(key=lambda s: (s.frame, s.source, s.foothold, s.v, s.u))
+    negs = sorted(cuts.negatives, key=lambda s: s.rank)[:n_keep] if with_negatives else []
+    negs.sort(key=lambda s: (s.frame, s.v, s.u))
+    return Selection(positives=positives, negatives=negs)
+
+
+def _patchset(samples: list[PatchSample]) -> PatchSet:
+    return PatchSet(rgb=np.stack([s.rgb for s in samples]),
+                    depth=np.stack([s.depth for s in samples]),
+                    points=np.stack([s.points for s in samples]),
+                    normals=np.stack([s.normals for s in samples]),
+                    names=tuple(f"{s.frame}_{s.u}_{s.v}" for s in samples))
+
+
+def _num(x: float | None) -> str:
+    return "" if x is None else f"{x:.6g}"
+
+
+def write_extract(out: Path, sortie: Sortie, selection: Selection, summary: dict[str, Any]
+                  ) -> None:
+    """Write the selection atomically: pos/, neg/ (ANNA layout), patches.csv, summary.json."""
+    with atomic_dir(out) as tmp:
+        rows = []
+        for cls, samples in (("pos", selection.positives), ("neg", selection.negatives)):
+            if not samples:
+                continue
+            names = write_anna(tmp / cls, _patchset(samples))
+            for name, s in zip(names, samples, strict=True):
+                rows.append([f"{cls}/{Path(name).name}", cls, s.source,
+                             int(sortie.indices[s.frame]), s.u, s.v, s.foothold,
+                             "" if s.hazard is None else s.hazard,
+                             "" if s.gt_label is None else s.gt_label,
+                             _num(s.z_proj), _num(s.z_measured)])
+        with (tmp / "patches.csv").open("w", newline="", encoding="utf-8") as f:
+            writer = csv.writer(f, lineterminator="\n")
+            writer.writerow(_CSV_COLUMNS)
+            writer.writerows(rows)
+        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n",
+                                          encoding="utf-8")
+
+
+# --------------------------------------------------------------------------------------------
+# Summary
+# --------------------------------------------------------------------------------------------
 
 def _why_no_positives(sortie: Sortie, views: Views, status: np.ndarray, horizon_m: float
                       ) -> str:
@@ -447,11 +658,6 @@ def _why_no_positives(sortie: Sortie, views: Views, status: np.ndarray, horizon_
             f"the foothold and {int((status == OCCLUDED).sum())} are occluded")
 
 
-def _check_out(out: Path, sortie_path: Path) -> None:
-    """Refuse to replace anything but an earlier extract output (atomic_dir replaces whole)."""
-    check_replaceable(out, "summary.json", FORMAT_NAME, "an extract output", source=sortie_path)
-
-
 def _hazard_name(c: int | None) -> str:
     if c is None:
         return "unknown (no hazard image)"
@@ -460,53 +666,123 @@ def _hazard_name(c: int | None) -> str:
     return HAZARD_NAMES.get(c, f"class {c}")
 
 
-def _patchset(samples: list[_Sample]) -> PatchSet:
-    return PatchSet(rgb=np.stack([s.rgb for s in samples]),
-                    depth=np.stack([s.depth for s in samples]),
-                    points=np.stack([s.points for s in samples]),
-                    normals=np.stack([s.normals for s in samples]),
-                    names=tuple(f"{s.frame}_{s.u}_{s.v}" for s in samples))
+def _views_summary(views: Views, cuts: Cuts, selection: Selection) -> dict[str, int]:
+    """How many views were out of view, without depth, occluded, visible, dropped, written."""
+    status = cuts.status
+    kept_views = sum(1 for s in selection.positives if s.source == "foothold")
+    visible = int((status == VISIBLE).sum())
+    return {
+        "in_horizon": len(views),
+        "out_of_view": int((~views.in_view).sum()),
+        "no_depth": int((status == NO_DEPTH).sum()),
+        "occluded": int((status == OCCLUDED).sum()),
+        "visible": visible,
+        "dropped_by_cap": int(cuts.dropped_by_cap),
+        "dropped_by_balance_or_limit": visible - int(cuts.dropped_by_cap) - kept_views,
+        "written": kept_views,
+    }
 
 
-def _num(x: float | None) -> str:
-    return "" if x is None else f"{x:.6g}"
+def _per_frame(sortie: Sortie, views: Views, status: np.ndarray, selection: Selection
+               ) -> list[dict[str, int]]:
+    """Per frame: samples written and its views' occlusion codes."""
+    fr_status: list[Counter[int]] = [Counter() for _ in range(len(sortie))]
+    for k, st in zip(views.frame.tolist(), status.tolist(), strict=True):
+        fr_status[k][st] += 1
+    pos_count = Counter(s.frame for s in selection.positives)
+    neg_count = Counter(s.frame for s in selection.negatives)
+    per_frame = []
+    for i in range(len(sortie)):
+        c = fr_status[i]
+        per_frame.append({"frame": int(sortie.indices[i]), "pos": pos_count[i],
+                          "neg": neg_count[i], "visible": c[VISIBLE], "occluded": c[OCCLUDED],
+                          "no_depth": c[NO_DEPTH], "out_of_view": c[-1]})
+    return per_frame
 
 
-def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str | None = None,
-                   limit: int | None = None, horizon_m: float = 3.0, window: int = 15,
-                   seed: int = 0, progress: bool = True, max_views: int | None = 3
+def _ground_truth(selection: Selection) -> dict[str, Any]:
+    """Share of positive centres on traversable and negative ones on untraversable pixels."""
+    gt: dict[str, Any] = {}
+    pos_lab = [s.gt_label for s in selection.positives if s.gt_label is not None]
+    neg_lab = [s.gt_label for s in selection.negatives if s.gt_label is not None]
+    if pos_lab:
+        gt["pos_checked"] = len(pos_lab)
+        gt["pos_on_traversable"] = sum(x == LABEL_TRAVERSABLE for x in pos_lab) / len(pos_lab)
+    if neg_lab:
+        gt["neg_checked"] = len(neg_lab)
+        gt["neg_on_untraversable"] = (sum(x == LABEL_UNTRAVERSABLE for x in neg_lab)
+                                      / len(neg_lab))
+    return gt
+
+
+def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Selection,
+                    settings: ExtractSettings) -> dict[str, Any]:
+    """The summary.json of an extract (see ``extract_sortie``)."""
+    views, status = plan.views, cuts.status
+    positives, negs = selection.positives, selection.negatives
+    seen = np.zeros(len(sortie.footholds), dtype=bool)
+    seen[views.foothold[status == VISIBLE]] = True
+    written = {s.foothold for s in positives if s.source == "foothold"}
+    counts = {
+        "pos": len(positives),
+        "neg": len(negs),
+        "pos_by_source": dict(sorted(Counter(s.source for s in positives).items())),
+        "neg_by_hazard": dict(sorted(Counter(_hazard_name(s.hazard) for s in negs).items())),
+    }
+    labels = plan.labels
+    return {
+        "format": FORMAT_NAME,
+        "version": FORMAT_VERSION,
+        "sortie": str(sortie.root),
+        "frames": len(sortie),
+        "size": [sortie.width, sortie.height],
+        "options": {"negatives": settings.negatives, "limit": settings.limit,
+                    "window": settings.window, "seed": settings.seed,
+                    "rules": settings.rules.as_dict()},
+        "counts": counts,
+        "footholds": {"total": len(sortie.footholds), "seen": int(seen.sum()),
+                      "written": len(written)},
+        "views": _views_summary(views, cuts, selection),
+        "negative_candidates": int(plan.negative_candidates),
+        "label_file": None if labels is None else {
+            "entries": len(labels.rows), "duplicates_dropped": labels.duplicates},
+        "ground_truth": _ground_truth(selection),
+        "per_frame": _per_frame(sortie, views, status, selection),
+        "files": {"pos": "pos" if positives else None, "neg": "neg" if negs else None,
+                  "patches": "patches.csv"},
+    }
+
+
+# --------------------------------------------------------------------------------------------
+# The stage
+# --------------------------------------------------------------------------------------------
+
+def _check_out(out: Path, sortie_path: Path) -> None:
+    """Refuse to replace anything but an earlier extract output (atomic_dir replaces whole)."""
+    check_replaceable(out, "summary.json", FORMAT_NAME, "an extract output", source=sortie_path)
+
+
+def extract_sortie(sortie_path: str | Path, out: str | Path,
+                   settings: ExtractSettings = ExtractSettings(), *, progress: bool = True
                    ) -> dict[str, Any]:
     """Extract 32x32 positive (and negative) patches of a sortie into an ANNA-layout folder.
 
     Steps: (1) per frame, one ``frame_geometry`` (gravity-aligned points and FALS normals,
     with the sortie's K and ``R_oc = T_world_camera[:3, :3]``); (2) every foothold projected
-    into the frames taken up to ``horizon_m`` of travel before its touchdown, kept if in
-    front of the camera (z > 0.3 m), with the patch inside the image and visible by the
-    occlusion test (``anomalynav.pipeline.footholds``), at most ``max_views`` views per
-    foothold; (3)
-    those patches (raw rgb, depth, points, normals; centre at the rounded projected pixel)
-    written to ``out/pos/``; (4) negatives to ``out/neg/``. Positives and negatives are then
-    balanced (the larger side subsampled to the smaller, seeded) and each capped at ``limit``.
+    into the frames taken up to ``settings.horizon_m`` of travel before its touchdown, kept
+    if in front of the camera (z > 0.3 m), with the patch inside the image and visible by
+    the occlusion test (``anomalynav.pipeline.footholds``), at most ``max_views`` views per
+    foothold; (3) those patches (raw rgb, depth, points, normals; centre at the rounded
+    projected pixel) written to ``out/pos/``; (4) negatives to ``out/neg/``. Positives and
+    negatives are then balanced (the larger side subsampled to the smaller, seeded) and each
+    capped at ``limit``.
 
     Args:
         sortie_path: a sortie folder (``read_sortie``).
         out: the output folder, written atomically; an existing one is replaced only if it
             is an earlier extract output (has its summary.json).
-        negatives: None (positives only, for training sorties); ``"gt"``: pixels labelled
-            untraversable (2) in the sortie's ground-truth label images, patch centred on the
-            hazard and inside the image, spread evenly over hazard classes (per-pixel hazard
-            images) and over frames; or the path of a JSON label file of ``(frame, u, v,
-            label)`` entries made by a person (see ``read_label_file``): label 2 entries
-            become negatives, label 1 entries join the foothold positives. Only entries that
-            balance and ``limit`` can keep are cut, so memory follows what is written.
-        limit: at most this many positives and at most this many negatives (None: no cap).
-        horizon_m: metres of travel before a touchdown within which a frame may view the
-            foothold (default 3 m).
-        window: FALS normal window in pixels (odd; 15 suits 848x480).
-        seed: seeds every random choice; the same seed gives byte-identical output.
+        settings: what to extract (``ExtractSettings``).
         progress: show tqdm progress bars (on a terminal).
-        max_views: visible views kept per foothold (before-touchdown views first, then at
-            random); None keeps all.
     Returns:
         The summary also written to ``out/summary.json``: ``counts`` (pos, neg, positives by
         source, negatives by hazard class), ``views`` (foothold views in the horizon and how
@@ -518,230 +794,18 @@ def extract_sortie(sortie_path: str | Path, out: str | Path, *, negatives: str |
         sample's centre (frame number, u, v), source, foothold index, ground-truth label and
         hazard class at the centre, projected and measured depth.
     Raises:
-        InputError: a bad sortie, option, label file or output folder; or nothing to extract
-            (no foothold gives a positive: the message says why, from the view counts).
+        InputError: a bad sortie, label file or output folder; or nothing to extract (no
+            foothold gives a positive: the message says why, from the view counts).
     """
     sortie_path, out = Path(sortie_path), Path(out)
-    if limit is not None and (isinstance(limit, bool) or not isinstance(limit, int)
-                              or limit < 1):
-        raise InputError(f"limit must be a positive integer, got {limit!r}")
-    if not isinstance(window, int) or not 3 <= window <= MAX_WINDOW or window % 2 == 0:
-        raise InputError(f"window must be an odd integer from 3 to {MAX_WINDOW}, got "
-                         f"{window!r}")
-    if not (isinstance(horizon_m, int | float) and math.isfinite(horizon_m) and horizon_m >= 0):
-        raise InputError(f"horizon must be a non-negative number of metres, got {horizon_m!r}")
-    if max_views is not None and (not isinstance(max_views, int)
-                                  or not 1 <= max_views <= 1_000_000):
-        raise InputError(f"max_views must be an integer from 1 to 1000000, got {max_views!r}")
-    if not isinstance(seed, int) or seed < 0:
-        raise InputError(f"seed must be a non-negative integer, got {seed!r}")
     sortie = read_sortie(sortie_path)
     _check_out(out, sortie_path)
-    rules = ViewRules(horizon_m=float(horizon_m), max_views=max_views, patch=PATCH_SIZE)
-    n_frames = len(sortie)
-
-    labels = None
-    if negatives is not None and negatives != "gt":
-        labels = read_label_file(negatives, sortie, PATCH_SIZE)
-    n_label_pos = 0 if labels is None else int((labels.rows[:, 3] == LABEL_TRAVERSABLE).sum())
-
-    views = candidate_views(sortie.poses, sortie.stamps, sortie.K, sortie.width, sortie.height,
-                            sortie.footholds.xyz, sortie.footholds.stamp, rules)
-    priority = view_priority(views, seed)
-    select_key = np.random.default_rng([seed, _STREAM_SELECT_POS]).random(len(views))
-    by_frame = np.searchsorted(views.frame, np.arange(n_frames + 1))
-    status = np.full(len(views), -1, dtype=np.int8)  # -1: out of view
-    if not views.in_view.any() and n_label_pos == 0:  # fail before reading any frame
-        raise InputError(_why_no_positives(sortie, views, status, horizon_m), sortie.root)
-
-    # Upper bound on positives (before the occlusion test): plans the negatives' budget.
-    in_view_per_foothold = np.bincount(views.foothold[views.in_view],
-                                       minlength=len(sortie.footholds))
-    cap = in_view_per_foothold if max_views is None else np.minimum(in_view_per_foothold,
-                                                                     max_views)
-    pos_bound = int(cap.sum()) + n_label_pos
-    if limit is not None:
-        pos_bound = min(pos_bound, limit)
-
-    neg_plan: _Plan = {}
-    pos_labelled: _Plan = {}
-    neg_candidates = 0
-    if negatives == "gt":
-        neg_plan, neg_candidates = _plan_gt_negatives(sortie, pos_bound, seed, PATCH_SIZE,
-                                                      progress)
-        if neg_candidates == 0:
-            raise InputError("negatives='gt' but no frame has a pixel labelled untraversable "
-                             "(2) with its patch inside the image", sortie.root)
-    elif labels is not None:
-        neg_candidates = len(labels.rows) - n_label_pos
-        neg_plan, pos_labelled = _label_plans(labels, pos_bound, limit, seed, Path(negatives))
-
-    # One pass over the frames: read once, one frame_geometry, cut every patch it gives.
-    view_cap = ViewCap(max_views)
-    label_pos: list[_Sample] = []
-    neg_samples: list[_Sample] = []
-    n_dropped = 0
-    needed = [i for i in range(n_frames)
-              if views.in_view[by_frame[i]:by_frame[i + 1]].any() or i in neg_plan
-              or i in pos_labelled]
-    frames = _frames_with_geometry(sortie, needed, window)
-    for i, frame, geo in tqdm(frames, total=len(needed), desc="extract", unit="frame",
-                              disable=None if progress else True):
-        lo, hi = int(by_frame[i]), int(by_frame[i + 1])
-        sel = lo + np.flatnonzero(views.in_view[lo:hi])
-        todo_neg = neg_plan.get(i, [])
-        todo_lab = pos_labelled.get(i, [])
-        raw = (frame.rgb, frame.depth, geo.points, geo.normals)
-
-        def gt_at(u: np.ndarray, v: np.ndarray, fr: Frame = frame
-                  ) -> tuple[list[int | None], list[int | None]]:
-            lab = [None] * len(u) if fr.label is None else fr.label[v, u].tolist()
-            haz = [None] * len(u) if fr.hazard is None else fr.hazard[v, u].tolist()
-            return lab, haz
-
-        if len(sel):
-            u, v = views.u[sel], views.v[sel]
-            measured = frame.depth[v, u]
-            st = visibility(views.z[sel], measured, rules)
-            status[sel] = st
-            ok = np.flatnonzero(st == VISIBLE)
-            if len(ok):
-                parts = cut_patches(*raw, u[ok], v[ok])
-                labs, hazs = gt_at(u[ok], v[ok])
-                for j, k in enumerate(ok.tolist()):
-                    p = int(sel[k])
-                    # copies: a view dropped by the cap must not keep its batch alive
-                    s = _Sample(frame=i, u=int(u[k]), v=int(v[k]), source="foothold",
-                                rgb=parts[0][j].copy(), depth=parts[1][j].copy(),
-                                points=parts[2][j].copy(), normals=parts[3][j].copy(),
-                                foothold=int(views.foothold[p]),
-                                hazard=hazs[j], gt_label=labs[j], z_proj=float(views.z[p]),
-                                z_measured=float(measured[k]), rank=float(priority[p]),
-                                pick=float(select_key[p]))
-                    _kept, dropped = view_cap.offer(s.foothold, s.rank, s)
-                    n_dropped += dropped is not None
-        neg_source = "gt" if negatives == "gt" else "labels"
-        for todo, source, dest in ((todo_lab, "labels", label_pos),
-                                   (todo_neg, neg_source, neg_samples)):
-            if not todo:
-                continue
-            u = np.array([t[0] for t in todo], dtype=np.intp)
-            v = np.array([t[1] for t in todo], dtype=np.intp)
-            parts = cut_patches(*raw, u, v)
-            labs, hazs = gt_at(u, v)
-            for j, t in enumerate(todo):
-                is_gt_neg = dest is neg_samples and negatives == "gt"
-                dest.append(_Sample(
-                    frame=i, u=int(u[j]), v=int(v[j]), source=source, rgb=parts[0][j],
-                    depth=parts[1][j], points=parts[2][j], normals=parts[3][j],
-                    hazard=t[2] if is_gt_neg else hazs[j], gt_label=labs[j],
-                    z_measured=float(frame.depth[v[j], u[j]]),
-                    rank=t[3] if dest is neg_samples else 0.0,
-                    pick=t[3] if dest is label_pos else 0.0))
-
-    # Balance and cap: positives by their random selection keys, negatives by plan order.
-    positives: list[_Sample] = [s for s in view_cap.kept() if isinstance(s, _Sample)]
-    positives += label_pos
-    if not positives:
-        raise InputError(_why_no_positives(sortie, views, status, horizon_m), sortie.root)
-    n_keep = len(positives) if negatives is None else min(len(positives), len(neg_samples))
-    if limit is not None:
-        n_keep = min(n_keep, limit)
-    positives = sorted(positives, key=lambda s: s.pick)[:n_keep]
-    positives.sort(key=lambda s: (s.frame, s.source, s.foothold, s.v, s.u))
-    negs = sorted(neg_samples, key=lambda s: s.rank)[:n_keep] if negatives is not None else []
-    negs.sort(key=lambda s: (s.frame, s.v, s.u))
-
-    summary = _summary(sortie, views, status, positives, negs, n_dropped, neg_candidates,
-                       rules, labels, negatives=negatives, limit=limit, window=window,
-                       seed=seed)
-    with atomic_dir(out) as tmp:
-        rows = []
-        for cls, samples in (("pos", positives), ("neg", negs)):
-            if not samples:
-                continue
-            names = write_anna(tmp / cls, _patchset(samples))
-            for name, s in zip(names, samples, strict=True):
-                rows.append([f"{cls}/{Path(name).name}", cls, s.source,
-                             int(sortie.indices[s.frame]), s.u, s.v, s.foothold,
-                             "" if s.hazard is None else s.hazard,
-                             "" if s.gt_label is None else s.gt_label,
-                             _num(s.z_proj), _num(s.z_measured)])
-        with (tmp / "patches.csv").open("w", newline="", encoding="utf-8") as f:
-            writer = csv.writer(f, lineterminator="\n")
-            writer.writerow(_CSV_COLUMNS)
-            writer.writerows(rows)
-        (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n",
-                                          encoding="utf-8")
+    plan = plan_extract(sortie, settings, progress)
+    cuts = cut_sortie(sortie, plan, settings, progress)
+    if not cuts.positives:
+        raise InputError(_why_no_positives(sortie, plan.views, cuts.status,
+                                           settings.horizon_m), sortie.root)
+    selection = select_samples(cuts, settings)
+    summary = extract_summary(sortie, plan, cuts, selection, settings)
+    write_extract(out, sortie, selection, summary)
     return summary
-
-
-def _summary(sortie: Sortie, views: Views, status: np.ndarray, positives: list[_Sample],
-             negs: list[_Sample], n_dropped: int, neg_candidates: int, rules: ViewRules,
-             labels: LabelEntries | None, *,
-             negatives: str | None, limit: int | None, window: int, seed: int
-             ) -> dict[str, Any]:
-    n_frames = len(sortie)
-    in_view = views.in_view
-    kept_views = sum(1 for s in positives if s.source == "foothold")
-    visible = int((status == VISIBLE).sum())
-    views_summary = {
-        "in_horizon": len(views),
-        "out_of_view": int((~in_view).sum()),
-        "no_depth": int((status == NO_DEPTH).sum()),
-        "occluded": int((status == OCCLUDED).sum()),
-        "visible": visible,
-        "dropped_by_cap": int(n_dropped),
-        "dropped_by_balance_or_limit": visible - int(n_dropped) - kept_views,
-        "written": kept_views,
-    }
-    seen = np.zeros(len(sortie.footholds), dtype=bool)
-    seen[views.foothold[status == VISIBLE]] = True
-    written = {s.foothold for s in positives if s.source == "foothold"}
-    per_frame = []
-    fr_status = [Counter() for _ in range(n_frames)]
-    for k, st in zip(views.frame.tolist(), status.tolist(), strict=True):
-        fr_status[k][st] += 1
-    pos_count = Counter(s.frame for s in positives)
-    neg_count = Counter(s.frame for s in negs)
-    for i in range(n_frames):
-        c = fr_status[i]
-        per_frame.append({"frame": int(sortie.indices[i]), "pos": pos_count[i],
-                          "neg": neg_count[i], "visible": c[VISIBLE], "occluded": c[OCCLUDED],
-                          "no_depth": c[NO_DEPTH], "out_of_view": c[-1]})
-    counts = {
-        "pos": len(positives),
-        "neg": len(negs),
-        "pos_by_source": dict(sorted(Counter(s.source for s in positives).items())),
-        "neg_by_hazard": dict(sorted(Counter(_hazard_name(s.hazard) for s in negs).items())),
-    }
-    gt: dict[str, Any] = {}
-    pos_lab = [s.gt_label for s in positives if s.gt_label is not None]
-    neg_lab = [s.gt_label for s in negs if s.gt_label is not None]
-    if pos_lab:
-        gt["pos_checked"] = len(pos_lab)
-        gt["pos_on_traversable"] = sum(x == LABEL_TRAVERSABLE for x in pos_lab) / len(pos_lab)
-    if neg_lab:
-        gt["neg_checked"] = len(neg_lab)
-        gt["neg_on_untraversable"] = (sum(x == LABEL_UNTRAVERSABLE for x in neg_lab)
-                                      / len(neg_lab))
-    return {
-        "format": FORMAT_NAME,
-        "version": FORMAT_VERSION,
-        "sortie": str(sortie.root),
-        "frames": n_frames,
-        "size": [sortie.width, sortie.height],
-        "options": {"negatives": negatives, "limit": limit, "window": window, "seed": seed,
-                    "rules": rules.as_dict()},
-        "counts": counts,
-        "footholds": {"total": len(sortie.footholds), "seen": int(seen.sum()),
-                      "written": len(written)},
-        "views": views_summary,
-        "negative_candidates": int(neg_candidates),
-        "label_file": None if labels is None else {
-            "entries": len(labels.rows), "duplicates_dropped": labels.duplicates},
-        "ground_truth": gt,
-        "per_frame": per_frame,
-        "files": {"pos": "pos" if positives else None, "neg": "neg" if negs else None,
-                  "patches": "patches.csv"},
-    }
