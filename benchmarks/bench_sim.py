@@ -24,11 +24,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from anomalynav import camera
 from anomalynav.sim import fire, simulate_sortie
+from anomalynav.sim.canvas import sun_visibility
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.materials import texture_bank
-from anomalynav.sim.render import _FLAME_TEX, gbuffer, render
+from anomalynav.sim.raycast import CameraRays
+from anomalynav.sim.render import FLAME_TEXTURE, gbuffer, render
 from anomalynav.sim.robot import Robot, walk
 from anomalynav.sim.sensor import D435, ZR300, DepthCues, measure_depth
 from anomalynav.sim.shading import shade
@@ -66,33 +67,31 @@ def main() -> None:
         for cname in ("sun", "fire") if kind == "site" else ("sun",):
             cond = CONDITIONS[cname]
             sun = cond.sun_direction(world.sun_azimuth)
-            world._shadows.clear()
             rows.append((kind, f"shadow map, {cname} (per sortie)",
-                         once_ms(lambda w=world, s=sun: w.shadow(s))))
+                         once_ms(lambda w=world, s=sun: sun_visibility(w.truth, s))))
             shadow = world.shadow(sun)
             path = walk(world.truth, world.route, Robot(pitch_deg=20.0), 40,
                         np.random.default_rng(0))
             T = path.true_T_world_camera[8]
             size = f"{cam.width}x{cam.height}"
-            gb = gbuffer(world, world.truth, cam, T, shadow)
-            xs, ys = camera.ray_axes(cam.K, cam.height, cam.width)
+            rays = CameraRays.of(cam, T)
+            gb = gbuffer(world, world.truth, rays, shadow)
             rows.append((kind, f"{cname}: ray cast {size}",
-                         median_ms(lambda w=world, c=cam, t=T, s=shadow:
-                                   gbuffer(w, w.truth, c, t, s), args.repeats)))
+                         median_ms(lambda w=world, r=rays, s=shadow:
+                                   gbuffer(w, w.truth, r, s), args.repeats)))
             rows.append((kind, f"{cname}: shading",
-                         median_ms(lambda g=gb, c=cond, s=sun, t=T, w=world, x=xs, y=ys, k=cam:
-                                   shade(g, c, s, t[:3, 3], t[:3, :3], x, y, k.fx,
-                                         w.tint.reshape(-1, 3), texture_bank()),
+                         median_ms(lambda g=gb, c=cond, s=sun, r=rays, w=world:
+                                   shade(g, c, s, r, w.tint.reshape(-1, 3), texture_bank()),
                                    args.repeats)))
             if cond.fire:
                 H, W = cam.height, cam.width
                 bufs = [np.empty((H, W), np.float32), np.empty((H, W, 3), np.float32),
                         *(np.empty((H, W), np.float32) for _ in range(3))]
                 rows.append((kind, f"{cname}: flames and smoke",
-                             median_ms(lambda g=gb, t=T, w=world, x=xs, y=ys, b=bufs:
-                                       fire.fire_volumes(t[:3, 3].copy(), t[:3, :3].copy(), x,
-                                                         y, g.depth, w.fires, w.wind, _FLAME_TEX,
-                                                         0.0, *b), args.repeats)))
+                             median_ms(lambda g=gb, r=rays, w=world, b=bufs:
+                                       fire.fire_volumes(r.origin, r.R, r.xs, r.ys, g.depth,
+                                                         w.fires, w.wind, FLAME_TEXTURE, 0.0,
+                                                         *b), args.repeats)))
             cues = DepthCues(luminance=np.full(gb.depth.shape, 0.5, np.float32),
                              sunlit=np.ones(gb.depth.shape, np.float32),
                              specular=np.zeros(gb.depth.shape, np.float32),

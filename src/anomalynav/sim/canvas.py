@@ -23,6 +23,7 @@ from anomalynav.sim.noise import periodic_noise, smooth_noise
 RESOLUTION = 0.05  #: metres between height samples
 CLEARANCE = 1.0  #: metres kept free of hazards on either side of the route
 STEEP_DEG = 25.0  #: terrain steeper than this is a SLOPE hazard
+SHADOW_REACH = 30.0  #: metres towards the sun within which terrain casts shadows
 
 
 @dataclass(frozen=True, eq=False)
@@ -80,11 +81,15 @@ class World:
         """(ny, nx) float32 sun visibility per vertex for a unit sun direction (cached)."""
         key = tuple(round(float(s), 6) for s in sun)
         if key not in self._shadows:
-            t = self.truth
-            self._shadows[key] = raycast.shadow_map(t.height, float(t.origin[0]),
-                                                    float(t.origin[1]), t.resolution,
-                                                    np.asarray(sun, np.float64), 30.0)
+            self._shadows[key] = sun_visibility(self.truth, sun)
         return self._shadows[key]
+
+
+def sun_visibility(truth: WorldTruth, sun: np.ndarray) -> np.ndarray:
+    """(ny, nx) float32 sun visibility per height vertex (1 lit, 0 in the terrain's shadow)
+    for a (3,) unit world-frame sun direction; terrain up to SHADOW_REACH metres casts it."""
+    return raycast.shadow_map(truth.height, float(truth.origin[0]), float(truth.origin[1]),
+                              truth.resolution, np.asarray(sun, np.float64), SHADOW_REACH)
 
 
 def dense_route(waypoints: np.ndarray, step: float = RESOLUTION) -> np.ndarray:

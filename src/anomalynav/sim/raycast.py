@@ -13,14 +13,43 @@ the hit is the z-depth in the camera's optical frame.
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
+
+from anomalynav import camera
+from anomalynav.sim.sensor import CameraModel
 
 #: Cells per side of a coarse block of the two-level traversal.
 BLOCK = 8
 #: Height range (m) above which a cell is a vertical face: it takes its highest vertex's class.
 FACE_RANGE = 0.08
+
+
+@dataclass(frozen=True, eq=False)
+class CameraRays:
+    """The pixel rays of a camera at a pose: o + t R [xs[u], ys[v], 1], t the z-depth.
+
+    Attributes:
+        origin: (3,) float64 camera centre (world, m); R: (3, 3) float64 world-from-optical
+            rotation; xs, ys: (W,), (H,) float64 normalised image coordinates (see
+            ``camera.ray_axes``); fx: focal length (px), which sets texture detail.
+    """
+
+    origin: np.ndarray
+    R: np.ndarray
+    xs: np.ndarray
+    ys: np.ndarray
+    fx: float
+
+    @classmethod
+    def of(cls, cam: CameraModel, T_world_camera: np.ndarray) -> CameraRays:
+        """The rays of ``cam`` at the (4, 4) optical-frame pose ``T_world_camera``."""
+        xs, ys = camera.ray_axes(cam.K, cam.height, cam.width)
+        return cls(origin=np.ascontiguousarray(T_world_camera[:3, 3], dtype=np.float64),
+                   R=np.ascontiguousarray(T_world_camera[:3, :3], dtype=np.float64),
+                   xs=xs, ys=ys, fx=float(cam.fx))
 
 
 def block_max(height: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -13,13 +13,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from anomalynav import camera
 from anomalynav.data.sortie import Hazard, WorldTruth, label_from_hazard
 from anomalynav.sim import fire, raycast
 from anomalynav.sim.canvas import World
 from anomalynav.sim.conditions import Condition
 from anomalynav.sim.materials import Mat, texture_bank
 from anomalynav.sim.noise import periodic_noise
+from anomalynav.sim.raycast import CameraRays
 from anomalynav.sim.sensor import CameraModel, DepthCues, ideal_depth, measure_depth, rgb_sensor
 from anomalynav.sim.shading import GBuffer, shade, tonemap
 
@@ -44,13 +44,9 @@ class Rendered:
     label: np.ndarray
 
 
-def gbuffer(world: World, truth: WorldTruth, cam: CameraModel, T_world_camera: np.ndarray,
-            shadow: np.ndarray) -> GBuffer:
+def gbuffer(world: World, truth: WorldTruth, rays: CameraRays, shadow: np.ndarray) -> GBuffer:
     """Cast every pixel's ray into the world (see ``raycast.render_gbuffer``)."""
-    H, W = cam.height, cam.width
-    xs, ys = camera.ray_axes(cam.K, H, W)
-    R = np.ascontiguousarray(T_world_camera[:3, :3], dtype=np.float64)
-    origin = np.ascontiguousarray(T_world_camera[:3, 3], dtype=np.float64)
+    H, W = len(rays.ys), len(rays.xs)
     out = {"depth": np.empty((H, W), np.float32), "point": np.empty((H, W, 3), np.float32),
            "normal": np.empty((H, W, 3), np.float32), "hazard": np.empty((H, W), np.uint8),
            "material": np.empty((H, W), np.uint8), "shadow": np.empty((H, W), np.float32),
@@ -58,14 +54,15 @@ def gbuffer(world: World, truth: WorldTruth, cam: CameraModel, T_world_camera: n
     cmax, bmax = world.cell_max
     raycast.render_gbuffer(truth.height, cmax, bmax, float(truth.origin[0]),
                            float(truth.origin[1]), truth.resolution, truth.hazard,
-                           truth.material, shadow, world.warp, 3.0, origin, R, xs, ys, 0.05,
-                           T_MAX, out["depth"], out["point"], out["normal"], out["hazard"],
-                           out["material"], out["shadow"], out["vidx"])
+                           truth.material, shadow, world.warp, 3.0, rays.origin, rays.R,
+                           rays.xs, rays.ys, 0.05, T_MAX, out["depth"], out["point"],
+                           out["normal"], out["hazard"], out["material"], out["shadow"],
+                           out["vidx"])
     return GBuffer(**out)
 
 
 #: Noise texture that makes flames flicker and smoke billow.
-_FLAME_TEX = periodic_noise(128, np.random.default_rng(99), beta=2.5)
+FLAME_TEXTURE = periodic_noise(128, np.random.default_rng(99), beta=2.5)
 
 
 def _rain_streaks(shape: tuple[int, int], density: float, rng: np.random.Generator
@@ -101,11 +98,10 @@ def render(world: World, truth: WorldTruth, cam: CameraModel, T_world_camera: np
     """
     sun = cond.sun_direction(world.sun_azimuth)
     shadow = world.shadow(sun) if cond.sun > 0 else np.ones_like(truth.height)
-    gb = gbuffer(world, truth, cam, T_world_camera, shadow)
-    origin = T_world_camera[:3, 3]
-    xs, ys = camera.ray_axes(cam.K, cam.height, cam.width)
-    radiance, sunlit, specular = shade(gb, cond, sun, origin, T_world_camera[:3, :3], xs, ys,
-                                       cam.fx, world.tint.reshape(-1, 3), texture_bank())
+    rays = CameraRays.of(cam, T_world_camera)
+    gb = gbuffer(world, truth, rays, shadow)
+    radiance, sunlit, specular = shade(gb, cond, sun, rays, world.tint.reshape(-1, 3),
+                                       texture_bank())
     hazard = gb.hazard.copy()
     cues: dict[str, np.ndarray] = {}
     if cond.fire and len(world.fires):
@@ -113,9 +109,8 @@ def render(world: World, truth: WorldTruth, cam: CameraModel, T_world_camera: np
         vol = {"alpha": np.empty((H, W), np.float32), "emission": np.empty((H, W, 3), np.float32),
                "flame_t": np.empty((H, W), np.float32), "smoke_tau": np.empty((H, W), np.float32),
                "smoke_t": np.empty((H, W), np.float32)}
-        fire.fire_volumes(np.ascontiguousarray(origin, dtype=np.float64),
-                          np.ascontiguousarray(T_world_camera[:3, :3], dtype=np.float64),
-                          xs, ys, gb.depth, world.fires, world.wind, _FLAME_TEX, float(time),
+        fire.fire_volumes(rays.origin, rays.R, rays.xs, rays.ys, gb.depth, world.fires,
+                          world.wind, FLAME_TEXTURE, float(time),
                           vol["alpha"], vol["emission"], vol["flame_t"], vol["smoke_tau"],
                           vol["smoke_t"])
         veil = np.exp(-vol["smoke_tau"])[..., None]

@@ -15,6 +15,7 @@ from numba import njit
 
 from anomalynav.sim.conditions import Condition
 from anomalynav.sim.materials import MIP_LEVELS, TEX_SIZE, Mat, TextureBank
+from anomalynav.sim.raycast import CameraRays
 
 
 @dataclass(frozen=True, eq=False)
@@ -125,16 +126,13 @@ def _light_params(cond: Condition, sun: np.ndarray) -> np.ndarray:
                      cond.ambient, cond.wetness, cond.visibility], dtype=np.float64)
 
 
-def shade(gb: GBuffer, cond: Condition, sun: np.ndarray, origin: np.ndarray, R: np.ndarray,
-          xs: np.ndarray, ys: np.ndarray, fx: float, tint: np.ndarray, bank: TextureBank
-          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def shade(gb: GBuffer, cond: Condition, sun: np.ndarray, rays: CameraRays, tint: np.ndarray,
+          bank: TextureBank) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Linear radiance of every pixel after haze, before exposure.
 
     Args:
-        sun: (3,) unit direction to the sun; origin: (3,) camera centre; R: (3, 3)
-            world-from-optical rotation; xs, ys: (W,), (H,) normalised image coordinates;
-            fx: focal length (px, sets the texture level); tint: (ny*nx, 3) float32 world
-            colour variation per vertex.
+        gb: what the ``rays`` hit; sun: (3,) unit direction to the sun; tint: (ny*nx, 3)
+            float32 world colour variation per vertex; bank: the material textures.
     Returns:
         (H, W, 3) float32 radiance; (H, W) float32 1 where the sun lights the surface;
         (H, W) float32 specular strength 0..1.
@@ -144,10 +142,10 @@ def shade(gb: GBuffer, cond: Condition, sun: np.ndarray, origin: np.ndarray, R: 
     sunlit = np.empty((h, w), np.float32)
     specular = np.empty((h, w), np.float32)
     _shade_kernel(gb.depth, gb.point, gb.normal, gb.material, gb.shadow, gb.vidx,
-                  np.ascontiguousarray(origin, np.float64), np.ascontiguousarray(R, np.float64),
-                  xs, ys, float(fx), bank.texels, bank.offset, bank.scale, bank.tile, bank.gloss,
-                  bank.wet_dark, tint, _light_params(cond, sun), int(Mat.WATER), int(Mat.MUD),
-                  radiance, sunlit, specular)
+                  rays.origin, rays.R, rays.xs, rays.ys, rays.fx, bank.texels, bank.offset,
+                  bank.scale, bank.tile, bank.gloss, bank.wet_dark, tint,
+                  _light_params(cond, sun), int(Mat.WATER), int(Mat.MUD), radiance, sunlit,
+                  specular)
     return radiance, sunlit, specular
 
 
