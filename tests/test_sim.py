@@ -18,6 +18,7 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
+from anomalynav.pipeline.footholds import footholds_seen
 from anomalynav.sim import contact_sheet, raycast, simulate_sortie
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.render import Rendered, render
@@ -118,7 +119,7 @@ def test_seen_footholds_project_onto_traversable_pixels(site_sun: Path) -> None:
     seen = on_traversable = 0
     for i in range(len(s)):
         f = s.frame(i)
-        _, uv = s.footholds_seen(i, f.depth)
+        _, uv = footholds_seen(s, i, f.depth)
         u, v = np.rint(uv).astype(int).T
         seen += len(uv)
         on_traversable += int((f.label[v, u] == 1).sum())

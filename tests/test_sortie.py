@@ -18,6 +18,7 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
+from anomalynav.pipeline.footholds import footholds_seen
 
 W, H = 40, 30
 K = camera.intrinsics(30.0, 30.0, 19.5, 14.5)
@@ -145,10 +146,10 @@ def test_footholds_seen_checks_view_and_occlusion(tmp_path: Path) -> None:
         w.set_footholds([0, 0, 0, 0], ["LF", "RF", "LH", "RH"],
                         [[2.0, 0.0, 1.0], [5.0, 0.0, 1.0], [-2.0, 0.0, 1.0], [2.0, 9.0, 1.0]])
     s = read_sortie(tmp_path / "s")
-    idx, uv = s.footholds_seen(0)
+    idx, uv = footholds_seen(s, 0)
     assert idx.tolist() == [0]
     np.testing.assert_allclose(uv[0], [K[0, 2], K[1, 2]])
-    idx, _ = s.footholds_seen(0, np.zeros((H, W), np.float32))  # no measured depth: unseen
+    idx, _ = footholds_seen(s, 0, np.zeros((H, W), np.float32))  # no measured depth: unseen
     assert len(idx) == 0
 
 

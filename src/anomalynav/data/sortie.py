@@ -39,7 +39,6 @@ from typing import Any
 import cv2
 import numpy as np
 
-from anomalynav import camera
 from anomalynav.atomic import atomic_dir
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json_object
@@ -269,35 +268,6 @@ class Sortie:
     def world(self) -> WorldTruth | None:
         """The world's ground truth (simulated sorties), or None when the sortie has none."""
         return _read_world(self.root / "world") if (self.root / "world").exists() else None
-
-    def footholds_seen(self, i: int, depth: np.ndarray | None = None, *, min_depth: float = 0.1,
-                       margin: int = 0) -> tuple[np.ndarray, np.ndarray]:
-        """Footholds that frame i sees: in view and not occluded by its measured depth.
-
-        Occlusion test (FACTS.md §5): visible if the projected depth is at most the measured
-        depth + max(4 cm, 3 sigma_Z) with sigma_Z = 0.0038 z^2; no measured depth -> not seen.
-
-        Args:
-            depth: (H, W) float32 measured depth of frame i (read from disk when None).
-            min_depth: metres; nearer points are not seen.
-            margin: pixels; the foothold must be this far inside the image.
-        Returns:
-            (K,) indices into ``footholds`` and (K, 2) float64 pixel coordinates (u, v).
-        """
-        if depth is None:
-            depth = self.frame(i).depth
-        p_cam = camera.transform(camera.invert(self.poses[i]), self.footholds.xyz)
-        uv, z = camera.project(p_cam, self.K)
-        ok = z > min_depth
-        uv = np.where(ok[:, None], uv, -1.0)
-        u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-        ok &= (u >= margin) & (u < self.width - margin) & (v >= margin) & (v < self.height - margin)
-        idx = np.flatnonzero(ok)
-        measured = depth[v[idx].astype(np.intp), u[idx].astype(np.intp)]
-        z_idx = z[idx]
-        tol = np.maximum(0.04, 3 * 0.0038 * z_idx**2)
-        seen = (measured > 0) & (z_idx <= measured + tol)
-        return idx[seen], uv[idx[seen]]
 
 
 def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np.ndarray:

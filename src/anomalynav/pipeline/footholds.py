@@ -18,7 +18,8 @@ on safely. This module decides, for every frame, which footholds it sees well en
    dominate; views before touchdown first, then a seeded random order among equals.
 
 Steps 1-2 are vectorised over all (foothold, frame) pairs at once (``candidate_views``);
-step 3 needs one frame's depth (``visibility``); step 4 is ``ViewCap``.
+step 3 needs one frame's depth (``visibility``); step 4 is ``ViewCap``. ``footholds_seen``
+applies steps 2-3 to every foothold in one frame, without the horizon (contact sheets).
 Conventions: world frame z up; camera optical frame (x right, y down, z forward); poses
 ``T_world_camera`` (4, 4) float64; pixel centres at integer (u, v); a patch centred on (u, v)
 spans rows ``v - patch//2 .. v + patch//2 - 1`` and the same for columns.
@@ -30,6 +31,9 @@ import heapq
 from dataclasses import asdict, dataclass
 
 import numpy as np
+
+from anomalynav import camera
+from anomalynav.data.sortie import Sortie
 
 #: Visibility codes returned by ``visibility``.
 VISIBLE, NO_DEPTH, OCCLUDED = 0, 1, 2
@@ -113,6 +117,40 @@ def visibility(z_proj: np.ndarray, z_measured: np.ndarray,
     out[has & (zp <= zm + tol)] = VISIBLE
     out[has & ~(zp <= zm + tol)] = OCCLUDED
     return out
+
+
+def footholds_seen(sortie: Sortie, i: int, depth: np.ndarray | None = None, *,
+                   rules: ViewRules = ViewRules(), margin: int = 0
+                   ) -> tuple[np.ndarray, np.ndarray]:
+    """Footholds that frame i sees, whatever their touchdown time (contact sheets).
+
+    Seen: in front of the camera (``rules.min_depth`` < z, and z <= ``rules.max_depth``
+    if set), the rounded pixel at least ``margin`` pixels inside the image, and
+    ``VISIBLE`` by the occlusion test (``visibility`` with ``rules``).
+
+    Args:
+        sortie: the sortie; i: frame position in it.
+        depth: (H, W) float32 measured depth (m) of frame i (read from disk when None).
+        rules: the view rules (the horizon, patch and cap are not used here).
+        margin: pixels.
+    Returns:
+        (K,) indices into ``sortie.footholds`` and (K, 2) float64 pixel coordinates (u, v).
+    """
+    if depth is None:
+        depth = sortie.frame(i).depth
+    p_cam = camera.transform(camera.invert(sortie.poses[i]), sortie.footholds.xyz)
+    uv, z = camera.project(p_cam, sortie.K)
+    ok = z > rules.min_depth
+    if rules.max_depth is not None:
+        ok &= z <= rules.max_depth
+    uv = np.where(ok[:, None], uv, -1.0)
+    u, v = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    ok &= ((u >= margin) & (u < sortie.width - margin)
+           & (v >= margin) & (v < sortie.height - margin))
+    idx = np.flatnonzero(ok)
+    measured = depth[v[idx].astype(np.intp), u[idx].astype(np.intp)]
+    seen = idx[visibility(z[idx], measured, rules) == VISIBLE]
+    return seen, uv[seen]
 
 
 def trajectory_travel(poses: np.ndarray) -> np.ndarray:

@@ -11,6 +11,7 @@ import numpy as np
 from anomalynav.atomic import atomic_file
 from anomalynav.data.sortie import HAZARD_NAMES, Hazard, read_sortie
 from anomalynav.errors import InputError
+from anomalynav.pipeline.footholds import footholds_seen
 
 TILE_WIDTH = 200
 DEPTH_RANGE_M = 10.0
@@ -77,7 +78,7 @@ def contact_sheet(sortie: Path, out: Path, n_frames: int = 6) -> Path:
         f = s.frame(int(i))
         rgb = cv2.resize(cv2.cvtColor(f.rgb, cv2.COLOR_RGB2BGR), (tw, th),
                          interpolation=cv2.INTER_AREA)
-        _, uv = s.footholds_seen(int(i), f.depth)
+        _, uv = footholds_seen(s, int(i), f.depth)
         for u, v in uv * k:
             cv2.circle(rgb, (round(u), round(v)), 3, (0, 0, 0), -1, cv2.LINE_AA)
             cv2.circle(rgb, (round(u), round(v)), 2, (255, 255, 0), -1, cv2.LINE_AA)
