@@ -22,7 +22,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -128,7 +128,8 @@ class _Cfg:
                              f"(known: {', '.join(sorted(keys))})", path)
         self.data, self.path, self.where = data, path, where
 
-    def _name(self, key: str) -> str:
+    def qualified(self, key: str) -> str:
+        """The key's dotted name in the file, e.g. ``poses.extrinsic.translation``."""
         return f"{self.where}.{key}" if self.where else key
 
     def has(self, key: str) -> bool:
@@ -139,34 +140,34 @@ class _Cfg:
         value = self.data.get(key)
         if value is None:
             if required:
-                raise InputError(f"missing {self._name(key)}", self.path)
+                raise InputError(f"missing {self.qualified(key)}", self.path)
             return default
         if kind is float and isinstance(value, int) and not isinstance(value, bool):
             value = float(value)
         if not isinstance(value, kind) or (isinstance(value, bool) and kind is not bool):
             names = kind.__name__ if isinstance(kind, type) else "/".join(k.__name__
                                                                          for k in kind)
-            raise InputError(f"{self._name(key)} must be a {names}, not {value!r}", self.path)
+            raise InputError(f"{self.qualified(key)} must be a {names}, not {value!r}", self.path)
         if isinstance(value, float) and not math.isfinite(value):
-            raise InputError(f"{self._name(key)} must be finite", self.path)
+            raise InputError(f"{self.qualified(key)} must be finite", self.path)
         return value
 
     def positive(self, key: str, default: float | None) -> float | None:
         value = self.get(key, float, default)
         if value is not None and value <= 0:
-            raise InputError(f"{self._name(key)} must be > 0", self.path)
+            raise InputError(f"{self.qualified(key)} must be > 0", self.path)
         return value
 
     def topic(self, key: str, required: bool = True) -> str | None:
         """A topic given as ``key: /name`` or ``key: {topic: /name}``."""
         value = self.data.get(key)
         if isinstance(value, dict):
-            value = _Cfg(value, self.path, self._name(key), {"topic"}).get("topic", str,
+            value = _Cfg(value, self.path, self.qualified(key), {"topic"}).get("topic", str,
                                                                             required=True)
         if value is None and not required:
             return None
         if not isinstance(value, str) or not value.strip():
-            raise InputError(f"{self._name(key)} must be a topic name", self.path)
+            raise InputError(f"{self.qualified(key)} must be a topic name", self.path)
         return value.strip()
 
     def names(self, key: str) -> dict[str, str]:
@@ -175,14 +176,14 @@ class _Cfg:
         out = {}
         for k, v in value.items():
             if not isinstance(v, str) or not v.strip() or "," in str(k) or "\n" in str(k):
-                raise InputError(f"{self._name(key)}.{k} must map a foot name (no commas) "
+                raise InputError(f"{self.qualified(key)}.{k} must map a foot name (no commas) "
                                  "to a name", self.path)
             out[str(k)] = v.strip()
         return out
 
     def section(self, key: str, keys: Iterable[str]) -> _Cfg:
         value = self.data.get(key)
-        return _Cfg({} if value is None else value, self.path, self._name(key), keys)
+        return _Cfg({} if value is None else value, self.path, self.qualified(key), keys)
 
 
 def _vector(value: Any, n: int, name: str, path: Path) -> np.ndarray:
@@ -201,16 +202,16 @@ def _extrinsic(cfg: _Cfg) -> np.ndarray:
     link -> optical rotation (the rotation was given for an x-forward camera link)."""
     T = np.eye(4)
     T[:3, 3] = _vector(cfg.get("translation", list, [0, 0, 0]), 3,
-                       cfg._name("translation"), cfg.path)
+                       cfg.qualified("translation"), cfg.path)
     if cfg.has("quaternion") and cfg.has("rpy_deg"):
         raise InputError(f"{cfg.where}: give quaternion or rpy_deg, not both", cfg.path)
     if cfg.has("quaternion"):
-        q = _vector(cfg.get("quaternion", list), 4, cfg._name("quaternion"), cfg.path)
+        q = _vector(cfg.get("quaternion", list), 4, cfg.qualified("quaternion"), cfg.path)
         if np.linalg.norm(q) < 1e-9:
-            raise InputError(f"{cfg._name('quaternion')} is zero", cfg.path)
+            raise InputError(f"{cfg.qualified('quaternion')} is zero", cfg.path)
         T[:3, :3] = Rotation.from_quat(q).as_matrix()
     elif cfg.has("rpy_deg"):
-        rpy = _vector(cfg.get("rpy_deg", list), 3, cfg._name("rpy_deg"), cfg.path)
+        rpy = _vector(cfg.get("rpy_deg", list), 3, cfg.qualified("rpy_deg"), cfg.path)
         T[:3, :3] = Rotation.from_euler("xyz", rpy, degrees=True).as_matrix()
     if cfg.get("optical", bool, False):
         T[:3, :3] = T[:3, :3] @ camera.R_LINK_OPTICAL
@@ -504,20 +505,21 @@ class TfBuffer:
         if common is None:
             raise InputError(f"no TF path between {target!r} and {source!r}", self.bag)
         gap_ns = round(max_gap * NS)
+        T_common_source, valid_s = self._to_ancestor(up_s, common, stamps, gap_ns)
+        T_common_target, valid_t = self._to_ancestor(up_t, common, stamps, gap_ns)
+        return _invert_all(T_common_target) @ T_common_source, valid_s & valid_t
+
+    def _to_ancestor(self, chain: list[str], ancestor: str, stamps: np.ndarray, gap_ns: int
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """(M, 4, 4) T_ancestor_frame along ``chain`` (frame first, then its parents) and
+        (M,) bool valid (no gap on any dynamic edge)."""
+        T = np.tile(np.eye(4), (len(stamps), 1, 1))
         valid = np.ones(len(stamps), dtype=bool)
-
-        def to_common(chain: list[str]) -> np.ndarray:
-            nonlocal valid
-            T = np.tile(np.eye(4), (len(stamps), 1, 1))
-            for child in chain[: chain.index(common)]:
-                E, ok = self._edge(child, stamps, gap_ns)
-                T = E @ T
-                valid &= ok
-            return T
-
-        T_common_source = to_common(up_s)
-        T_common_target = to_common(up_t)
-        return _invert_all(T_common_target) @ T_common_source, valid
+        for child in chain[: chain.index(ancestor)]:
+            E, ok = self._edge(child, stamps, gap_ns)
+            T = E @ T
+            valid &= ok
+        return T, valid
 
 
 # --------------------------------------------------------------------------- pairing
@@ -693,56 +695,82 @@ def _camera_poses(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, camera_frame: str,
     return T_odom_body @ T_body_cam, valid & ok
 
 
-def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, bag: Path
-               ) -> tuple[np.ndarray, list[str], np.ndarray, int]:
-    """(K,) int64 stamps ns, K foot names, (K, 3) odom-frame points, number skipped for TF
-    gaps."""
+@dataclass(frozen=True, eq=False)
+class BagFootholds:
+    """Footholds found in the bag, in (stamp, foot) order.
+
+    Attributes:
+        stamps: (K,) int64 touchdown header stamps (ns).
+        names: K foot names.
+        xyz: (K, 3) float64 points (m) in the odometry frame.
+        skipped: touchdowns dropped because TF had a gap at their stamp.
+    """
+
+    stamps: np.ndarray
+    names: list[str]
+    xyz: np.ndarray
+    skipped: int
+
+
+#: Footholds of one foot: foot name, (n,) int64 stamps (ns), (n, 3) odom points, skipped.
+_FootTrack = tuple[str, np.ndarray, np.ndarray, int]
+
+
+def _point_footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> list[_FootTrack]:
+    """PointStamped touchdowns per foot and frame, moved into the odometry frame by TF."""
+    tracks = []
+    for foot, rows in p.points.items():
+        for frame in sorted({r[1] or cfg.odom_frame for r in rows}):
+            sel = [r for r in rows if (r[1] or cfg.odom_frame) == frame]
+            s = np.array([r[0] for r in sel], dtype=np.int64)
+            pts = np.array([r[2] for r in sel], dtype=np.float64).reshape(-1, 3)
+            skipped = 0
+            if frame != cfg.odom_frame:
+                T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
+                pts = np.einsum("nij,nj->ni", T[:, :3, :3], pts) + T[:, :3, 3]
+                skipped = int((~ok).sum())
+                s, pts = s[ok], pts[ok]
+            tracks.append((foot, s, pts, skipped))
+    return tracks
+
+
+def _contact_footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> list[_FootTrack]:
+    """Touchdowns per foot from its contact topic, at the foot frame's TF position."""
     fc = cfg.footholds
-    stamps: list[np.ndarray] = []
-    names: list[str] = []
-    xyz: list[np.ndarray] = []
-    skipped = 0
-    if fc.source == "points":
-        for foot, rows in p.points.items():
-            for frame in sorted({r[1] or cfg.odom_frame for r in rows}):
-                sel = [r for r in rows if (r[1] or cfg.odom_frame) == frame]
-                s = np.array([r[0] for r in sel], dtype=np.int64)
-                pts = np.array([r[2] for r in sel], dtype=np.float64).reshape(-1, 3)
-                if frame != cfg.odom_frame:
-                    T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
-                    pts = np.einsum("nij,nj->ni", T[:, :3, :3], pts) + T[:, :3, 3]
-                    skipped += int((~ok).sum())
-                    s, pts = s[ok], pts[ok]
-                stamps.append(s)
-                names += [foot] * len(s)
-                xyz.append(pts)
-    elif fc.source == "contacts":
-        for foot, frame in fc.frames.items():
-            rows = sorted(p.contacts.get(foot, []), key=lambda r: r[0])
-            if not rows:
-                continue
-            s = np.array([r[0] for r in rows], dtype=np.int64)
-            v = np.array([r[1] for r in rows], dtype=np.float64)
-            threshold = 0.5 if fc.force_threshold is None else fc.force_threshold
-            on = v > threshold
-            # touchdowns: observed rising edges; a foot already down at the first sample
-            # touched down before the log began, at an unknown instant
-            s = s[1:][on[1:] & ~on[:-1]]
-            if not len(s):
-                continue
-            T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
-            pts = T[:, :3, 3].copy()
-            pts[:, 2] -= fc.foot_radius
-            skipped += int((~ok).sum())
-            stamps.append(s[ok])
-            names += [foot] * int(ok.sum())
-            xyz.append(pts[ok])
+    tracks = []
+    for foot, frame in fc.frames.items():
+        rows = sorted(p.contacts.get(foot, []), key=lambda r: r[0])
+        if not rows:
+            continue
+        s = np.array([r[0] for r in rows], dtype=np.int64)
+        v = np.array([r[1] for r in rows], dtype=np.float64)
+        threshold = 0.5 if fc.force_threshold is None else fc.force_threshold
+        on = v > threshold
+        # touchdowns: observed rising edges; a foot already down at the first sample
+        # touched down before the log began, at an unknown instant
+        s = s[1:][on[1:] & ~on[:-1]]
+        if not len(s):
+            continue
+        T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
+        pts = T[:, :3, 3].copy()
+        pts[:, 2] -= fc.foot_radius
+        tracks.append((foot, s[ok], pts[ok], int((~ok).sum())))
+    return tracks
+
+
+def _footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> BagFootholds:
+    """Every touchdown the config's foothold source gives, sorted by (stamp, foot)."""
+    source = cfg.footholds.source
+    tracks = (_point_footholds(p, cfg, tf) if source == "points"
+              else _contact_footholds(p, cfg, tf) if source == "contacts" else [])
+    skipped = sum(t[3] for t in tracks)
+    names = [foot for foot, s, _, _ in tracks for _ in range(len(s))]
     if not names:
-        return np.zeros(0, np.int64), [], np.zeros((0, 3)), skipped
-    s_all = np.concatenate(stamps)
-    p_all = np.concatenate(xyz)
+        return BagFootholds(np.zeros(0, np.int64), [], np.zeros((0, 3)), skipped)
+    s_all = np.concatenate([t[1] for t in tracks])
+    p_all = np.concatenate([t[2] for t in tracks])
     order = sorted(range(len(names)), key=lambda k: (int(s_all[k]), names[k]))
-    return s_all[order], [names[k] for k in order], p_all[order], skipped
+    return BagFootholds(s_all[order], [names[k] for k in order], p_all[order], skipped)
 
 
 class _FrameSink:
@@ -768,6 +796,7 @@ class _FrameSink:
                     self.error = exc
 
     def put(self, stamp_ns: int, rgb: np.ndarray, depth: np.ndarray, T: np.ndarray) -> None:
+        """Queue one frame (raises a write error of an earlier frame)."""
         if self.error is not None:
             raise self.error
         self.q.put((stamp_ns, rgb, depth, T))
@@ -781,6 +810,105 @@ class _FrameSink:
         self.thread.join()
         if self.error is not None and not discard:
             raise self.error
+
+
+@dataclass(frozen=True, eq=False)
+class Pairing:
+    """Colour and depth messages of the first pass, paired, with a pose per pair.
+
+    Attributes:
+        colour, depth: (N,) and (M,) int64 header stamps (ns) in message order.
+        colour_index, depth_index: (P,) message indices of the pairs (``pair_stamps``).
+        poses: (P, 4, 4) float64 T_odom_camera at the pairs' colour stamps.
+        valid: (P,) bool, False where TF (or the pose topic) has a gap.
+    """
+
+    colour: np.ndarray
+    depth: np.ndarray
+    colour_index: np.ndarray
+    depth_index: np.ndarray
+    poses: np.ndarray
+    valid: np.ndarray
+
+
+def _pair(p: _Pass1, cfg: IngestConfig, tf: TfBuffer, camera_frame: str, bag: Path
+          ) -> Pairing:
+    """Pair colour and depth by header stamp and look up the camera pose of each pair."""
+    colour = np.asarray(p.colour_stamps, dtype=np.int64)
+    depth = np.asarray(p.depth_stamps, dtype=np.int64)
+    ci, di = pair_stamps(colour, depth, round(cfg.pair_tolerance * NS))
+    poses, valid = _camera_poses(p, cfg, tf, camera_frame, colour[ci], bag)
+    return Pairing(colour=colour, depth=depth, colour_index=ci, depth_index=di, poses=poses,
+                   valid=valid)
+
+
+@dataclass(frozen=True, eq=False)
+class IngestPlan:
+    """What the second pass writes.
+
+    Attributes:
+        info: the camera's CameraInfo; camera_frame: its frame id.
+        stamps: (F,) int64 colour header stamps (ns) of the frames, in stamp order.
+        colour, depth: (F,) message indices of their images on the colour and depth topics.
+        poses: (F, 4, 4) float64 T_odom_camera.
+        footholds: the touchdowns.
+    """
+
+    info: rosbag.CameraInfo
+    camera_frame: str
+    stamps: np.ndarray
+    colour: np.ndarray
+    depth: np.ndarray
+    poses: np.ndarray
+    footholds: BagFootholds
+
+
+def _camera(p: _Pass1, cfg: IngestConfig, bag: Path, config: Path
+            ) -> tuple[rosbag.CameraInfo, str]:
+    """The first CameraInfo and the camera frame id (config, CameraInfo or colour header)."""
+    if p.info is None:
+        raise InputError(f"camera_info topic {cfg.camera_info_topic} has no messages", bag)
+    camera_frame = cfg.camera_frame or p.info.frame_id or p.colour_frame
+    if not camera_frame:
+        raise InputError("the images name no frame: set camera_frame in the config", config)
+    return p.info, camera_frame
+
+
+def _warnings(cfg: IngestConfig, info: rosbag.CameraInfo, pairs: Pairing,
+              feet: BagFootholds) -> list[str]:
+    """Problems that do not stop the ingest: repeated stamps, feet without footholds,
+    distortion."""
+    warnings = []
+    for name, stamps in (("colour", pairs.colour), ("depth", pairs.depth)):
+        repeated = len(stamps) - len(np.unique(stamps))
+        if repeated:
+            warnings.append(f"{repeated} {name} messages repeat another's header stamp "
+                            "(does the driver stamp its images?)")
+    fc = cfg.footholds
+    for foot in (fc.topics if fc.source == "points" else fc.frames
+                 if fc.source == "contacts" else {}):
+        if foot not in feet.names:
+            warnings.append(f"no footholds for foot {foot!r}")
+    if info.D.size and np.abs(info.D).max() > 0:
+        warnings.append("camera_info has non-zero distortion; anomalynav assumes "
+                        "rectified images (record the image_rect topics)")
+    return warnings
+
+
+#: Summary counts that sortie.json keeps under ``ingest``.
+_INGEST_COUNTS = ("colour_messages", "depth_messages", "paired", "unpaired_colour",
+                  "unpaired_depth", "tf_gap_skipped", "foothold_tf_gap_skipped", "every",
+                  "max_frames")
+
+
+def _sortie_meta(cfg: IngestConfig, bag: Path, summary: dict[str, Any]) -> dict[str, Any]:
+    """The top-level sortie.json fields of an ingested sortie: source, topics, robot, counts."""
+    return {"source": "rosbag", "bag": str(bag), "odom_frame": cfg.odom_frame,
+            "topics": {"colour": cfg.colour_topic, "depth": cfg.depth_topic,
+                       "camera_info": cfg.camera_info_topic, "poses": cfg.poses.source
+                       if cfg.poses.source == "tf" else cfg.poses.topic},
+            "robot": cfg.robot,
+            "ingest": {k: summary[k] for k in _INGEST_COUNTS}}
 
 
 def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
@@ -813,53 +941,36 @@ def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
     cfg = load_config(config)
     check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie", source=bag,
                       source_what="bag")
-    warnings: list[str] = []
     with rosbag.BagReader(bag) as reader:
-        topics = _check_topics(reader, cfg)
         tf = TfBuffer(bag)
-        p = _first_pass(reader, cfg, bag, tf, topics)
-        if p.info is None:
-            raise InputError(f"camera_info topic {cfg.camera_info_topic} has no messages", bag)
-        camera_frame = cfg.camera_frame or p.info.frame_id or p.colour_frame
-        if not camera_frame:
-            raise InputError("the images name no frame: set camera_frame in the config", config)
-        colour = np.asarray(p.colour_stamps, dtype=np.int64)
-        depth = np.asarray(p.depth_stamps, dtype=np.int64)
-        ci, di = pair_stamps(colour, depth, round(cfg.pair_tolerance * NS))
-        T_all, valid = _camera_poses(p, cfg, tf, camera_frame, colour[ci], bag)
-        keep = np.flatnonzero(valid)[::every]
-        if max_frames is not None:
-            keep = keep[:max_frames]
-        f_stamps, f_names, f_xyz, f_skipped = _footholds(p, cfg, tf, bag)
+        p = _first_pass(reader, cfg, bag, tf, _check_topics(reader, cfg))
+        info, camera_frame = _camera(p, cfg, bag, config)
+        pairs = _pair(p, cfg, tf, camera_frame, bag)
+        keep = np.flatnonzero(pairs.valid)[::every][:max_frames]
+        feet = _footholds(p, cfg, tf)
+        n_colour, n_depth = len(pairs.colour), len(pairs.depth)
         summary: dict[str, Any] = {
             "bag": str(bag), "out": str(out), "frames": len(keep),
-            "colour_messages": len(colour), "depth_messages": len(depth),
-            "paired": len(ci), "unpaired_colour": len(colour) - len(ci),
-            "unpaired_depth": len(depth) - len(di),
-            "tf_gap_skipped": int((~valid).sum()), "footholds": len(f_names),
-            "foothold_tf_gap_skipped": f_skipped, "camera_frame": camera_frame,
+            "colour_messages": n_colour, "depth_messages": n_depth,
+            "paired": len(pairs.colour_index),
+            "unpaired_colour": n_colour - len(pairs.colour_index),
+            "unpaired_depth": n_depth - len(pairs.depth_index),
+            "tf_gap_skipped": int((~pairs.valid).sum()), "footholds": len(feet.names),
+            "foothold_tf_gap_skipped": feet.skipped, "camera_frame": camera_frame,
             "odom_frame": cfg.odom_frame, "every": every, "max_frames": max_frames,
         }
         if not len(keep):
             raise InputError(
-                f"no frame to write: {len(colour)} colour and {len(depth)} depth messages, "
-                f"{len(ci)} paired within {cfg.pair_tolerance} s, {summary['tf_gap_skipped']} "
-                f"without a pose ({cfg.odom_frame} -> {camera_frame})", bag)
-        for name, stamps in (("colour", colour), ("depth", depth)):
-            repeated = len(stamps) - len(np.unique(stamps))
-            if repeated:
-                warnings.append(f"{repeated} {name} messages repeat another's header stamp "
-                                "(does the driver stamp its images?)")
-        fc = cfg.footholds
-        for foot in (fc.topics if fc.source == "points" else fc.frames
-                     if fc.source == "contacts" else {}):
-            if foot not in f_names:
-                warnings.append(f"no footholds for foot {foot!r}")
-        if p.info.D.size and np.abs(p.info.D).max() > 0:
-            warnings.append("camera_info has non-zero distortion; anomalynav assumes "
-                            "rectified images (record the image_rect topics)")
-        _write(reader, cfg, bag, out, p, camera_frame, colour, depth, ci[keep], di[keep],
-               T_all[keep], f_stamps, f_names, f_xyz, summary, warnings, progress)
+                f"no frame to write: {n_colour} colour and {n_depth} depth messages, "
+                f"{summary['paired']} paired within {cfg.pair_tolerance} s, "
+                f"{summary['tf_gap_skipped']} without a pose ({cfg.odom_frame} -> "
+                f"{camera_frame})", bag)
+        warnings = _warnings(cfg, info, pairs, feet)
+        ci = pairs.colour_index[keep]
+        plan = IngestPlan(info=info, camera_frame=camera_frame, stamps=pairs.colour[ci],
+                          colour=ci, depth=pairs.depth_index[keep], poses=pairs.poses[keep],
+                          footholds=feet)
+        _write_sortie(reader, cfg, bag, out, plan, _sortie_meta(cfg, bag, summary), progress)
     seconds = time.perf_counter() - t_start
     summary.update(seconds=round(seconds, 3),
                    frames_per_second=round(summary["frames"] / max(seconds, 1e-9), 1),
@@ -867,69 +978,71 @@ def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
     return summary
 
 
-def _write(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path, p: _Pass1,
-           camera_frame: str, colour: np.ndarray, depth: np.ndarray, ci: np.ndarray,
-           di: np.ndarray, poses: np.ndarray, f_stamps: np.ndarray, f_names: Sequence[str],
-           f_xyz: np.ndarray, summary: dict[str, Any], warnings: list[str],
-           progress: bool) -> None:
-    """Second pass: decode the kept frames in stamp order and write the sortie."""
-    info = p.info
-    assert info is not None
-    slot_of_colour = {int(c): k for k, c in enumerate(ci)}
-    slot_of_depth = {int(d): k for k, d in enumerate(di)}
-    n = len(ci)
+def _decode(topic: str, msgtype: str, msg: Any, cfg: IngestConfig, info: rosbag.CameraInfo,
+            bag: Path) -> np.ndarray:
+    """A colour (H, W, 3) uint8 R,G,B or depth (H, W) float32 metres image of one message,
+    of the CameraInfo's size (depth beyond ``depth_max_range`` set to 0, invalid)."""
+    try:
+        if topic == cfg.colour_topic:
+            img = rosbag.colour_to_rgb(msg, msgtype)
+        else:
+            img = rosbag.depth_to_metres(msg, msgtype, cfg.depth_scale)
+    except rosbag.DecodeError as exc:
+        raise InputError(f"topic {topic}: {exc}", bag) from None
+    _check_size(img, info, topic, bag)
+    if topic == cfg.depth_topic and cfg.depth_max_range is not None:
+        img[img > cfg.depth_max_range] = 0
+    return img
+
+
+def _second_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, plan: IngestPlan,
+                 sink: _FrameSink) -> int:
+    """Decode the planned frames' images in bag order and hand each frame to ``sink`` as
+    soon as both its images are in, in stamp order; returns how many frames it handed."""
+    slot_of_colour = {int(c): k for k, c in enumerate(plan.colour)}
+    slot_of_depth = {int(d): k for k, d in enumerate(plan.depth)}
     rgbs: dict[int, np.ndarray] = {}
     depths: dict[int, np.ndarray] = {}
-    distortion = ({"model": "none", "coeffs": []} if not (info.D.size and np.abs(info.D).max())
-                  else {"model": info.distortion_model, "coeffs": info.D.tolist()})
-    meta = {"source": "rosbag", "bag": str(bag), "odom_frame": cfg.odom_frame,
-            "topics": {"colour": cfg.colour_topic, "depth": cfg.depth_topic,
-                       "camera_info": cfg.camera_info_topic, "poses": cfg.poses.source
-                       if cfg.poses.source == "tf" else cfg.poses.topic},
-            "robot": cfg.robot,
-            "ingest": {k: summary[k] for k in ("colour_messages", "depth_messages", "paired",
-                                               "unpaired_colour", "unpaired_depth",
-                                               "tf_gap_skipped", "foothold_tf_gap_skipped",
-                                               "every", "max_frames")}}
-    cam = {"frame_id": camera_frame, "distortion": distortion}
     counters = {cfg.colour_topic: -1, cfg.depth_topic: -1}
     nxt = 0
+    for topic, msgtype, _, msg in reader.messages(counters):
+        counters[topic] += 1
+        k = counters[topic]
+        if topic == cfg.colour_topic and k in slot_of_colour:
+            rgbs[slot_of_colour[k]] = _decode(topic, msgtype, msg, cfg, plan.info, bag)
+        elif topic == cfg.depth_topic and k in slot_of_depth:
+            depths[slot_of_depth[k]] = _decode(topic, msgtype, msg, cfg, plan.info, bag)
+        else:
+            continue
+        while nxt in rgbs and nxt in depths:
+            sink.put(int(plan.stamps[nxt]), rgbs.pop(nxt), depths.pop(nxt), plan.poses[nxt])
+            nxt += 1
+    return nxt
+
+
+def _write_sortie(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path,
+                  plan: IngestPlan, meta: dict[str, Any], progress: bool) -> None:
+    """Second pass: decode the planned frames in stamp order and write the sortie."""
+    info, n = plan.info, len(plan.stamps)
+    distortion = ({"model": "none", "coeffs": []} if not (info.D.size and np.abs(info.D).max())
+                  else {"model": info.distortion_model, "coeffs": info.D.tolist()})
+    cam = {"frame_id": plan.camera_frame, "distortion": distortion}
     bar = tqdm(total=n, disable=not progress, unit="frame", desc="ingest", dynamic_ncols=True)
     try:
         with SortieWriter(out, K=info.K, width=info.width, height=info.height, camera=cam,
                           meta=meta, workers=max(1, min(4, os.cpu_count() or 1))) as w:
             sink = _FrameSink(w, bar)
             try:
-                for topic, msgtype, _, msg in reader.messages(counters):
-                    counters[topic] += 1
-                    k = counters[topic]
-                    try:
-                        if topic == cfg.colour_topic and k in slot_of_colour:
-                            img = rosbag.colour_to_rgb(msg, msgtype)
-                            _check_size(img, info, topic, bag)
-                            rgbs[slot_of_colour[k]] = img
-                        elif topic == cfg.depth_topic and k in slot_of_depth:
-                            d = rosbag.depth_to_metres(msg, msgtype, cfg.depth_scale)
-                            _check_size(d, info, topic, bag)
-                            if cfg.depth_max_range is not None:
-                                d[d > cfg.depth_max_range] = 0
-                            depths[slot_of_depth[k]] = d
-                        else:
-                            continue
-                    except rosbag.DecodeError as exc:
-                        raise InputError(f"topic {topic}: {exc}", bag) from None
-                    while nxt in rgbs and nxt in depths:
-                        sink.put(int(colour[ci[nxt]]), rgbs.pop(nxt), depths.pop(nxt),
-                                 poses[nxt])
-                        nxt += 1
+                written = _second_pass(reader, cfg, bag, plan, sink)
             except BaseException:  # an error, Ctrl-C or SIGTERM: stop writing frames now
                 sink.close(discard=True)
                 raise
             sink.close()
-            if nxt < n:
-                raise InputError(f"bag ends early: {n - nxt} of {n} frames were not found "
+            if written < n:
+                raise InputError(f"bag ends early: {n - written} of {n} frames were not found "
                                  "again on the second read", bag)
-            w.set_footholds(f_stamps / NS, list(f_names), f_xyz, stamp_ns=f_stamps)
+            feet = plan.footholds
+            w.set_footholds(feet.stamps / NS, list(feet.names), feet.xyz, stamp_ns=feet.stamps)
     finally:
         bar.close()
 
