@@ -32,14 +32,14 @@ def main() -> None:
     with tempfile.TemporaryDirectory(prefix="bench_extract.") as tmp:
         sortie = args.sortie
         if sortie is None:
-            from anomalynav.sim.simulate import simulate_sortie
+            from anomalynav.sim import SimSettings, simulate_sortie
 
             w, h = (int(x) for x in args.resolution.lower().split("x"))
             sortie = Path(tmp) / "sortie"
             t0 = time.perf_counter()
-            simulate_sortie(sortie, world="site", condition=args.condition,
-                            frames=args.frames, seed=args.seed, resolution=(w, h),
-                            progress=False)
+            simulate_sortie(sortie, SimSettings(world="site", condition=args.condition,
+                                                frames=args.frames, seed=args.seed,
+                                                resolution=(w, h)), progress=False)
             print(f"simulated {args.frames} frames {w}x{h} in "
                   f"{time.perf_counter() - t0:.1f} s (not counted)")
         negatives = None if args.negatives == "none" else args.negatives

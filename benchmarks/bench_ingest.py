@@ -28,7 +28,7 @@ from anomalynav.data.sortie import read_sortie
 from anomalynav.ros import rosbag
 from anomalynav.ros.ingest import ingest_bag
 from anomalynav.ros.rosbag import BagWriter, Transform
-from anomalynav.sim import simulate_sortie
+from anomalynav.sim import SimSettings, simulate_sortie
 
 NS = 1_000_000_000
 CAM = "camera_color_optical_frame"
@@ -81,8 +81,8 @@ def main() -> None:
     args = ap.parse_args()
     work = Path(tempfile.mkdtemp(prefix="bench_ingest_", dir=args.dir))
     try:
-        sim = simulate_sortie(work / "sim", world="site", condition="sun", frames=4, seed=0,
-                              progress=False)
+        sim = simulate_sortie(work / "sim", SimSettings(world="site", condition="sun",
+                                                        frames=4, seed=0), progress=False)
         bag = work / ("bench.bag" if args.fmt == "ros1" else "bench")
         secs = write_bench_bag(bag, sim, args.frames, args.fmt)
         size = sum(p.stat().st_size for p in ([bag] if bag.is_file() else bag.rglob("*")))

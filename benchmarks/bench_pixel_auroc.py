@@ -32,7 +32,7 @@ from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.pipeline.infer import PixelEvaluation, infer_frames
 from anomalynav.pipeline.mapping import build_map, map_figure
 from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
-from anomalynav.sim import simulate_sortie
+from anomalynav.sim import SimSettings, simulate_sortie
 
 BANDS = ((0.0, 3.0), (3.0, 6.0), (6.0, 20.0))
 
@@ -63,20 +63,23 @@ def main() -> None:
     for i in range(args.base):
         s = w / "sorties" / f"base_{i}"
         if not (s / "sortie.json").exists():
-            simulate_sortie(s, world="base", condition="sun", frames=args.base_frames,
-                            seed=args.seed + i, progress=False)
+            simulate_sortie(s, SimSettings(world="base", condition="sun",
+                                           frames=args.base_frames, seed=args.seed + i),
+                            progress=False)
         p = w / "patches" / f"base_{i}"
         if not (p / "summary.json").exists():
             extract_sortie(s, p, ExtractSettings(seed=args.seed), progress=False)
         bases.append(f"base_{i}/pos")
     site = w / "sorties" / "site_sun"
     if not (site / "sortie.json").exists():
-        simulate_sortie(site, world="site", condition="sun", frames=args.site_frames,
-                        seed=args.seed + 100, progress=False)
+        simulate_sortie(site, SimSettings(world="site", condition="sun",
+                                          frames=args.site_frames, seed=args.seed + 100),
+                        progress=False)
     map_site = w / "sorties" / f"site_sun_{args.map_frames}"
     if not (map_site / "sortie.json").exists():
-        simulate_sortie(map_site, world="site", condition="sun", frames=args.map_frames,
-                        seed=args.seed + 100, progress=False)
+        simulate_sortie(map_site, SimSettings(world="site", condition="sun",
+                                              frames=args.map_frames, seed=args.seed + 100),
+                        progress=False)
     print(f"data ready ({time.perf_counter() - t0:.0f} s)", flush=True)
 
     run = w / "runs" / "nvp-fixed_RGB+G+N"

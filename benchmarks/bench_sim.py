@@ -24,7 +24,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from anomalynav.sim import fire, simulate_sortie
+from anomalynav.sim import SimSettings, fire, simulate_sortie
 from anomalynav.sim.canvas import sun_visibility
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.materials import texture_bank
@@ -106,7 +106,8 @@ def main() -> None:
                                    render(w, w.truth, k, t, c, np.random.default_rng(0)),
                                    args.repeats)))
     with tempfile.TemporaryDirectory() as tmp:
-        total = once_ms(lambda: simulate_sortie(Path(tmp) / "s", frames=args.frames,
+        total = once_ms(lambda: simulate_sortie(Path(tmp) / "s",
+                                                SimSettings(frames=args.frames),
                                                 progress=False))
     rows.append(("site", f"sortie of {args.frames} frames, end to end, per frame",
                  total / args.frames))

@@ -380,11 +380,12 @@ SIM_CASES = {"sun": {"condition": "sun"}, "rain-drift": {"condition": "rain", "d
 @pytest.fixture(scope="module", params=list(SIM_CASES))
 def sim_sortie(request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
                ) -> Path:
-    from anomalynav.sim.simulate import simulate_sortie
+    from anomalynav.sim import SimSettings, simulate_sortie
 
     out = tmp_path_factory.mktemp(f"sim-{request.param}") / "sortie"
-    return simulate_sortie(out, world="site", frames=40, seed=0, resolution=(W, H),
-                           progress=False, **SIM_CASES[request.param])
+    settings = SimSettings(world="site", frames=40, seed=0, resolution=(W, H),
+                           **SIM_CASES[request.param])
+    return simulate_sortie(out, settings, progress=False)
 
 
 def test_sim_acceptance(sim_sortie: Path, tmp_path: Path) -> None:

@@ -95,10 +95,11 @@ def test_save_plan_files(tmp_path: Path) -> None:
 @pytest.fixture(scope="module")
 def site(tmp_path_factory: pytest.TempPathFactory) -> Sortie:
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.sim import simulate_sortie
+    from anomalynav.sim import SimSettings, simulate_sortie
 
-    root = simulate_sortie(tmp_path_factory.mktemp("site") / "sun", world="site", frames=60,
-                           seed=0, resolution=(212, 120), progress=False)
+    root = simulate_sortie(tmp_path_factory.mktemp("site") / "sun",
+                           SimSettings(world="site", frames=60, seed=0, resolution=(212, 120)),
+                           progress=False)
     return read_sortie(root)
 
 

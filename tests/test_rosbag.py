@@ -28,7 +28,7 @@ from anomalynav.ros import rosbag
 from anomalynav.ros.export import export_results, occupancy_from_probability
 from anomalynav.ros.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
 from anomalynav.ros.rosbag import BagReader, BagWriter, Transform
-from anomalynav.sim import simulate_sortie
+from anomalynav.sim import SimSettings, simulate_sortie
 
 NS = 1_000_000_000
 CAM = "camera_color_optical_frame"
@@ -46,8 +46,8 @@ T_BASE_CAM = T_BASE_LINK @ T_LINK_OPTICAL
 @pytest.fixture(scope="module")
 def source(tmp_path_factory: pytest.TempPathFactory) -> Sortie:
     root = tmp_path_factory.mktemp("sim") / "sortie"
-    simulate_sortie(root, world="site", condition="sun", frames=8, seed=0,
-                    resolution=(160, 120), progress=False)
+    simulate_sortie(root, SimSettings(world="site", condition="sun", frames=8, seed=0,
+                                      resolution=(160, 120)), progress=False)
     return read_sortie(root)
 
 

@@ -19,7 +19,7 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.errors import InputError
 from anomalynav.pipeline.footholds import footholds_seen
-from anomalynav.sim import contact_sheet, raycast, simulate_sortie
+from anomalynav.sim import SimSettings, contact_sheet, raycast, simulate_sortie
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.render import Rendered, render
 from anomalynav.sim.robot import Robot, walk
@@ -74,7 +74,7 @@ def _world_points(depth: np.ndarray, K: np.ndarray, T: np.ndarray) -> np.ndarray
 @pytest.fixture(scope="module")
 def site_sun(tmp_path_factory: pytest.TempPathFactory) -> Path:
     out = tmp_path_factory.mktemp("sorties") / "site_sun"
-    return simulate_sortie(out, frames=10, seed=0, resolution=RES, progress=False)
+    return simulate_sortie(out, SimSettings(frames=10, seed=0, resolution=RES), progress=False)
 
 
 @pytest.fixture(scope="module")
@@ -130,8 +130,8 @@ def test_seen_footholds_project_onto_traversable_pixels(site_sun: Path) -> None:
 # -- geometry -----------------------------------------------------------------------------
 def test_noise_free_sortie_depth_lies_on_the_surface(tmp_path: Path) -> None:
     """Read back from the 16-bit millimetre PNGs, so quantisation is included."""
-    s = read_sortie(simulate_sortie(tmp_path / "exact", frames=3, seed=1, resolution=RES,
-                                    noise=False, progress=False))
+    s = read_sortie(simulate_sortie(tmp_path / "exact", SimSettings(
+        frames=3, seed=1, resolution=RES, noise=False), progress=False))
     assert s.world is not None
     worst = 0.0
     agree = []
@@ -206,12 +206,12 @@ def test_geometric_hazards_are_in_the_height_field() -> None:
 
 
 def test_same_route_in_every_condition(tmp_path: Path) -> None:
-    a = simulate_sortie(tmp_path / "a", condition="sun", frames=2, seed=4, resolution=(64, 36),
-                        progress=False)
-    b = simulate_sortie(tmp_path / "b", condition="twilight", frames=2, seed=4,
-                        resolution=(64, 36), progress=False)
-    c = simulate_sortie(tmp_path / "c", condition="sun", frames=2, seed=5, resolution=(64, 36),
-                        progress=False)
+    a = simulate_sortie(tmp_path / "a", SimSettings(condition="sun", frames=2, seed=4,
+                                                    resolution=(64, 36)), progress=False)
+    b = simulate_sortie(tmp_path / "b", SimSettings(condition="twilight", frames=2, seed=4,
+                                                    resolution=(64, 36)), progress=False)
+    c = simulate_sortie(tmp_path / "c", SimSettings(condition="sun", frames=2, seed=5,
+                                                    resolution=(64, 36)), progress=False)
     for name in ("poses.csv", "footholds.csv"):
         assert (a / name).read_bytes() == (b / name).read_bytes()
     sa, sc = read_sortie(a), read_sortie(c)
@@ -222,8 +222,8 @@ def test_same_route_in_every_condition(tmp_path: Path) -> None:
 
 
 def test_base_world_and_camera(tmp_path: Path) -> None:
-    s = read_sortie(simulate_sortie(tmp_path / "base", world="base", frames=3, seed=2,
-                                    resolution=(160, 120), progress=False))
+    s = read_sortie(simulate_sortie(tmp_path / "base", SimSettings(
+        world="base", frames=3, seed=2, resolution=(160, 120)), progress=False))
     assert s.meta["world"] == "base" and s.meta["world_seed"] == 2
     assert "ZR300" in s.meta["camera"]["name"]
     assert s.K[0, 0] == pytest.approx(565.0 / 4)
@@ -331,13 +331,13 @@ def test_same_seed_same_bytes(tmp_path: Path) -> None:
         return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*"))
                 if p.is_file()}
 
-    args = {"condition": "rain", "frames": 2, "seed": 3, "resolution": (96, 54),
-            "progress": False}
-    a = files(simulate_sortie(tmp_path / "a", **args))
-    b = files(simulate_sortie(tmp_path / "b", **args))
+    args = {"condition": "rain", "frames": 2, "seed": 3, "resolution": (96, 54)}
+    a = files(simulate_sortie(tmp_path / "a", SimSettings(**args), progress=False))
+    b = files(simulate_sortie(tmp_path / "b", SimSettings(**args), progress=False))
     assert a.keys() == b.keys() and len(a) > 8
     assert all(a[k] == b[k] for k in a)
-    c = files(simulate_sortie(tmp_path / "c", **{**args, "seed": 4}))
+    c = files(simulate_sortie(tmp_path / "c", SimSettings(**{**args, "seed": 4}),
+                              progress=False))
     assert c["frames/000000_rgb.png"] != a["frames/000000_rgb.png"]
 
 
@@ -371,7 +371,8 @@ def test_drift_moves_poses_and_footholds_together() -> None:
 ])
 def test_bad_arguments(tmp_path: Path, kwargs: dict[str, object], needle: str) -> None:
     with pytest.raises(InputError, match=needle) as err:
-        simulate_sortie(tmp_path / "s", progress=False, **kwargs)  # type: ignore[arg-type]
+        simulate_sortie(tmp_path / "s", SimSettings(**kwargs),  # type: ignore[arg-type]
+                        progress=False)
     assert "\n" not in str(err.value)
     assert not (tmp_path / "s").exists()
 
@@ -380,10 +381,10 @@ def test_refuses_to_replace_a_folder_that_is_not_a_sortie(tmp_path: Path) -> Non
     (tmp_path / "mine").mkdir()
     (tmp_path / "mine" / "notes.txt").write_text("keep me")
     with pytest.raises(InputError, match="not a sortie"):
-        simulate_sortie(tmp_path / "mine", frames=1, progress=False)
+        simulate_sortie(tmp_path / "mine", SimSettings(frames=1), progress=False)
     (tmp_path / "file").write_text("x")
     with pytest.raises(InputError, match="not a sortie"):
-        simulate_sortie(tmp_path / "file", frames=1, progress=False)
+        simulate_sortie(tmp_path / "file", SimSettings(frames=1), progress=False)
     assert (tmp_path / "mine" / "notes.txt").read_text() == "keep me"
 
 

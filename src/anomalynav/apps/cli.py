@@ -183,11 +183,12 @@ def simulate(
     if frames < 1:
         raise InputError(f"--frames must be at least 1, got {frames}")
     size = _resolution(resolution)
-    from anomalynav.sim import simulate_sortie
+    from anomalynav.sim import SimSettings, simulate_sortie
 
     with naming(out):
-        path = simulate_sortie(out, world=world, condition=condition, frames=frames,
-                               seed=seed, resolution=size, pitch_deg=pitch, progress=progress)
+        settings = SimSettings(world=world, condition=condition, frames=frames, seed=seed,
+                               resolution=size, pitch_deg=pitch)
+        path = simulate_sortie(out, settings, progress=progress)
     typer.echo(f"sortie written to {path}")
 
 

@@ -88,7 +88,7 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
     from anomalynav.metrics import evaluate_scores
     from anomalynav.models.detector import Detector
     from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
-    from anomalynav.sim import contact_sheet, simulate_sortie
+    from anomalynav.sim import SimSettings, contact_sheet, simulate_sortie
 
     out = Path(out)
     _check_out(out)
@@ -100,13 +100,14 @@ def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool 
 
     with timer.stage("simulate"):
         for i, name in enumerate(base_names):
-            simulate_sortie(sorties / name, world="base", condition="sun",
-                            frames=config.base_frames, seed=config.seed + i, progress=progress)
+            simulate_sortie(sorties / name, SimSettings(
+                world="base", condition="sun", frames=config.base_frames, seed=config.seed + i),
+                progress=progress)
         for cond, name in zip(CONDITIONS, site_names, strict=True):
-            simulate_sortie(sorties / name, world="site", condition=cond,
-                            frames=config.map_frames if cond == "sun" else config.site_frames,
-                            seed=config.seed + 100,
-                            progress=progress)
+            simulate_sortie(sorties / name, SimSettings(
+                world="site", condition=cond, seed=config.seed + 100,
+                frames=config.map_frames if cond == "sun" else config.site_frames),
+                progress=progress)
     summaries = {}
     with timer.stage("extract"):
         for name in base_names:
