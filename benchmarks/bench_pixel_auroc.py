@@ -29,10 +29,11 @@ from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.models.detector import Detector
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
-from anomalynav.pipeline.infer import PixelEvaluation, infer_frames
-from anomalynav.pipeline.mapping import build_map, map_figure
+from anomalynav.pipeline.infer import PixelEvaluation, infer_frames, score_maps
+from anomalynav.pipeline.mapping import MapSettings, build_map
 from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
 from anomalynav.sim import SimSettings, simulate_sortie
+from anomalynav.viz.maps import map_figure
 
 BANDS = ((0.0, 3.0), (3.0, 6.0), (6.0, 20.0))
 
@@ -127,14 +128,14 @@ def main() -> None:
     # Map and plans between points of the robot's route (a denser sortie of the same walk).
     sortie = read_sortie(map_site)
     t1 = time.perf_counter()
-    tmap = build_map(det, sortie, resolution=0.1, progress=False)
+    tmap = build_map(score_maps(det, sortie), MapSettings(resolution=0.1))
     print(f"\nmap of {len(sortie)} frames: {tmap.shape} at 0.1 m in "
           f"{time.perf_counter() - t1:.0f} s; {int(tmap.known.sum())} known cells; max range "
           f"{tmap.meta['fusion']['max_range_m']} m ({tmap.meta['max_range_source']}); ramp "
           f"{tmap.meta['ramp']}")
     truth = sortie.world
     hz = truth.hazard
-    r, c, inside = tmap.cell_of(np.stack(np.meshgrid(
+    r, c, inside = tmap.grid.cell_of(np.stack(np.meshgrid(
         truth.origin[0] + np.arange(hz.shape[1]) * truth.resolution,
         truth.origin[1] + np.arange(hz.shape[0]) * truth.resolution), -1).reshape(-1, 2))
     known = np.zeros(r.shape, bool)

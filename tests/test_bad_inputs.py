@@ -101,12 +101,12 @@ def _cli(*argv: object) -> None:
 
 def _plan_endpoints(map_dir: Path) -> tuple[str, str]:
     """Two traversable cells of the map far apart that ``plan`` connects."""
-    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.data.artifacts import load_map
     from anomalynav.pipeline.planning import plan
 
     tmap = load_map(map_dir)
     rows, cols = np.nonzero((tmap.count > 0) & (np.nan_to_num(tmap.prob) > 0.6))
-    xy = tmap.centre_of(rows, cols)
+    xy = tmap.grid.centre_of(rows, cols)
     order = np.argsort(xy[:, 0])
     for a, b in [(order[0], order[-1]), (order[len(order) // 4], order[-len(order) // 4]),
                  (order[0], order[len(order) // 2])]:
@@ -1245,7 +1245,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
         for f in files[:3]:
             problems += _finite(f"scores/{f.name}", np.load(f, allow_pickle=False), True)
     elif check == "map":
-        from anomalynav.pipeline.mapping import load_map
+        from anomalynav.data.artifacts import load_map
 
         tmap = load_map(out)
         known = tmap.count > 0
@@ -1256,7 +1256,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
             problems.append(f"resolution {tmap.resolution}")
         problems += _finite("origin", tmap.origin)
     elif check == "plan":
-        from anomalynav.pipeline.planning import read_path_csv
+        from anomalynav.data.artifacts import read_path_csv
 
         base = out if out.is_dir() else out.parent
         xy = read_path_csv(base / "path.csv")

@@ -166,7 +166,7 @@ def test_model_refuses_other_modalities(run_dir: Path) -> None:
 
 
 def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
-    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.data.artifacts import load_map
 
     sortie = tmp_path / "sortie"
     assert main(["simulate", "--world", "site", "--frames", "3", "--resolution", "160x120",

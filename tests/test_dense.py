@@ -262,3 +262,32 @@ def test_infer_sortie_writes_maps_and_overlays(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="refusing"):
         infer_sortie(fitted, tiny_sortie, foreign, progress=False)
     assert (foreign / "keep.txt").exists()
+
+
+def test_infer_evaluate_scores_once(tmp_path: Path, monkeypatch: pytest.MonkeyPatch,
+                                    capsys: pytest.CaptureFixture[str]) -> None:
+    """``infer --evaluate`` scores each frame once; its metrics are ``evaluate_pixels``'."""
+    from synthetic import make_patches
+
+    from anomalynav.apps.cli import main
+    from anomalynav.pipeline.infer import evaluate_pixels
+
+    train = make_patches(40, "flat", seed=0, modalities="D")
+    fitted = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
+    sortie = write_sortie(tmp_path / "sortie", n_frames=3)
+    run = fitted.save(tmp_path / "run")
+    expect = evaluate_pixels(run, sortie)
+    calls = []
+    score_image = Detector.score_image
+
+    def counted(self: Detector, *args: object, **kwargs: object) -> np.ndarray:
+        calls.append(1)
+        return score_image(self, *args, **kwargs)
+
+    monkeypatch.setattr(Detector, "score_image", counted)
+    capsys.readouterr()
+    assert main(["infer", str(run), str(sortie), "--out", str(tmp_path / "infer"),
+                 "--evaluate", "--no-progress"]) == 0
+    assert len(calls) == 3
+    printed = capsys.readouterr().out
+    assert json.loads(printed[printed.index("{"):]) == json.loads(json.dumps(expect))

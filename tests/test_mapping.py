@@ -10,17 +10,12 @@ import numpy as np
 import pytest
 
 from anomalynav.camera import intrinsics
+from anomalynav.data.artifacts import ModelRecord, load_map, save_map
+from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.errors import InputError
-from anomalynav.pipeline.mapping import (
-    FusionParams,
-    ScoreRamp,
-    TraversabilityMap,
-    fuse_observations,
-    load_map,
-    map_figure,
-    save_map,
-)
+from anomalynav.pipeline.mapping import FusionParams, MapSettings, ScoreRamp, fuse_observations
 from anomalynav.ros.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
+from anomalynav.viz.maps import map_figure
 
 K = intrinsics(50.0, 50.0, 31.5, 23.5)
 H, W = 48, 64
@@ -52,7 +47,7 @@ def test_projection_puts_cells_where_they_belong() -> None:
     for u, v, lg in pix:
         x = 2.0 - 3.0 * (v - K[1, 2]) / K[1, 1]
         y = 1.0 - 3.0 * (u - K[0, 2]) / K[0, 0]
-        j, i, inside = tmap.cell_of(np.array([[x, y]]))
+        j, i, inside = tmap.grid.cell_of(np.array([[x, y]]))
         assert inside[0] and tmap.count[j[0], i[0]] == 1
         expected = 1 / (1 + np.exp(-np.clip(lg, params.clamp_min, params.clamp_max)))
         assert tmap.prob[j[0], i[0]] == pytest.approx(expected, rel=1e-5)
@@ -80,11 +75,11 @@ def test_unknown_stays_unknown_and_fusion_is_clamped() -> None:
     unseen = ~one.known
     assert unseen.any() and np.isnan(one.prob[unseen]).all() and (one.count[unseen] == 0).all()
     # The footprint of the image: x in 2 (+-23.5/50) = +-0.94 m, y in +-1.26 m.
-    assert not one.known[one.cell_of(np.array([[1.5, 0.0]]))[:2]].any()
-    assert not one.known[one.cell_of(np.array([[0.0, 1.2]]))[:2]].any()  # u < 10: no depth
-    assert not one.known[one.cell_of(np.array([[0.5, 0.25]]))[:2]].any()  # NaN scores
-    trav = one.cell_of(np.array([[0.0, 0.6]]))[:2]
-    anom = one.cell_of(np.array([[0.0, -0.6]]))[:2]
+    assert not one.known[one.grid.cell_of(np.array([[1.5, 0.0]]))[:2]].any()
+    assert not one.known[one.grid.cell_of(np.array([[0.0, 1.2]]))[:2]].any()  # u < 10: no depth
+    assert not one.known[one.grid.cell_of(np.array([[0.5, 0.25]]))[:2]].any()  # NaN scores
+    trav = one.grid.cell_of(np.array([[0.0, 0.6]]))[:2]
+    anom = one.grid.cell_of(np.array([[0.0, -0.6]]))[:2]
     assert one.prob[trav] == pytest.approx(1 / (1 + np.exp(-2.0)))      # one update: 0.5 * 4
     assert many.prob[trav] == pytest.approx(1 / (1 + np.exp(-params.clamp_max)))
     assert many.prob[anom] == pytest.approx(1 / (1 + np.exp(-params.clamp_min)))
@@ -97,18 +92,16 @@ def test_ramp_from_threshold_and_heldout_spread() -> None:
     p = ramp.prob(np.array([10.0, 0.0, 20.0, np.nan]))
     assert p[0] == pytest.approx(0.5) and p[1] > 0.99 and p[2] < 0.01 and np.isnan(p[3])
 
-    class Fake:
-        def __init__(self, info: dict) -> None:
-            self.threshold_ = 10.0
-            self.threshold_info_ = info
+    def fake(quantiles: dict[str, float]) -> ModelRecord:
+        return ModelRecord("svdd-hard", "D", None, threshold=10.0, score_quantiles=quantiles)
 
-    r = ScoreRamp.from_detector(Fake({"score_quantiles": {"q50": 4.0, "q95": 10.0}}))
+    r = ScoreRamp.from_model(fake({"q50": 4.0, "q95": 10.0}))
     assert r.prob(np.array([4.0]))[0] == pytest.approx(0.95)            # median positive
     with pytest.raises(InputError, match="quantiles"):
-        ScoreRamp.from_detector(Fake({}))
-    assert ScoreRamp.from_detector(Fake({}), scale=1.0).scale == 1.0
+        ScoreRamp.from_model(fake({}))
+    assert ScoreRamp.from_model(fake({}), scale=1.0).scale == 1.0
     # Older models: spread from a frame's scores below the threshold.
-    r = ScoreRamp.from_detector(Fake({}), fallback_scores=np.array([2.0, 6.0, 50.0, np.nan]))
+    r = ScoreRamp.from_model(fake({}), fallback_scores=np.array([2.0, 6.0, 50.0, np.nan]))
     assert r.scale == pytest.approx((10.0 - 4.0) / np.log(19.0))
 
 
@@ -118,8 +111,8 @@ def example_map() -> TraversabilityMap:
     count = rng.integers(0, 4, (30, 40)).astype(np.int32)
     prob[count == 0] = np.nan
     prob[0, 0], count[0, 0] = 0.5, 1          # exactly at the threshold: free
-    return TraversabilityMap(prob=prob, count=count, resolution=0.1,
-                             origin=np.array([-1.2, 3.4]), meta={"note": "test"})
+    return TraversabilityMap(prob=prob, count=count,
+                             grid=GridGeometry((-1.2, 3.4), 0.1, (30, 40)), meta={"note": "test"})
 
 
 def test_save_load_and_nav2_round_trip(tmp_path: Path) -> None:
@@ -133,7 +126,7 @@ def test_save_load_and_nav2_round_trip(tmp_path: Path) -> None:
 
     occ = tmap.occupancy()
     nav = read_nav2_map(out / "nav2.yaml")
-    assert nav.resolution == 0.1 and nav.origin == (-1.2, 3.4, 0.0)
+    assert nav.grid.resolution == 0.1 and (*nav.grid.origin, nav.yaw) == (-1.2, 3.4, 0.0)
     np.testing.assert_array_equal(nav.free, occ == 0)
     np.testing.assert_array_equal(nav.occupied, occ == 100)
     np.testing.assert_array_equal(nav.unknown, ~tmap.known)
@@ -193,7 +186,7 @@ def test_nav2_semantics(tmp_path: Path) -> None:
 
 
 def test_write_nav2_refuses_values_it_cannot_store(tmp_path: Path) -> None:
-    grid = OccupancyGrid(np.array([[0, 50]], np.int8), 0.1, (0.0, 0.0, 0.0))
+    grid = OccupancyGrid(np.array([[0, 50]], np.int8), GridGeometry((0.0, 0.0), 0.1, (1, 2)))
     with pytest.raises(ValueError, match="trinary"):
         write_nav2_map(tmp_path / "a.yaml", grid)
     write_nav2_map(tmp_path / "b.yaml", grid, mode="raw")
@@ -210,26 +203,27 @@ def test_map_figure_is_a_png() -> None:
 def test_build_map_from_a_sortie(tmp_path: Path) -> None:
     from test_dense import random_model, wrap, write_sortie
 
+    from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import build_map
 
     det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)
     sortie = write_sortie(tmp_path / "s", n_frames=2)
-    tmap = build_map(det, sortie, resolution=0.2, progress=False)
+    tmap = build_map(score_maps(det, sortie), MapSettings(resolution=0.2))
     assert tmap.known.any() and (~tmap.known).any()
     assert np.nanmin(tmap.prob) > 0.5       # everything below the (huge) threshold
     assert tmap.count.max() == 2            # the two frames overlap
     assert tmap.meta["ramp"]["threshold"] == 1e9
     # Everything projected lies on the ground in front of the cameras (x > 0).
-    assert tmap.extent[0] >= 0.0 - 0.2
+    assert tmap.grid.extent[0] >= 0.0 - 0.2
     assert tmap.meta["fusion"]["max_range_m"] == FusionParams().max_range_m
     # The default range is the one the model was trained at, when it records it.
     det.train_summary_ = {"centre_depth_m": {"q99": 1.5}}
-    near = build_map(det, sortie, resolution=0.2, progress=False)
+    near = build_map(score_maps(det, sortie), MapSettings(resolution=0.2))
     assert near.meta["fusion"]["max_range_m"] == 1.5
     assert near.known.sum() < tmap.known.sum()
     # Camera at x = 0.5 (second frame), 0.6 m up: ground within 1.5 m of depth ends
     # before x = 0.5 + 1.5 / cos(25 deg) + a cell.
-    assert near.extent[1] <= 0.5 + 1.5 / np.cos(np.radians(25)) + 0.4
+    assert near.grid.extent[1] <= 0.5 + 1.5 / np.cos(np.radians(25)) + 0.4
 
 
 def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
@@ -238,6 +232,7 @@ def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
     from synthetic import make_patches
 
     from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.infer import model_record
 
     train = make_patches(60, "flat", seed=0, modalities="D")
     det = Detector("svdd-hard", "D", epochs=1, device="cpu").fit(train, progress=False)
@@ -248,7 +243,7 @@ def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:
     back = Detector.load(det.save(tmp_path / "m"))
     assert back.threshold_info_["score_quantiles"] == q
     assert back.train_summary_["centre_depth_m"] == z
-    ramp = ScoreRamp.from_detector(back)
+    ramp = ScoreRamp.from_model(model_record(back))
     assert ramp.scale == pytest.approx((q["q95"] - q["q50"]) / np.log(19.0))
 
 
@@ -399,15 +394,16 @@ def test_build_map_names_the_sortie(tmp_path: Path, depth_run: Path) -> None:
     """ "no pixel could be projected" and a bad --every name the sortie folder."""
     from test_dense import write_sortie
 
+    from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import build_map
 
     sortie = write_sortie(tmp_path / "s", n_frames=2)
     near = FusionParams(min_range_m=0.0, max_range_m=0.05)   # the ground is farther
     with pytest.raises(InputError, match="no pixel could be projected") as err:
-        build_map(depth_run, sortie, params=near, progress=False)
+        build_map(score_maps(depth_run, sortie), MapSettings(params=near))
     assert err.value.path == sortie
     with pytest.raises(InputError, match="every") as err:
-        build_map(depth_run, sortie, every=0, progress=False)
+        build_map(score_maps(depth_run, sortie, every=0))
     assert err.value.path == sortie
 
 
@@ -472,3 +468,43 @@ def test_export_refuses_bad_maps_and_places(tmp_path: Path,
     assert err.value.path == out / "prob.npy"
     assert main(["export", str(out), "--to", str(tmp_path / "x.bag"), "--format", "zip"]) == 2
     assert capsys.readouterr().err.startswith(f"anomalynav: error: {tmp_path / 'x.bag'}: ")
+
+
+def test_map_from_an_infer_folder_runs_no_network(tmp_path: Path, depth_run: Path,
+                                                   monkeypatch: pytest.MonkeyPatch) -> None:
+    """Acceptance (issue 12): ``map`` on an infer folder fuses the stored score maps without
+    the model (its folder deleted, scoring made to raise) and gives the map that scoring on
+    the fly gives; the CLI's ``map INFER`` and ``map RUN SORTIE`` write identical arrays."""
+    import shutil
+
+    from test_dense import write_sortie
+
+    from anomalynav.apps.cli import main
+    from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.infer import infer_sortie, score_maps
+    from anomalynav.pipeline.mapping import build_map
+
+    sortie = write_sortie(tmp_path / "sortie", n_frames=3)
+    run = shutil.copytree(depth_run, tmp_path / "run")
+    settings = MapSettings(resolution=0.2, every=2)
+    direct = build_map(score_maps(run, sortie), settings)
+    infer_sortie(run, sortie, tmp_path / "infer", progress=False)
+    assert main(["map", str(run), str(sortie), "--out", str(tmp_path / "map_direct"),
+                 "--resolution", "0.2", "--every", "2", "--no-progress"]) == 0
+    shutil.rmtree(run)
+
+    def no_network(*args: object, **kwargs: object) -> None:
+        raise AssertionError("the network ran")
+
+    monkeypatch.setattr(Detector, "score_image", no_network)
+    monkeypatch.setattr(Detector, "load", no_network)
+    fused = build_map(tmp_path / "infer", settings)
+    np.testing.assert_array_equal(fused.prob, direct.prob)
+    np.testing.assert_array_equal(fused.count, direct.count)
+    assert fused.grid == direct.grid and fused.meta == direct.meta
+    assert fused.meta["n_frames_fused"] == 2                       # positions 0 and 2
+    assert main(["map", str(tmp_path / "infer"), "--out", str(tmp_path / "map"),
+                 "--resolution", "0.2", "--every", "2", "--no-progress"]) == 0
+    for name in ("prob.npy", "count.npy", "nav2.pgm", "nav2_cost.pgm"):
+        assert (tmp_path / "map" / name).read_bytes() == \
+            (tmp_path / "map_direct" / name).read_bytes(), name

@@ -9,15 +9,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from anomalynav.data.artifacts import read_path_csv, save_plan
+from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.sortie import Sortie
 from anomalynav.errors import InputError
-from anomalynav.pipeline.mapping import FusionParams, TraversabilityMap, fuse_observations
+from anomalynav.pipeline.mapping import FusionParams, fuse_observations
 from anomalynav.pipeline.planning import (
     cost_grid,
     hazard_cells_crossed,
     plan,
-    read_path_csv,
-    save_plan,
     truth_shortest_path,
 )
 
@@ -31,7 +31,8 @@ def corridor_map() -> TraversabilityMap:
     prob[55:, 48:52] = 0.05
     prob[:10] = np.nan
     count[:10] = 0
-    return TraversabilityMap(prob=prob, count=count, resolution=0.1, origin=np.zeros(2))
+    return TraversabilityMap(prob=prob, count=count,
+                             grid=GridGeometry((0.0, 0.0), 0.1, (60, 100)))
 
 
 def test_path_avoids_anomalous_and_unknown_cells() -> None:
@@ -76,8 +77,7 @@ def test_errors_are_input_errors() -> None:
         plan(tmap, (5.0, 2.0), (8.0, 2.0))
     with pytest.raises(InputError, match=r"within 0.3 m of an anomalous cell \(its own P"):
         plan(tmap, (4.6, 2.0), (8.0, 2.0), inflate_m=0.3)
-    closed = TraversabilityMap(prob=tmap.prob.copy(), count=tmap.count,
-                               resolution=0.1, origin=np.zeros(2))
+    closed = TraversabilityMap(prob=tmap.prob.copy(), count=tmap.count, grid=tmap.grid)
     closed.prob[:, 48:52] = 0.05
     with pytest.raises(InputError, match="no path"):
         plan(closed, (2.0, 2.0), (8.0, 2.0))
@@ -180,8 +180,8 @@ def test_large_inflation_is_linear_in_cells() -> None:
 
     prob = np.full((600, 600), 0.9, np.float32)
     prob[300, 300] = 0.05
-    tmap = TraversabilityMap(prob=prob, count=np.ones((600, 600), np.int32), resolution=0.1,
-                             origin=np.zeros(2))
+    tmap = TraversabilityMap(prob=prob, count=np.ones((600, 600), np.int32),
+                             grid=GridGeometry((0.0, 0.0), 0.1, (600, 600)))
     t0 = time.perf_counter()
     cost = cost_grid(tmap, inflate_m=25.0)
     assert time.perf_counter() - t0 < 5.0
@@ -256,7 +256,7 @@ def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 @pytest.mark.filterwarnings("error")  # a RuntimeWarning would be a second stderr line
 def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                     extra: list[str], message: str) -> None:
-    from anomalynav.pipeline.mapping import save_map
+    from anomalynav.data.artifacts import save_map
 
     m = save_map(corridor_map(), tmp_path / "map")
     argv = ["plan", str(m), "--start", "2,2", "--goal", "8,2", "--out", str(tmp_path / "p"),
@@ -268,7 +268,7 @@ def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_plan_command_no_path_names_the_map(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.pipeline.mapping import save_map
+    from anomalynav.data.artifacts import save_map
 
     closed = corridor_map()
     closed.prob[:, 48:52] = 0.05

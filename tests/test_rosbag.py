@@ -12,7 +12,6 @@ import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from types import SimpleNamespace
 
 import cv2
 import numpy as np
@@ -21,11 +20,12 @@ import yaml
 from scipy.spatial.transform import Rotation
 
 from anomalynav import camera
+from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.ros import rosbag
-from anomalynav.ros.export import export_results, occupancy_from_probability
+from anomalynav.ros.export import export_results
 from anomalynav.ros.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
 from anomalynav.ros.rosbag import BagReader, BagWriter, Transform
 from anomalynav.sim import SimSettings, simulate_sortie
@@ -617,11 +617,12 @@ def test_export_reads_back(fmt: str, name: str, tmp_path: Path) -> None:
     prob[0, 1] = prob[3, 2] = np.nan
     count = rng.integers(0, 9, (5, 7))
     count[np.isnan(prob)] = 0
-    grid = {"prob": prob, "count": count, "resolution": 0.1, "origin": (-1.5, 2.0),
-            "frame_id": "odom", "stamp_ns": stamps[-1]}
+    grid = TraversabilityMap(prob=prob, count=count,
+                             grid=GridGeometry((-1.5, 2.0), 0.1, (5, 7)), frame_id="odom")
     out = export_results(tmp_path / name, fmt=fmt, frame_id=CAM,
                          masks=list(zip(stamps, masks, strict=True)),
-                         overlays=list(zip(stamps, overlays, strict=True)), grid=grid)
+                         overlays=list(zip(stamps, overlays, strict=True)), grid=grid,
+                         grid_stamp_ns=stamps[-1])
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp files left"
     got = _read_back(out)
     for topic, expect in (("/anomalynav/anomaly_score", masks),
@@ -632,7 +633,7 @@ def test_export_reads_back(fmt: str, name: str, tmp_path: Path) -> None:
             assert np.array_equal(rosbag.image_to_array(msg), e, equal_nan=True)
     (_, occ_msg), = got["/anomalynav/traversability_grid"]
     occ, res, origin = rosbag.occupancy_grid_to_arrays(occ_msg)
-    expect_occ = occupancy_from_probability(prob, count)
+    expect_occ = grid.cost_percent()
     assert np.array_equal(occ, expect_occ) and np.isclose(res, 0.1) and origin == (-1.5, 2.0)
     assert int(occ_msg.data[0]) == expect_occ[0, 0]  # row-major from cell (0, 0) at origin
     assert occ[0, 1] == -1 and expect_occ[2, 3] == round(100 * (1 - float(prob[2, 3])))
@@ -668,8 +669,8 @@ def test_example_configs_parse() -> None:
 
 def test_export_accepts_a_map_object_without_stamp(tmp_path: Path) -> None:
     prob = np.array([[0.0, 1.0, np.nan], [0.25, 0.5, 0.75]], dtype=np.float32)
-    tmap = SimpleNamespace(prob=prob, count=np.array([[1, 2, 0], [3, 4, 5]], np.int32),
-                           resolution=0.05, origin=np.array([1.0, -2.0]), frame_id="odom")
+    tmap = TraversabilityMap(prob=prob, count=np.array([[1, 2, 0], [3, 4, 5]], np.int32),
+                             grid=GridGeometry((1.0, -2.0), 0.05, (2, 3)), frame_id="odom")
     mask = (7_000_000_123, np.zeros((4, 5), np.float32))
     out = export_results(tmp_path / "r.bag", fmt="ros1", frame_id=CAM, masks=[mask],
                          grid=tmap)
@@ -687,8 +688,7 @@ def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: P
     through the CLI; the exported masks, overlays and map read back identical, stamped with
     the input images' exact (epoch-scale) header stamps, in the input's frames."""
     from anomalynav.apps.cli import main
-    from anomalynav.pipeline.infer import iter_score_maps
-    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.data.artifacts import load_map, read_infer
 
     spec = Spec(fmt="ros2", gap_frame=None, unpaired=False, epoch_ns=1_700_000_000_987_654_321)
     bag = write_bag(tmp_path / "log", source, spec)
@@ -705,10 +705,10 @@ def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: P
     for argv in steps:
         assert main([*argv, "--no-progress"]) == 0, argv
     image_stamps = [_ns(s) + spec.epoch_ns for s in source.stamps]
-    scores = dict(iter_score_maps(t / "infer"))
+    scores = dict(read_infer(t / "infer").score_maps(read_sortie(t / "in")))
     tmap = load_map(t / "map")
     assert tmap.frame_id == "odom" and tmap.known.any()
-    expect_occ = occupancy_from_probability(tmap.prob, tmap.count)
+    expect_occ = tmap.cost_percent()
 
     got = _read_back(t / "res.mcap")
     masks = got["/anomalynav/anomaly_score"]
@@ -745,15 +745,16 @@ def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.Captur
         (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a"), "--format", "ros3"],
          "unknown --format"),
     ]
-    from anomalynav.pipeline.mapping import TraversabilityMap, save_map
+    from anomalynav.data.artifacts import save_map
 
     infer = tmp_path / "infer"
     infer.mkdir()
     (infer / "infer.json").write_text(json.dumps({"format": "anomalynav.infer",
                                                   "sortie": str(source.root)}))
     other = TraversabilityMap(prob=np.full((2, 3), 0.5, np.float32),
-                              count=np.ones((2, 3), np.int32), resolution=0.1,
-                              origin=np.zeros(2), meta={"sortie": str(tmp_path / "other")})
+                              count=np.ones((2, 3), np.int32),
+                              grid=GridGeometry((0.0, 0.0), 0.1, (2, 3)),
+                              meta={"sortie": str(tmp_path / "other")})
     save_map(other, tmp_path / "map")
     cases.append((["export", str(infer), str(tmp_path / "map"), "--to", str(tmp_path / "a.bag")],
                   "export results of one sortie together"))

@@ -16,6 +16,7 @@ from typing import Annotated
 import typer
 
 from anomalynav.apps.study_cli import study_app
+from anomalynav.atomic import check_apart
 from anomalynav.errors import InputError, Terminated, naming
 
 app = typer.Typer(
@@ -286,21 +287,24 @@ def infer(
     _existing_dir(run_dir, "run")
     _existing_dir(sortie, "sortie")
     from anomalynav.models.detector import Detector
-    from anomalynav.pipeline.infer import evaluate_pixels, infer_sortie
+    from anomalynav.pipeline.infer import infer_sortie
 
     det = Detector.load(run_dir)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
-        infer_sortie(det, sortie, out, threshold=threshold, every=every, progress=progress)
+        summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
+                               progress=progress)
         typer.echo(f"score maps and overlays in {out}")
-        if evaluate:
-            res = evaluate_pixels(det, sortie, every=every, progress=progress)
-            typer.echo(json.dumps(res, indent=1))
+        if evaluate:  # from the score maps just computed, not scored again
+            if summary["pixel_metrics"] is None:
+                raise InputError("the sortie has no ground-truth label images")
+            typer.echo(json.dumps(summary["pixel_metrics"], indent=1))
 
 
 @app.command("map")
 def map_(
-    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
-    sortie: Annotated[Path, typer.Argument(help="Sortie folder.")],
+    inputs: Annotated[list[Path], typer.Argument(
+        help="An 'infer' output folder (its score maps are fused, no network is run), or a "
+             "run folder written by 'train' and a sortie folder (scored on the fly).")],
     out: Annotated[Path, typer.Option("--out", help="Map folder (PNG, arrays, nav2 map).")],
     resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 0.1,
     every: Annotated[int, typer.Option(help="Fuse every N-th frame.")] = 1,
@@ -309,14 +313,27 @@ def map_(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
-    _existing_dir(run_dir, "run")
-    _existing_dir(sortie, "sortie")
-    from anomalynav.pipeline.mapping import build_map, check_map_out, save_map
+    from anomalynav.data.artifacts import check_map_out, read_score_maps, save_map
+    from anomalynav.pipeline.infer import score_maps
+    from anomalynav.pipeline.mapping import MapSettings, build_map
 
+    if len(inputs) == 1 and (inputs[0] / "infer.json").is_file():
+        source = read_score_maps(inputs[0])
+        sortie = source.sortie.root
+        check_apart(out, inputs[0], "infer output")
+    elif len(inputs) == 2:
+        run_dir, sortie = inputs
+        _existing_dir(run_dir, "run")
+        _existing_dir(sortie, "sortie")
+    else:
+        raise InputError("give an infer output folder, or a run folder and a sortie folder",
+                         inputs[0])
     check_map_out(out, sortie)  # before the slow part
     with naming(sortie):  # --resolution, --every: what they make of this sortie
-        tmap = build_map(run_dir, sortie, resolution=resolution, every=every,
-                         frame_id=frame_id, progress=progress)
+        settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id)
+        if len(inputs) == 2:
+            source = score_maps(run_dir, sortie, every=every, progress=progress)
+        tmap = build_map(source, settings, progress=progress and len(inputs) == 1)
     typer.echo(f"map written to {save_map(tmap, out)}")
 
 
@@ -334,9 +351,8 @@ def plan(
                        ] = 0.0,
 ) -> None:
     """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
-    from anomalynav.pipeline.mapping import load_map
+    from anomalynav.data.artifacts import load_map, save_plan
     from anomalynav.pipeline.planning import plan as plan_path
-    from anomalynav.pipeline.planning import save_plan
 
     tmap = load_map(map_dir)
     with naming(map_dir):  # options, start, goal, "no path": all about this map

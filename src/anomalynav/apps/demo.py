@@ -65,8 +65,8 @@ def model_name(method: str, modalities: str) -> str:
 
 #: What the demo writes into its folder (each part atomically): an interrupted demo leaves a
 #: subset of these, which a rerun may replace; a folder holding anything else is refused.
-DEMO_ENTRIES = frozenset({"sorties", "patches", "sheets", "runs", "map_site_sun",
-                          "results.json", "report.html"})
+DEMO_ENTRIES = frozenset({"sorties", "patches", "sheets", "runs", "infer_site_sun",
+                          "map_site_sun", "results.json", "report.html"})
 
 
 def _check_out(out: Path) -> None:
@@ -178,23 +178,25 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
                  ) -> dict[str, Any]:
     """Map ``sortie_dir`` with the model in ``run``, plan along ``ROUTE_SEGMENTS``, judge.
 
-    The robot walked the route safely, so two of its poses are joined by a safe path; each
-    plan (unknown and anomalous cells impassable, 0.1 m inflation) is compared with the
-    shortest safe path on the ground-truth map: length ratio and hazard cells crossed. The
-    map goes to ``out`` (``anomalynav map`` files) and the first successful plan beside it.
+    The sortie is scored once (an ``anomalynav infer`` folder, ``infer_<site>`` beside
+    ``out``, without overlays) and the map fused from those score maps. The robot walked
+    the route safely, so two of its poses are joined by a safe path; each plan (unknown and
+    anomalous cells impassable, 0.1 m inflation) is compared with the shortest safe path on
+    the ground-truth map: length ratio and hazard cells crossed. The map goes to ``out``
+    (``anomalynav map`` files) and the first successful plan beside it.
     Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
     """
+    from anomalynav.data.artifacts import save_map, save_plan
     from anomalynav.data.sortie import read_sortie
-    from anomalynav.pipeline.mapping import build_map, map_figure, save_map
-    from anomalynav.pipeline.planning import (
-        hazard_cells_crossed,
-        plan,
-        save_plan,
-        truth_shortest_path,
-    )
+    from anomalynav.pipeline.infer import infer_sortie
+    from anomalynav.pipeline.mapping import build_map
+    from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
+    from anomalynav.viz.maps import map_figure
 
     sortie = read_sortie(sortie_dir)
-    tmap = build_map(run, sortie, progress=progress)
+    scores = out.with_name("infer_" + out.name.removeprefix("map_"))
+    infer_sortie(run, sortie_dir, scores, overlays=False, progress=progress)
+    tmap = build_map(scores, progress=progress)
     save_map(tmap, out)
     segments: list[dict[str, Any]] = []
     shown = None

@@ -28,22 +28,27 @@ transposed convolution is slow) compared with the pixel-unshuffled input.
 
 from __future__ import annotations
 
-import json
 import math
 import os
 import time
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
-import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
-from anomalynav.atomic import atomic_dir, check_replaceable
+from anomalynav.data.artifacts import (
+    INFER_FORMAT,
+    INFER_VERSION,
+    InferWriter,
+    ModelRecord,
+    ScoreMaps,
+    check_infer_out,
+)
 from anomalynav.data.modalities import frame_stack
 from anomalynav.data.sortie import (
     HAZARD_NAMES,
@@ -57,17 +62,13 @@ from anomalynav.data.sortie import (
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
 from anomalynav.models import AnomalyModel
+from anomalynav.models.detector import Detector
 from anomalynav.models.encoder import PATCH, STRIDE, feature_map_size
 
-if TYPE_CHECKING:
-    from anomalynav.models.detector import Detector
+__all__ = ["CENTRE_OFFSET", "PATCH", "STRIDE", "PixelEvaluation", "cell_centres",
+           "cells_to_pixels", "evaluate_pixels", "infer_frames", "infer_sortie", "model_record",
+           "overlay", "score_cells", "score_maps"]
 
-__all__ = ["CENTRE_OFFSET", "FORMAT_NAME", "PATCH", "STRIDE", "PixelEvaluation",
-           "cell_centres", "cells_to_pixels", "evaluate_pixels", "infer_frames",
-           "infer_sortie", "iter_score_maps", "overlay", "score_cells"]
-
-FORMAT_NAME = "anomalynav.infer"
-FORMAT_VERSION = 1
 #: Pixel offset of a cell's centre from the top-left corner of its receptive field.
 CENTRE_OFFSET = PATCH // 2
 #: Rows of (N, 128) vectors per block of the Real-NVP GEMM chain (~1-2 MB working set).
@@ -476,6 +477,7 @@ def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie
 
     Every ``every``-th frame is scored densely (``infer_frames``); see ``PixelEvaluation``
     for which pixels count. Raises InputError if the sortie has no label images.
+    (``infer_sortie`` computes the same metrics while it writes, without scoring again.)
     """
     det = _detector(det)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
@@ -493,36 +495,75 @@ def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie
 # --------------------------------------------------------------------------------------------
 
 def _detector(det: Detector | str | Path) -> Detector:
-    from anomalynav.models.detector import Detector
-
     return det if isinstance(det, Detector) else Detector.load(det)
 
 
-def _check_out(out: Path, sortie_path: Path) -> None:
-    """Refuse to replace anything but an earlier infer output (atomic_dir replaces whole)."""
-    check_replaceable(out, "infer.json", FORMAT_NAME, "an infer output", source=sortie_path)
+def model_record(det: Detector, run: str | Path | None = None) -> ModelRecord:
+    """What the stages after infer need of a fitted detector (``ModelRecord``): its
+    threshold, held-out score quantiles (the map's ramp) and training depths (its range)."""
+    q = det.threshold_info_.get("score_quantiles") or {}
+    depth_q = (getattr(det, "train_summary_", None) or {}).get("centre_depth_m") or {}
+    return ModelRecord(method=det.method_.name, modalities=str(det.modalities_),
+                       run=None if run is None else str(run), threshold=float(det.threshold_),
+                       score_quantiles={k: float(q[k]) for k in ("q50", "q95") if k in q},
+                       centre_depth_q99=float(depth_q["q99"]) if "q99" in depth_q else None)
 
 
-def _write_png(path: Path, rgb: np.ndarray) -> None:
-    if not cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR)):
-        raise OSError(f"could not write {path}")
+def score_maps(model: Detector | str | Path, sortie_path: str | Path | Sortie, *,
+               every: int = 1, progress: bool = False) -> ScoreMaps:
+    """Score maps of a sortie computed on demand (``infer_frames``), for ``build_map``.
+
+    ``model``: a fitted Detector or its folder; ``sortie_path``: a sortie folder or an open
+    Sortie. The maps are produced lazily, one frame at a time, when the result's ``maps``
+    is iterated (once).
+    """
+    det = _detector(model)
+    sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
+    if not isinstance(every, int) or every < 1:
+        raise InputError(f"every must be a positive integer, got {every!r}", sortie.root)
+    run = model if isinstance(model, str | os.PathLike) else None
+    maps = ((frame.index, scores) for _, frame, scores
+            in infer_frames(det, sortie, every=every, progress=progress))
+    return ScoreMaps(sortie=sortie, model=model_record(det, run), maps=maps)
+
+
+def _threshold(det: Detector, threshold: float | None) -> tuple[float, dict[str, Any]]:
+    """The overlay threshold and where it came from: the model's, or the user's."""
+    if threshold is None:
+        return float(det.threshold_), {"source": "model", **det.threshold_info_}
+    if not math.isfinite(float(threshold)):
+        raise InputError(f"threshold must be a finite number, got {threshold!r}")
+    return float(threshold), {"source": "user"}
+
+
+def _shares(position: int, frame: Frame, scores: np.ndarray, thr: float) -> dict[str, Any]:
+    """Shares of a frame's pixels that are anomalous, traversable and unknown."""
+    known = np.isfinite(scores)
+    n = scores.size
+    return {"position": position, "frame": frame.index, "stamp": frame.stamp,
+            "anomalous": float((known & (scores > thr)).sum() / n),
+            "traversable": float((known & (scores <= thr)).sum() / n),
+            "unknown": float((~known).sum() / n)}
+
+
+def _geometry(valid_from: str) -> dict[str, Any]:
+    """How score-map pixels relate to the network's cells (recorded in infer.json)."""
+    return {"stride_px": STRIDE, "receptive_field_px": PATCH,
+            "cell_centre": "cell (i, j) at pixel (u, v) = (4j + 16, 4i + 16)",
+            "upsampling": "bilinear between cell centres",
+            "unknown": "NaN: no full 32x32 patch, or no depth"
+            + (" or an invalid modality" if valid_from == "modalities" else "")}
 
 
 def infer_sortie(run_dir: str | Path | Detector, sortie_path: str | Path, out: str | Path, *,
                  threshold: float | None = None, every: int = 1, valid_from: str = "depth",
                  overlays: bool = True, progress: bool = True) -> dict[str, Any]:
-    """Score every frame of a sortie densely and write score maps and overlays (``infer``).
+    """Score every frame of a sortie densely and write an infer folder (``infer``).
 
-    Output folder (written atomically; an existing one is replaced only if it is an earlier
-    infer output)::
-
-        scores/<frame>.npy     (H, W) float32 anomaly score per pixel, NaN = unknown
-                               (np.load(path, allow_pickle=False)); <frame> = 6-digit number
-        overlays/<frame>.png   Fig. 4-style overlay: red anomalous, green traversable,
-                               grey hatched unknown
-        infer.json             model, threshold and where it came from, map geometry,
-                               per-frame shares of anomalous / traversable / unknown pixels,
-                               pixel metrics when the sortie has ground-truth labels
+    The folder (``anomalynav.data.artifacts``: score maps, overlays, infer.json) is written
+    atomically; an existing one is replaced only if it is an earlier infer output. Pixel
+    metrics against ground-truth labels are computed from the same score maps when every
+    frame has labels (``pixel_metrics``; None otherwise): nothing is scored twice.
 
     Args:
         run_dir: a model folder (``Detector.save``) or a fitted Detector.
@@ -540,62 +581,28 @@ def infer_sortie(run_dir: str | Path | Detector, sortie_path: str | Path, out: s
     det = _detector(run_dir)
     sortie_path, out = Path(sortie_path), Path(out)
     sortie = read_sortie(sortie_path)
-    _check_out(out, sortie_path)
-    if threshold is None:
-        thr, source = float(det.threshold_), {"source": "model", **det.threshold_info_}
-    else:
-        if not math.isfinite(float(threshold)):
-            raise InputError(f"threshold must be a finite number, got {threshold!r}")
-        thr, source = float(threshold), {"source": "user"}
+    check_infer_out(out, sortie_path)
+    thr, source = _threshold(det, threshold)
     ev = PixelEvaluation()
     per_frame = []
     has_labels = True
     t0 = time.perf_counter()
-    with atomic_dir(out) as tmp:
-        (tmp / "scores").mkdir()
-        if overlays:
-            (tmp / "overlays").mkdir()
+    with InferWriter.open(out, overlays) as writer:
         for i, frame, scores in infer_frames(det, sortie, every=every, valid_from=valid_from,
                                              progress=progress):
-            name = f"{frame.index:06d}"
-            np.save(tmp / "scores" / f"{name}.npy", scores, allow_pickle=False)
-            if overlays:
-                _write_png(tmp / "overlays" / f"{name}.png", overlay(frame.rgb, scores, thr))
-            known = np.isfinite(scores)
-            n = scores.size
-            per_frame.append({"position": i, "frame": frame.index, "stamp": frame.stamp,
-                              "anomalous": float((known & (scores > thr)).sum() / n),
-                              "traversable": float((known & (scores <= thr)).sum() / n),
-                              "unknown": float((~known).sum() / n)})
+            writer.add(frame.index, scores, overlay(frame.rgb, scores, thr) if overlays
+                       else None)
+            per_frame.append(_shares(i, frame, scores, thr))
             if frame.label is not None and has_labels:
                 ev.add(scores, frame.label, frame.hazard)
             else:
                 has_labels = False
-        seconds = time.perf_counter() - t0
+        run = run_dir if isinstance(run_dir, str | os.PathLike) else None
         summary = {
-            "format": FORMAT_NAME, "version": FORMAT_VERSION,
-            "model": {"method": det.method_.name, "modalities": str(det.modalities_),
-                      "run": None if not isinstance(run_dir, str | os.PathLike)
-                      else str(run_dir)},
-            "sortie": str(sortie_path),
-            "threshold": {"value": thr, **source},
-            "geometry": {"stride_px": STRIDE, "receptive_field_px": PATCH,
-                         "cell_centre": "cell (i, j) at pixel (u, v) = (4j + 16, 4i + 16)",
-                         "upsampling": "bilinear between cell centres",
-                         "unknown": "NaN: no full 32x32 patch, or no depth"
-                         + (" or an invalid modality" if valid_from == "modalities" else "")},
-            "score": "higher = more anomalous",
-            "frames": per_frame, "seconds": seconds,
+            "model": model_record(det, run).to_json(), "sortie": str(sortie_path),
+            "threshold": {"value": thr, **source}, "geometry": _geometry(valid_from),
+            "score": "higher = more anomalous", "frames": per_frame,
+            "seconds": time.perf_counter() - t0,
             "pixel_metrics": ev.result() if has_labels and per_frame else None}
-        (tmp / "infer.json").write_text(json.dumps(summary, indent=1, allow_nan=False) + "\n",
-                                        encoding="utf-8")
-    return summary
-
-
-def iter_score_maps(folder: str | Path) -> Iterable[tuple[int, np.ndarray]]:
-    """(frame number, (H, W) float32 scores) of an infer output folder, in frame order."""
-    folder = Path(folder) / "scores"
-    if not folder.is_dir():
-        raise InputError("not an infer output (no scores/ folder)", folder.parent)
-    for path in sorted(folder.glob("*.npy")):
-        yield int(path.stem), np.load(path, allow_pickle=False)
+        writer.finish(summary)
+    return {"format": INFER_FORMAT, "version": INFER_VERSION, **summary}

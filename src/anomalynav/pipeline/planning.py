@@ -9,54 +9,25 @@ as P = ``unknown_p``), and, with ``inflate_m`` > 0, every cell within that dista
 impassable *anomalous* cell (a margin for the robot's body). ``MCP_Geometric`` with
 ``sampling=(res, res)`` moves 8-connected between cell centres, diagonals weighted sqrt(2),
 half of each step's length in each of the two cells, so cumulative costs are in metres x
-cost units.
+cost units. A path is a ``anomalynav.data.grid.PlannedPath``; its files are
+``anomalynav.data.artifacts.save_plan`` / ``read_path_csv``.
 """
 
 from __future__ import annotations
 
-import csv
-import io
 import itertools
-import json
 import math
-from dataclasses import dataclass, field
-from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
-from anomalynav.atomic import atomic_file
+from anomalynav.data.grid import PlannedPath, TraversabilityMap
+from anomalynav.data.sortie import WorldTruth
 from anomalynav.errors import InputError
-from anomalynav.jsonfile import read_json_object
 
-if TYPE_CHECKING:
-    from anomalynav.data.sortie import WorldTruth
-    from anomalynav.pipeline.mapping import TraversabilityMap
-
-__all__ = ["PlannedPath", "check_inflation", "cost_grid", "hazard_cells_crossed", "inflate",
-           "plan", "save_plan", "truth_shortest_path"]
-
-PLAN_FORMAT = "anomalynav.plan"
-
-
-@dataclass(frozen=True, eq=False)
-class PlannedPath:
-    """A path through a grid.
-
-    Attributes:
-        xy: (N, 2) float64 world waypoints (cell centres, start cell first), metres.
-        cells: (N, 2) int64 (row, column) of the waypoints in the planning grid.
-        length: metres along the waypoints.
-        cost: accumulated MCP cost (metres x cost per metre).
-        params: how it was planned.
-    """
-
-    xy: np.ndarray
-    cells: np.ndarray
-    length: float
-    cost: float
-    params: dict[str, Any] = field(default_factory=dict)
+__all__ = ["check_inflation", "cost_grid", "hazard_cells_crossed", "inflate", "plan",
+           "truth_shortest_path"]
 
 
 def _polyline_length(xy: np.ndarray) -> float:
@@ -122,9 +93,9 @@ def _cell(tmap: TraversabilityMap, xy: Any, what: str) -> tuple[int, int]:
         arr = np.empty(0)
     if arr.shape != (2,) or not np.isfinite(arr).all():
         raise InputError(f"{what} must be a finite x, y pair, got {xy!r}")
-    j, i, inside = tmap.cell_of(arr[None])
+    j, i, inside = tmap.grid.cell_of(arr[None])
     if not inside[0]:
-        x0, x1, y0, y1 = tmap.extent
+        x0, x1, y0, y1 = tmap.grid.extent
         raise InputError(f"{what} ({arr[0]:.6g}, {arr[1]:.6g}) is outside the map "
                          f"(x {x0:.2f}..{x1:.2f}, y {y0:.2f}..{y1:.2f} m)")
     return int(j[0]), int(i[0])
@@ -181,7 +152,7 @@ def plan(tmap: TraversabilityMap, start_xy: Any, goal_xy: Any, *, allow_unknown:
             raise InputError(f"the {what} cell is impassable: "
                              f"{_describe(tmap, c, max_anomaly, inflate_m)}")
     cells, total = _mcp_path(cost, start, goal, tmap.resolution)
-    xy = tmap.centre_of(cells[:, 0], cells[:, 1])
+    xy = tmap.grid.centre_of(cells[:, 0], cells[:, 1])
     params = {"k": k, "max_anomaly": max_anomaly, "allow_unknown": allow_unknown,
               "unknown_p": unknown_p, "inflate_m": inflate_m,
               "start_xy": [float(v) for v in np.ravel(start_xy)],
@@ -231,75 +202,3 @@ def hazard_cells_crossed(xy: np.ndarray, truth: WorldTruth, step: float | None =
     j, i = truth.index(samples)
     bad = truth.hazard[j, i] != 0
     return len(set(zip(j[bad].tolist(), i[bad].tolist(), strict=True)))
-
-
-# --------------------------------------------------------------------------------------------
-# Files
-# --------------------------------------------------------------------------------------------
-
-#: The files ``save_plan`` writes; ``plan.json`` marks them as a plan's.
-PLAN_FILES = ("path.csv", "plan.json", "plan.png")
-
-
-def _check_plan_out(out: Path) -> None:
-    """Refuse a plan folder whose plan files would overwrite something that is not a plan."""
-    if out.exists() and not out.is_dir():
-        raise InputError("exists and is not a folder", out)
-    present = [name for name in PLAN_FILES if (out / name).exists()]
-    if not present:
-        return
-    try:
-        fmt = read_json_object(out / "plan.json", what="plan description").get("format")
-    except InputError:
-        fmt = None
-    if fmt != PLAN_FORMAT:
-        raise InputError(f"holds {', '.join(present)} that are not an earlier plan's; "
-                         "refusing to replace them", out)
-
-
-def _path_csv(path: PlannedPath) -> str:
-    """``path.csv`` text: header ``x,y``, one waypoint per line, exact floats."""
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["x", "y"])
-    for x, y in path.xy:
-        w.writerow([repr(float(x)), repr(float(y))])
-    return buf.getvalue()
-
-
-def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *,
-              hazard_truth: WorldTruth | None = None) -> Path:
-    """Write ``path.csv`` (header ``x,y``: world metres), ``plan.json`` and ``plan.png``.
-
-    Files are written atomically into ``out_dir`` (created if needed; other files there
-    are left alone, so a plan can sit beside its map), all three made before any is
-    written; plan files that are not an earlier plan's are refused. ``plan.png`` is
-    ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
-    Returns ``out_dir``.
-    """
-    from anomalynav.pipeline.mapping import map_figure
-
-    out = Path(out_dir)
-    _check_plan_out(out)
-    info = {"format": PLAN_FORMAT, "version": 1, "frame_id": tmap.frame_id,
-            "length_m": path.length, "cost": path.cost, "waypoints": len(path.xy),
-            "params": path.params}
-    contents = {"path.csv": _path_csv(path).encode("utf-8"),
-                "plan.json": (json.dumps(info, indent=1, allow_nan=False) + "\n").encode(),
-                "plan.png": map_figure(tmap, hazard_truth=hazard_truth, path=path)}
-    for name in PLAN_FILES:
-        with atomic_file(out / name) as tmp:
-            tmp.write_bytes(contents[name])
-    return out
-
-
-def read_path_csv(csv_path: str | Path) -> np.ndarray:
-    """(N, 2) float64 world waypoints of a ``path.csv``."""
-    p = Path(csv_path)
-    try:
-        rows = list(csv.reader(p.read_text(encoding="utf-8").splitlines()))
-        if not rows or rows[0] != ["x", "y"]:
-            raise InputError("expected header x,y", p)
-        return np.array([[float(a), float(b)] for a, b in rows[1:]], dtype=np.float64)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"unreadable path CSV ({exc})", p) from None

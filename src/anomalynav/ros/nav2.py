@@ -20,7 +20,7 @@ which agrees for everything written here):
 - The image's top row is the largest y: grid row ``H - 1 - y`` holds image row ``y``.
 
 In memory a grid is ``OccupancyGrid``: (H, W) int8 values as nav_msgs/OccupancyGrid
-(-1 unknown, 0 free .. 100 occupied), row 0 = smallest y.
+(-1 unknown, 0 free .. 100 occupied) on a ``GridGeometry`` (row 0 = smallest y) and a yaw.
 """
 
 from __future__ import annotations
@@ -35,6 +35,7 @@ import numpy as np
 import yaml
 
 from anomalynav.atomic import atomic_file
+from anomalynav.data.grid import GridGeometry
 from anomalynav.errors import InputError
 
 __all__ = ["FREE", "OCCUPIED", "UNKNOWN", "OccupancyGrid", "read_nav2_map", "write_nav2_map"]
@@ -53,13 +54,13 @@ class OccupancyGrid:
 
     Attributes:
         data: (H, W) int8: -1 unknown, 0 free .. 100 occupied; row 0 = smallest y.
-        resolution: metres per cell.
-        origin: (x, y, yaw) of the lower-left corner of cell (0, 0), metres / radians.
+        grid: where the cells lie (origin = lower-left corner of cell (0, 0), metres).
+        yaw: rotation of the grid about the origin, radians (the YAML origin's third value).
     """
 
     data: np.ndarray
-    resolution: float
-    origin: tuple[float, float, float]
+    grid: GridGeometry
+    yaw: float = 0.0
 
     @property
     def free(self) -> np.ndarray:
@@ -162,7 +163,8 @@ def read_nav2_map(yaml_path: str | Path) -> OccupancyGrid:
         value = np.round(shade * 255.0)
         ok = (value >= 0) & (value <= 100)
         data[ok] = value[ok].astype(np.int8)
-    return OccupancyGrid(data=data[::-1].copy(), resolution=resolution, origin=(ox, oy, yaw))
+    return OccupancyGrid(data=data[::-1].copy(),
+                         grid=GridGeometry((ox, oy), resolution, data.shape), yaw=yaw)
 
 
 def write_nav2_map(yaml_path: str | Path, grid: OccupancyGrid, *, mode: str = "trinary",
@@ -199,10 +201,10 @@ def write_nav2_map(yaml_path: str | Path, grid: OccupancyGrid, *, mode: str = "t
         if not ok:
             raise OSError(f"could not encode {image_name}")
         tmp.write_bytes(buf.tobytes())
-    ox, oy, yaw = (float(v) for v in grid.origin)
+    ox, oy, yaw = (float(v) for v in (*grid.grid.origin, grid.yaw))
     text = (f"image: {image_name}\n"
             f"mode: {mode}\n"
-            f"resolution: {float(grid.resolution)!r}\n"
+            f"resolution: {float(grid.grid.resolution)!r}\n"
             f"origin: [{ox!r}, {oy!r}, {yaw!r}]\n"
             f"negate: 0\n"
             f"occupied_thresh: {OCCUPIED_THRESH}\n"
