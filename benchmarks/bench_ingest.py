@@ -25,9 +25,10 @@ from scipy.spatial.transform import Rotation
 
 from anomalynav import camera
 from anomalynav.data.sortie import read_sortie
-from anomalynav.ros import rosbag
+from anomalynav.ros import messages
+from anomalynav.ros.bag import BAG_FORMATS, BagWriter
 from anomalynav.ros.ingest import ingest_bag
-from anomalynav.ros.rosbag import BagWriter, Transform
+from anomalynav.ros.messages import Transform
 from anomalynav.sim import SimSettings, simulate_sortie
 
 NS = 1_000_000_000
@@ -47,7 +48,7 @@ def write_bench_bag(path: Path, sim: Path, frames: int, fmt: str) -> float:
     q_cam = Rotation.from_matrix(T_base_cam[:3, :3]).as_quat()
     with BagWriter(path, fmt) as bag:
         ts = bag.ts
-        bag.write("/tf_static", start, rosbag.tf_msg(
+        bag.write("/tf_static", start, messages.tf_msg(
             ts, [Transform("base_link", CAM, start, T_base_cam[:3, 3], q_cam)]))
         tf_next = start - NS // 10
         for k in range(frames):
@@ -55,19 +56,19 @@ def write_bench_bag(path: Path, sim: Path, frames: int, fmt: str) -> float:
             while tf_next <= stamp + NS // 10:  # TF at 200 Hz, 0.1 s ahead of the images
                 x = 0.6 * (tf_next - start) / NS
                 q = Rotation.from_euler("z", 0.05 * x).as_quat()
-                bag.write("/tf", tf_next, rosbag.tf_msg(
+                bag.write("/tf", tf_next, messages.tf_msg(
                     ts, [Transform("odom", "base_link", tf_next, np.array([x, 0, 0]), q)]))
                 tf_next += NS // 200
             f = src[k % len(src)]
             mm = np.rint(f.depth.astype(np.float64) * 1000).astype(np.uint16)
             bag.write("/camera/color/camera_info", stamp,
-                      rosbag.camera_info_msg(ts, stamp, CAM, s.K, s.width, s.height))
+                      messages.camera_info_msg(ts, stamp, CAM, s.K, s.width, s.height))
             bag.write("/camera/color/image_raw", stamp,
-                      rosbag.image_msg(ts, stamp, CAM, f.rgb, "rgb8"))
+                      messages.image_msg(ts, stamp, CAM, f.rgb, "rgb8"))
             bag.write("/camera/aligned_depth_to_color/image_raw", stamp + 2_000_000,
-                      rosbag.image_msg(ts, stamp + 2_000_000, CAM, mm, "16UC1"))
+                      messages.image_msg(ts, stamp + 2_000_000, CAM, mm, "16UC1"))
             if k % 10 == 0:
-                bag.write("/footholds", stamp, rosbag.point_stamped_msg(
+                bag.write("/footholds", stamp, messages.point_stamped_msg(
                     ts, stamp, "odom", np.array([0.6 * k * period / NS, 0.2, 0.0])))
     return time.perf_counter() - t0
 
@@ -75,7 +76,7 @@ def write_bench_bag(path: Path, sim: Path, frames: int, fmt: str) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--frames", type=int, default=2000)
-    ap.add_argument("--fmt", choices=rosbag.BAG_FORMATS, default="ros2")
+    ap.add_argument("--fmt", choices=BAG_FORMATS, default="ros2")
     ap.add_argument("--dir", type=Path, default=None, help="work folder (default: a temp one)")
     ap.add_argument("--keep", action="store_true", help="keep the bag and the sortie")
     args = ap.parse_args()

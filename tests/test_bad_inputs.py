@@ -993,7 +993,7 @@ def _child(entry: str, argv: list[str], cwd: str, hdir: str, mem_bytes: int) -> 
 
 _PRELOAD = ["numpy", "cv2", "torch", "matplotlib.pyplot", "torch.utils.tensorboard",
             "scipy.ndimage", "skimage", "anomalynav.apps.cli", "anomalynav.models.detector",
-            "anomalynav.data.anna", "anomalynav.data.sortie", "anomalynav.ros.rosbag",
+            "anomalynav.data.anna", "anomalynav.data.sortie", "anomalynav.ros.bag",
             "anomalynav.pipeline.infer", "anomalynav.pipeline.mapping",
             "anomalynav.pipeline.planning", "anomalynav.pipeline.extract",
             "anomalynav.ros.ingest", "anomalynav.ros.export", "anomalynav.sim",
@@ -1264,7 +1264,7 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
             problems.append("an empty path")
         problems += _finite("path", xy)
     elif check == "bag":
-        from anomalynav.ros.rosbag import BagReader
+        from anomalynav.ros.bag import BagReader
 
         with BagReader(out) as bag:
             n = sum(1 for _ in bag.messages(bag.topics))

@@ -24,10 +24,11 @@ from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
-from anomalynav.ros import rosbag
+from anomalynav.ros import messages
+from anomalynav.ros.bag import BagReader, BagWriter
 from anomalynav.ros.export import export_results
 from anomalynav.ros.ingest import ingest_bag, interpolate_poses, load_config, pair_stamps
-from anomalynav.ros.rosbag import BagReader, BagWriter, Transform
+from anomalynav.ros.messages import Transform
 from anomalynav.sim import SimSettings, simulate_sortie
 
 NS = 1_000_000_000
@@ -92,37 +93,37 @@ def _padded_bgr8(ts: object, stamp: int, rgb: np.ndarray) -> object:
     step = w * 3 + 8
     buf = np.full((h, step), 0xAB, np.uint8)
     buf[:, : w * 3] = rgb[..., ::-1].reshape(h, w * 3)
-    return ts.types[rosbag.IMAGE](header=rosbag.header(ts, stamp, CAM), height=h, width=w,
+    return ts.types[messages.IMAGE](header=messages.header(ts, stamp, CAM), height=h, width=w,
                                   encoding="bgr8", is_bigendian=0, step=step,
                                   data=buf.reshape(-1))
 
 
 def _colour_msg(ts: object, spec: Spec, stamp: int, rgb: np.ndarray) -> object:
     if spec.colour == "rgb8":
-        return rosbag.image_msg(ts, stamp, CAM, rgb, "rgb8")
+        return messages.image_msg(ts, stamp, CAM, rgb, "rgb8")
     if spec.colour == "bgr8_padded":
         return _padded_bgr8(ts, stamp, rgb)
     if spec.colour == "png":
-        return rosbag.compressed_image_msg(ts, stamp, CAM, rgb, fmt="png")
-    msg = rosbag.image_msg(ts, stamp, CAM, rgb, "rgb8")
+        return messages.compressed_image_msg(ts, stamp, CAM, rgb, fmt="png")
+    msg = messages.image_msg(ts, stamp, CAM, rgb, "rgb8")
     msg.encoding = spec.colour
     return msg
 
 
 def _depth_msg(ts: object, spec: Spec, stamp: int, mm: np.ndarray) -> object:
     if spec.depth == "16UC1":
-        return rosbag.image_msg(ts, stamp, CAM, mm, "16UC1")
+        return messages.image_msg(ts, stamp, CAM, mm, "16UC1")
     if spec.depth == "32FC1":
         m = (mm.astype(np.float64) / 1000).astype(np.float32)
         invalid = np.flatnonzero(mm.reshape(-1) == 0)
         m.reshape(-1)[invalid[::2]] = np.nan
         m.reshape(-1)[invalid[1::2]] = np.inf
-        return rosbag.image_msg(ts, stamp, CAM, m, "32FC1")
+        return messages.image_msg(ts, stamp, CAM, m, "32FC1")
     # compressed_depth_image_transport: 12-byte ConfigHeader then a 16-bit PNG
     ok, png = cv2.imencode(".png", mm)
     assert ok
     data = np.frombuffer(struct.pack("<iff", 0, 0.0, 0.0) + png.tobytes(), np.uint8)
-    return ts.types[rosbag.COMPRESSED_IMAGE](header=rosbag.header(ts, stamp, CAM),
+    return ts.types[messages.COMPRESSED_IMAGE](header=messages.header(ts, stamp, CAM),
                                              format="16UC1; compressedDepth png", data=data)
 
 
@@ -133,12 +134,12 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
         t0 = _ns(sortie.stamps[0]) + spec.epoch_ns
         static = [_tf("base_link", "camera_link", t0, T_BASE_LINK),
                   _tf("camera_link", CAM, t0, T_LINK_OPTICAL)]
-        bag.write("/tf_static", 0, rosbag.tf_msg(ts, static))
+        bag.write("/tf_static", 0, messages.tf_msg(ts, static))
         for i in range(len(sortie)):
             f = sortie.frame(i)
             stamp = _ns(f.stamp) + spec.epoch_ns
             mm = np.rint(f.depth.astype(np.float64) * 1000).astype(np.uint16)
-            bag.write("/camera/color/camera_info", stamp, rosbag.camera_info_msg(
+            bag.write("/camera/color/camera_info", stamp, messages.camera_info_msg(
                 ts, stamp, CAM, sortie.K, sortie.width, sortie.height))
             bag.write("/camera/color/image_raw", stamp, _colour_msg(ts, spec, stamp, f.rgb))
             ds = stamp + spec.depth_offset_ns
@@ -148,9 +149,9 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
                 s = stamp + _ns(tau)
                 T = _body_pose(f.T_world_camera, tau)
                 if spec.poses == "tf":
-                    bag.write("/tf", s, rosbag.tf_msg(ts, [_tf("odom", "base_link", s, T)]))
+                    bag.write("/tf", s, messages.tf_msg(ts, [_tf("odom", "base_link", s, T)]))
                 else:
-                    bag.write("/odom", s, rosbag.odometry_msg(ts, _tf("odom", "base_link", s,
+                    bag.write("/odom", s, messages.odometry_msg(ts, _tf("odom", "base_link", s,
                                                                        T)))
             if spec.unpaired and i == 0:  # a colour without depth, a depth without colour
                 s = stamp + NS // 2
@@ -166,10 +167,10 @@ def _write_contact(bag: BagWriter, spec: Spec, foot: str, stamp: int, down: bool
     """One contact sample of ``foot``: Bool, or a WrenchStamped of 121 N (down) or 0 N."""
     topic = f"/contact/{foot}"
     if spec.feet == "bool":
-        bag.write(topic, stamp, rosbag.bool_msg(bag.ts, down))
+        bag.write(topic, stamp, messages.bool_msg(bag.ts, down))
     else:
         force = np.array([5.0, 0.0, 120.0]) if down else np.zeros(3)
-        bag.write(topic, stamp, rosbag.wrench_stamped_msg(bag.ts, stamp, foot, force))
+        bag.write(topic, stamp, messages.wrench_stamped_msg(bag.ts, stamp, foot, force))
 
 
 def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
@@ -183,18 +184,18 @@ def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
         for k, (s, p) in enumerate(zip(stamps, fh.xyz[sel], strict=True)):
             if spec.feet == "points":
                 bag.write(f"/footholds/{foot}", s,
-                          rosbag.point_stamped_msg(ts, s, "odom", p))
+                          messages.point_stamped_msg(ts, s, "odom", p))
                 continue
             T = np.eye(4)
             T[:3, 3] = p + np.array([0.0, 0.0, spec.foot_radius])
             if k == 0 and spec.standing:
                 start = s - NS // 10
-                bag.write("/tf", start, rosbag.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", start,
+                bag.write("/tf", start, messages.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", start,
                                                                T)]))
                 _write_contact(bag, spec, foot, start, True)
             if k == 0:
                 _write_contact(bag, spec, foot, s - NS // 20, False)
-            bag.write("/tf", s, rosbag.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", s, T)]))
+            bag.write("/tf", s, messages.tf_msg(ts, [_tf("odom", f"{foot}_FOOT", s, T)]))
             _write_contact(bag, spec, foot, s, True)
             lift = (s + stamps[k + 1]) // 2 if k + 1 < len(stamps) else s + NS // 10
             _write_contact(bag, spec, foot, lift, False)
@@ -375,14 +376,14 @@ def test_interpolation_and_gaps() -> None:
 
 
 def test_decoders() -> None:
-    ts = rosbag.typestore("ros2")
+    ts = messages.typestore("ros2")
     mm = np.array([[0, 1, 65535], [1000, 2, 3]], dtype=np.uint16)
-    big = ts.types[rosbag.IMAGE](header=rosbag.header(ts, 0, "c"), height=2, width=3,
+    big = ts.types[messages.IMAGE](header=messages.header(ts, 0, "c"), height=2, width=3,
                                  encoding="16UC1", is_bigendian=1, step=8,
                                  data=np.pad(mm.astype(">u2").view(np.uint8), ((0, 0), (0, 2))
                                              ).reshape(-1))
-    assert np.array_equal(rosbag.image_to_depth(big), mm.astype(np.float32) * np.float32(0.001))
-    grey = rosbag.image_to_rgb(rosbag.image_msg(ts, 0, "c", np.array([[7, 9]], np.uint8),
+    assert np.array_equal(messages.image_to_depth(big), mm.astype(np.float32) * np.float32(0.001))
+    grey = messages.image_to_rgb(messages.image_msg(ts, 0, "c", np.array([[7, 9]], np.uint8),
                                                 "mono8"))
     assert grey.shape == (1, 2, 3) and grey[0, 1].tolist() == [9, 9, 9]
     # 32FC1 compressedDepth: quantised inverse depth, depth = a / (v - b), v = 0 invalid
@@ -390,20 +391,20 @@ def test_decoders() -> None:
     depth = np.array([[0.5, 2.0, 0.0]], dtype=np.float32)
     v = np.where(depth > 0, np.rint(a / np.maximum(depth, 1e-6) + b), 0).astype(np.uint16)
     _, png = cv2.imencode(".png", v)
-    msg = ts.types[rosbag.COMPRESSED_IMAGE](
-        header=rosbag.header(ts, 0, "c"), format="32FC1; compressedDepth png",
+    msg = ts.types[messages.COMPRESSED_IMAGE](
+        header=messages.header(ts, 0, "c"), format="32FC1; compressedDepth png",
         data=np.frombuffer(struct.pack("<iff", 0, a, b) + png.tobytes(), np.uint8))
-    got = rosbag.compressed_to_depth(msg)
+    got = messages.compressed_to_depth(msg)
     assert got[0, 2] == 0 and np.allclose(got[0, :2], depth[0, :2], rtol=2e-2)
     rgb = np.zeros((24, 32, 3), np.uint8)
     rgb[:, :16] = (200, 30, 10)  # red left half: a channel swap would show
-    jpeg = rosbag.compressed_to_rgb(rosbag.compressed_image_msg(ts, 0, "c", rgb, "jpeg"))
+    jpeg = messages.compressed_to_rgb(messages.compressed_image_msg(ts, 0, "c", rgb, "jpeg"))
     assert np.abs(jpeg.astype(int) - rgb).mean() < 4 and jpeg[12, 4, 0] > 150
-    with pytest.raises(rosbag.DecodeError, match="RVL"):
-        rosbag.compressed_to_depth(ts.types[rosbag.COMPRESSED_IMAGE](
-            header=rosbag.header(ts, 0, "c"), format="16UC1; compressedDepth rvl",
+    with pytest.raises(messages.DecodeError, match="RVL"):
+        messages.compressed_to_depth(ts.types[messages.COMPRESSED_IMAGE](
+            header=messages.header(ts, 0, "c"), format="16UC1; compressedDepth rvl",
             data=np.zeros(40, np.uint8)))
-    info = rosbag.camera_info(rosbag.camera_info_msg(rosbag.typestore("ros1"), 0, "/c",
+    info = messages.camera_info(messages.camera_info_msg(messages.typestore("ros1"), 0, "/c",
                                                      np.diag([5.0, 6.0, 1.0]), 4, 3))
     assert info.K[1, 1] == 6.0 and info.frame_id == "c"
 
@@ -530,12 +531,12 @@ def _write_slow_bag(path: Path, frames: int, width: int, height: int) -> None:
         for i in range(frames):
             stamp = NS + i * NS // 10
             bag.write("/camera/color/camera_info", stamp,
-                      rosbag.camera_info_msg(ts, stamp, CAM, K, width, height))
-            bag.write("/camera/color/image_raw", stamp, rosbag.image_msg(
+                      messages.camera_info_msg(ts, stamp, CAM, K, width, height))
+            bag.write("/camera/color/image_raw", stamp, messages.image_msg(
                 ts, stamp, CAM, rng.integers(0, 256, (height, width, 3), np.uint8), "rgb8"))
-            bag.write("/camera/depth/image_raw", stamp, rosbag.image_msg(
+            bag.write("/camera/depth/image_raw", stamp, messages.image_msg(
                 ts, stamp, CAM, rng.integers(300, 9000, (height, width), np.uint16), "16UC1"))
-            bag.write("/tf", stamp, rosbag.tf_msg(ts, [_tf("odom", CAM, stamp, np.eye(4))]))
+            bag.write("/tf", stamp, messages.tf_msg(ts, [_tf("odom", CAM, stamp, np.eye(4))]))
 
 
 def test_sigterm_mid_ingest_leaves_nothing(tmp_path: Path) -> None:
@@ -629,16 +630,16 @@ def test_export_reads_back(fmt: str, name: str, tmp_path: Path) -> None:
                           ("/anomalynav/overlay", overlays)):
         assert [s for s, _ in got[topic]] == stamps
         for (_, msg), e in zip(got[topic], expect, strict=True):
-            assert rosbag.header_stamp(msg) in stamps and msg.header.frame_id == CAM
-            assert np.array_equal(rosbag.image_to_array(msg), e, equal_nan=True)
+            assert messages.header_stamp(msg) in stamps and msg.header.frame_id == CAM
+            assert np.array_equal(messages.image_to_array(msg), e, equal_nan=True)
     (_, occ_msg), = got["/anomalynav/traversability_grid"]
-    occ, res, origin = rosbag.occupancy_grid_to_arrays(occ_msg)
+    occ, res, origin = messages.occupancy_grid_to_arrays(occ_msg)
     expect_occ = grid.cost_percent()
     assert np.array_equal(occ, expect_occ) and np.isclose(res, 0.1) and origin == (-1.5, 2.0)
     assert int(occ_msg.data[0]) == expect_occ[0, 0]  # row-major from cell (0, 0) at origin
     assert occ[0, 1] == -1 and expect_occ[2, 3] == round(100 * (1 - float(prob[2, 3])))
     (_, gm), = got["/anomalynav/grid_map"]
-    layers, res, origin = rosbag.grid_map_to_arrays(gm)
+    layers, res, origin = messages.grid_map_to_arrays(gm)
     assert res == 0.1 and np.allclose(origin, (-1.5, 2.0))
     assert np.array_equal(layers["traversability"], prob, equal_nan=True)
     assert np.array_equal(layers["observation_count"], count.astype(np.float32))
@@ -675,8 +676,8 @@ def test_export_accepts_a_map_object_without_stamp(tmp_path: Path) -> None:
     out = export_results(tmp_path / "r.bag", fmt="ros1", frame_id=CAM, masks=[mask],
                          grid=tmap)
     (stamp, occ_msg), = _read_back(out)["/anomalynav/traversability_grid"]
-    assert stamp == mask[0] == rosbag.header_stamp(occ_msg)
-    occ, _, _ = rosbag.occupancy_grid_to_arrays(occ_msg)
+    assert stamp == mask[0] == messages.header_stamp(occ_msg)
+    occ, _, _ = messages.occupancy_grid_to_arrays(occ_msg)
     assert occ.tolist() == [[100, 0, -1], [75, 50, 25]]
     with pytest.raises(ValueError, match="stamp"):
         export_results(tmp_path / "r2.bag", fmt="ros1", frame_id=CAM, grid=tmap)
@@ -714,22 +715,22 @@ def test_pipeline_on_an_ingested_log_and_export_back(source: Sortie, tmp_path: P
     masks = got["/anomalynav/anomaly_score"]
     assert [s for s, _ in masks] == image_stamps
     for (stamp, msg), (frame, expect) in zip(masks, sorted(scores.items()), strict=True):
-        assert rosbag.header_stamp(msg) == stamp and msg.header.frame_id == CAM
-        assert np.array_equal(rosbag.image_to_array(msg), expect, equal_nan=True), frame
+        assert messages.header_stamp(msg) == stamp and msg.header.frame_id == CAM
+        assert np.array_equal(messages.image_to_array(msg), expect, equal_nan=True), frame
     overlays = got["/anomalynav/overlay"]
     assert [s for s, _ in overlays] == image_stamps
     png = cv2.imread(str(t / "infer" / "overlays" / "000002.png"), cv2.IMREAD_COLOR)
-    assert np.array_equal(rosbag.image_to_array(overlays[2][1]),
+    assert np.array_equal(messages.image_to_array(overlays[2][1]),
                           cv2.cvtColor(png, cv2.COLOR_BGR2RGB))
     for bag_path in (t / "res.mcap", t / "map.bag"):  # with the masks, and the map alone
         grid = _read_back(bag_path)
         (s_occ, occ_msg), = grid["/anomalynav/traversability_grid"]
-        occ, res, origin = rosbag.occupancy_grid_to_arrays(occ_msg)
+        occ, res, origin = messages.occupancy_grid_to_arrays(occ_msg)
         assert np.array_equal(occ, expect_occ) and np.isclose(res, tmap.resolution)
         assert np.allclose(origin, tmap.origin)
-        assert s_occ == rosbag.header_stamp(occ_msg) == image_stamps[-1]
+        assert s_occ == messages.header_stamp(occ_msg) == image_stamps[-1]
         (_, gm), = grid["/anomalynav/grid_map"]
-        layers, _, _ = rosbag.grid_map_to_arrays(gm)
+        layers, _, _ = messages.grid_map_to_arrays(gm)
         assert np.array_equal(layers["traversability"], tmap.prob, equal_nan=True)
         assert np.array_equal(layers["observation_count"], tmap.count.astype(np.float32))
 

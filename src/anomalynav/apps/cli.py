@@ -380,8 +380,8 @@ def export(
 ) -> None:
     """Results back to a bag: score masks and overlays (Image), the map (OccupancyGrid,
     GridMap), with the input log's frames and stamps, for RViz, Foxglove and nav2."""
+    from anomalynav.ros.bag import BAG_FORMATS
     from anomalynav.ros.export import export_folders
-    from anomalynav.ros.rosbag import BAG_FORMATS
 
     with naming(to):  # --format and the like: about the bag to write
         fmt = None if bag_format is None else _choice(bag_format, BAG_FORMATS, "--format")

@@ -12,7 +12,7 @@ new ROS1 ``.bag``, ROS2 sqlite3 bag or MCAP with:
 
 Use the frames and stamps of the input log (the sortie keeps both), so the results line up
 with the log when both are played. ``export_folders`` (``anomalynav export``) does that for
-an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.ros.rosbag``'s.
+an ``infer`` output and a ``map`` folder. Message building is ``anomalynav.ros.messages``'s.
 """
 
 from __future__ import annotations
@@ -38,8 +38,8 @@ from anomalynav.data.grid import TraversabilityMap
 from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.pngfile import read_png
-from anomalynav.ros import rosbag
-from anomalynav.ros.rosbag import BagFormat, BagWriter
+from anomalynav.ros import messages
+from anomalynav.ros.bag import BagFormat, BagWriter
 
 #: Default topics of ``export_results`` (override with its ``topics`` argument).
 TOPICS: dict[str, str] = {
@@ -54,7 +54,7 @@ def occupancy_msg(ts: Any, stamp_ns: int, tmap: TraversabilityMap) -> Any:
     """nav_msgs/OccupancyGrid of a map: ``TraversabilityMap.cost_percent`` (round(100 (1 -
     P)), -1 unknown), row-major from cell (0, 0) at the grid's origin, in its frame."""
     g = tmap.grid
-    return rosbag.occupancy_grid_msg(ts, stamp_ns, rosbag.frame_id(tmap.frame_id),
+    return messages.occupancy_grid_msg(ts, stamp_ns, messages.frame_id(tmap.frame_id),
                                      tmap.cost_percent(), g.resolution, g.origin)
 
 
@@ -64,7 +64,7 @@ def grid_map_msg(ts: Any, stamp_ns: int, tmap: TraversabilityMap) -> Any:
     g = tmap.grid
     layers = {"traversability": tmap.prob.astype(np.float32),
               "observation_count": tmap.count.astype(np.float32)}
-    return rosbag.grid_map_msg(ts, stamp_ns, rosbag.frame_id(tmap.frame_id), layers,
+    return messages.grid_map_msg(ts, stamp_ns, messages.frame_id(tmap.frame_id), layers,
                                g.resolution, g.origin, basic_layers=["traversability"])
 
 
@@ -72,7 +72,7 @@ def _check_prob(tmap: TraversabilityMap) -> None:
     finite = tmap.prob[np.isfinite(tmap.prob)]
     if finite.size and (finite.min() < 0 or finite.max() > 1):
         raise ValueError("grid prob must be in [0, 1] (NaN = unknown)")
-    rosbag.frame_id(tmap.frame_id)
+    messages.frame_id(tmap.frame_id)
 
 
 def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
@@ -99,7 +99,7 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
         ``out``.
     """
     names = {**TOPICS, **(topics or {})}
-    frame = rosbag.frame_id(frame_id)
+    frame = messages.frame_id(frame_id)
     out = Path(out)
     if grid is not None:
         _check_prob(grid)
@@ -113,14 +113,14 @@ def export_results(out: Path, *, fmt: BagFormat, frame_id: str,
             m = np.asarray(mask, dtype=np.float32)
             if m.ndim != 2:
                 raise ValueError(f"a mask must be (H, W), got {m.shape}")
-            bag.write(names["mask"], int(stamp), rosbag.image_msg(ts, int(stamp), frame, m,
+            bag.write(names["mask"], int(stamp), messages.image_msg(ts, int(stamp), frame, m,
                                                                   "32FC1"))
             last_stamp = max(int(stamp), last_stamp if last_stamp is not None else int(stamp))
         for stamp, overlay in overlays:
             o = np.asarray(overlay)
             if o.ndim != 3 or o.shape[2] != 3 or o.dtype != np.uint8:
                 raise ValueError(f"an overlay must be (H, W, 3) uint8, got {o.dtype} {o.shape}")
-            bag.write(names["overlay"], int(stamp), rosbag.image_msg(ts, int(stamp), frame, o,
+            bag.write(names["overlay"], int(stamp), messages.image_msg(ts, int(stamp), frame, o,
                                                                      "rgb8"))
             last_stamp = max(int(stamp), last_stamp if last_stamp is not None else int(stamp))
         if grid is not None:

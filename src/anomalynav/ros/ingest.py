@@ -6,7 +6,8 @@
 the footholds (PointStamped topics, or foot frames in TF plus contact topics). It pairs
 colour and depth by header stamp, looks up ``T_odom_camera`` at each colour stamp
 (interpolated: linear translation, slerp rotation), and writes the sortie with
-``SortieWriter``. Message decoding is ``anomalynav.ros.rosbag``'s; this module sees arrays.
+``SortieWriter``. Message decoding is ``anomalynav.ros.messages``'s and bag reading
+``anomalynav.ros.bag``'s; this module sees arrays.
 
 Two passes over the bag: the first reads stamps, poses, calibration and footholds (images
 are deserialised, which is a zero-copy view, but not decoded); the second decodes and
@@ -37,7 +38,8 @@ from anomalynav.atomic import check_replaceable
 from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import SortieWriter, camera_matrix
 from anomalynav.errors import InputError
-from anomalynav.ros import rosbag
+from anomalynav.ros import messages
+from anomalynav.ros.bag import BagReader
 
 NS = 1_000_000_000
 #: Largest topics YAML read (bytes); a real one is a few kilobytes.
@@ -326,8 +328,8 @@ def load_config(path: str | Path) -> IngestConfig:
     return IngestConfig(
         colour_topic=colour_topic or "", depth_topic=depth_topic or "",
         camera_info_topic=camera_info_topic or "",
-        odom_frame=rosbag.frame_id(top.get("odom_frame", str, required=True)),
-        camera_frame=rosbag.frame_id(camera_frame) if camera_frame else None,
+        odom_frame=messages.frame_id(top.get("odom_frame", str, required=True)),
+        camera_frame=messages.frame_id(camera_frame) if camera_frame else None,
         depth_scale=scale or 0.001, depth_max_range=max_range,
         pair_tolerance=top.positive("pair_tolerance", 0.005) or 0.005,
         tf_topics=topics("tf_topics", ("/tf",)),
@@ -445,7 +447,7 @@ class TfBuffer:
         self.dynamic: dict[str, _Samples] = {}
         self.static: dict[str, tuple[np.ndarray, np.ndarray]] = {}
 
-    def add(self, tf: rosbag.Transform, static: bool) -> None:
+    def add(self, tf: messages.Transform, static: bool) -> None:
         """Add one transform T_parent_child."""
         if not tf.child or not tf.parent or tf.child == tf.parent:
             return
@@ -579,7 +581,7 @@ class _Pass1:
     colour_stamps: list[int] = field(default_factory=list)
     depth_stamps: list[int] = field(default_factory=list)
     colour_frame: str = ""
-    info: rosbag.CameraInfo | None = None
+    info: messages.CameraInfo | None = None
     poses: _Samples = field(default_factory=_Samples)
     pose_frames: tuple[str, str] | None = None
     points: dict[str, list[tuple[int, str, np.ndarray]]] = field(default_factory=dict)
@@ -588,12 +590,12 @@ class _Pass1:
 
 def _check_encoding(msg: Any, msgtype: str, table: dict[str, Any], topic: str,
                     bag: Path) -> None:
-    if msgtype == rosbag.IMAGE and str(msg.encoding) not in table:
+    if msgtype == messages.IMAGE and str(msg.encoding) not in table:
         raise InputError(f"topic {topic}: unknown image encoding {msg.encoding!r} "
                          f"(supported: {', '.join(table)})", bag)
 
 
-def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
+def _first_pass(reader: BagReader, cfg: IngestConfig, bag: Path,
                 tf: TfBuffer, topics: dict[str, str]) -> _Pass1:
     p = _Pass1()
     feet_by_topic = {}
@@ -609,26 +611,26 @@ def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
         wanted.add(cfg.poses.topic)
     for topic, msgtype, log_ns, msg in reader.messages(wanted):
         if topic == cfg.colour_topic:
-            _check_encoding(msg, msgtype, rosbag.COLOUR_ENCODINGS, topic, bag)
-            p.colour_stamps.append(rosbag.header_stamp(msg))
-            p.colour_frame = p.colour_frame or rosbag.frame_id(msg.header.frame_id)
+            _check_encoding(msg, msgtype, messages.COLOUR_ENCODINGS, topic, bag)
+            p.colour_stamps.append(messages.header_stamp(msg))
+            p.colour_frame = p.colour_frame or messages.frame_id(msg.header.frame_id)
         if topic == cfg.depth_topic:
-            _check_encoding(msg, msgtype, rosbag.DEPTH_ENCODINGS, topic, bag)
-            p.depth_stamps.append(rosbag.header_stamp(msg))
+            _check_encoding(msg, msgtype, messages.DEPTH_ENCODINGS, topic, bag)
+            p.depth_stamps.append(messages.header_stamp(msg))
         if topic == cfg.camera_info_topic and p.info is None:
             try:
-                p.info = rosbag.camera_info(msg)
-            except rosbag.DecodeError as exc:
+                p.info = messages.camera_info(msg)
+            except messages.DecodeError as exc:
                 raise InputError(f"topic {topic}: {exc}", bag) from None
             try:  # read_sortie's check: refuse now what could not be read back later
                 camera_matrix(p.info.K.tolist(), p.info.width, p.info.height, bag)
             except InputError as exc:
                 raise InputError(f"topic {topic}: CameraInfo {exc.problem}", bag) from None
         if topic in tf_dynamic or topic in tf_static:
-            for t in rosbag.tf_transforms(msg):
+            for t in messages.tf_transforms(msg):
                 tf.add(t, static=topic in tf_static)
         if topic == cfg.poses.topic:
-            pose = rosbag.pose_of(msg, msgtype)
+            pose = messages.pose_of(msg, msgtype)
             if pose.parent != cfg.odom_frame:
                 raise InputError(f"pose topic {topic} is in frame {pose.parent!r}, but "
                                  f"odom_frame is {cfg.odom_frame!r}", bag)
@@ -637,23 +639,23 @@ def _first_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path,
         if topic in feet_by_topic:
             foot = feet_by_topic[topic]
             if cfg.footholds.source == "points":
-                p.points.setdefault(foot, []).append(rosbag.point_of(msg))
+                p.points.setdefault(foot, []).append(messages.point_of(msg))
             else:
-                stamp, value = rosbag.contact_value(msg, msgtype)
+                stamp, value = messages.contact_value(msg, msgtype)
                 p.contacts.setdefault(foot, []).append((log_ns if stamp is None else stamp,
                                                         value))
     return p
 
 
-def _check_topics(reader: rosbag.BagReader, cfg: IngestConfig) -> dict[str, str]:
+def _check_topics(reader: BagReader, cfg: IngestConfig) -> dict[str, str]:
     """Check that every configured topic is in the bag with a usable type."""
-    reader.require(cfg.colour_topic, rosbag.COLOUR_TYPES, "colour")
-    reader.require(cfg.depth_topic, rosbag.DEPTH_TYPES, "depth")
-    reader.require(cfg.camera_info_topic, (rosbag.CAMERA_INFO,), "camera_info")
+    reader.require(cfg.colour_topic, messages.COLOUR_TYPES, "colour")
+    reader.require(cfg.depth_topic, messages.DEPTH_TYPES, "depth")
+    reader.require(cfg.camera_info_topic, (messages.CAMERA_INFO,), "camera_info")
     topics = reader.topics
     tf_present = [t for t in (*cfg.tf_topics, *cfg.tf_static_topics) if t in topics]
     for t in tf_present:
-        reader.require(t, rosbag.TF_TYPES, "TF")
+        reader.require(t, messages.TF_TYPES, "TF")
     needs_tf = (cfg.poses.source == "tf" or cfg.footholds.source == "contacts"
                 or (cfg.poses.source == "topic" and cfg.poses.extrinsic is None))
     if needs_tf and not tf_present:
@@ -661,14 +663,14 @@ def _check_topics(reader: rosbag.BagReader, cfg: IngestConfig) -> dict[str, str]
         raise InputError(f"TF topic {listing} is not in the bag (topics: "
                          f"{', '.join(sorted(topics))})", reader.path)
     if cfg.poses.topic:
-        reader.require(cfg.poses.topic, rosbag.POSE_TYPES, "pose")
+        reader.require(cfg.poses.topic, messages.POSE_TYPES, "pose")
     for foot, topic in cfg.footholds.topics.items():
         if cfg.footholds.source == "points":
-            reader.require(topic, (rosbag.POINT_STAMPED,), f"foothold ({foot})")
+            reader.require(topic, (messages.POINT_STAMPED,), f"foothold ({foot})")
     for foot, topic in cfg.footholds.contacts.items():
         if cfg.footholds.source == "contacts":
-            kind = reader.require(topic, rosbag.CONTACT_TYPES, f"contact ({foot})")
-            if kind != rosbag.BOOL and cfg.footholds.force_threshold is None:
+            kind = reader.require(topic, messages.CONTACT_TYPES, f"contact ({foot})")
+            if kind != messages.BOOL and cfg.footholds.force_threshold is None:
                 raise InputError(f"contact topic {topic} is {kind}: set "
                                  "footholds.force_threshold (N)", reader.path)
     return topics
@@ -854,7 +856,7 @@ class IngestPlan:
         footholds: the touchdowns.
     """
 
-    info: rosbag.CameraInfo
+    info: messages.CameraInfo
     camera_frame: str
     stamps: np.ndarray
     colour: np.ndarray
@@ -864,7 +866,7 @@ class IngestPlan:
 
 
 def _camera(p: _Pass1, cfg: IngestConfig, bag: Path, config: Path
-            ) -> tuple[rosbag.CameraInfo, str]:
+            ) -> tuple[messages.CameraInfo, str]:
     """The first CameraInfo and the camera frame id (config, CameraInfo or colour header)."""
     if p.info is None:
         raise InputError(f"camera_info topic {cfg.camera_info_topic} has no messages", bag)
@@ -874,7 +876,7 @@ def _camera(p: _Pass1, cfg: IngestConfig, bag: Path, config: Path
     return p.info, camera_frame
 
 
-def _warnings(cfg: IngestConfig, info: rosbag.CameraInfo, pairs: Pairing,
+def _warnings(cfg: IngestConfig, info: messages.CameraInfo, pairs: Pairing,
               feet: BagFootholds) -> list[str]:
     """Problems that do not stop the ingest: repeated stamps, feet without footholds,
     distortion."""
@@ -941,7 +943,7 @@ def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
     cfg = load_config(config)
     check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie", source=bag,
                       source_what="bag")
-    with rosbag.BagReader(bag) as reader:
+    with BagReader(bag) as reader:
         tf = TfBuffer(bag)
         p = _first_pass(reader, cfg, bag, tf, _check_topics(reader, cfg))
         info, camera_frame = _camera(p, cfg, bag, config)
@@ -978,16 +980,16 @@ def ingest_bag(bag: Path, config: Path, out: Path, *, every: int = 1,
     return summary
 
 
-def _decode(topic: str, msgtype: str, msg: Any, cfg: IngestConfig, info: rosbag.CameraInfo,
+def _decode(topic: str, msgtype: str, msg: Any, cfg: IngestConfig, info: messages.CameraInfo,
             bag: Path) -> np.ndarray:
     """A colour (H, W, 3) uint8 R,G,B or depth (H, W) float32 metres image of one message,
     of the CameraInfo's size (depth beyond ``depth_max_range`` set to 0, invalid)."""
     try:
         if topic == cfg.colour_topic:
-            img = rosbag.colour_to_rgb(msg, msgtype)
+            img = messages.colour_to_rgb(msg, msgtype)
         else:
-            img = rosbag.depth_to_metres(msg, msgtype, cfg.depth_scale)
-    except rosbag.DecodeError as exc:
+            img = messages.depth_to_metres(msg, msgtype, cfg.depth_scale)
+    except messages.DecodeError as exc:
         raise InputError(f"topic {topic}: {exc}", bag) from None
     _check_size(img, info, topic, bag)
     if topic == cfg.depth_topic and cfg.depth_max_range is not None:
@@ -995,7 +997,7 @@ def _decode(topic: str, msgtype: str, msg: Any, cfg: IngestConfig, info: rosbag.
     return img
 
 
-def _second_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, plan: IngestPlan,
+def _second_pass(reader: BagReader, cfg: IngestConfig, bag: Path, plan: IngestPlan,
                  sink: _FrameSink) -> int:
     """Decode the planned frames' images in bag order and hand each frame to ``sink`` as
     soon as both its images are in, in stamp order; returns how many frames it handed."""
@@ -1020,7 +1022,7 @@ def _second_pass(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, plan: I
     return nxt
 
 
-def _write_sortie(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: Path,
+def _write_sortie(reader: BagReader, cfg: IngestConfig, bag: Path, out: Path,
                   plan: IngestPlan, meta: dict[str, Any], progress: bool) -> None:
     """Second pass: decode the planned frames in stamp order and write the sortie."""
     info, n = plan.info, len(plan.stamps)
@@ -1047,7 +1049,7 @@ def _write_sortie(reader: rosbag.BagReader, cfg: IngestConfig, bag: Path, out: P
         bar.close()
 
 
-def _check_size(img: np.ndarray, info: rosbag.CameraInfo, topic: str, bag: Path) -> None:
+def _check_size(img: np.ndarray, info: messages.CameraInfo, topic: str, bag: Path) -> None:
     if img.shape[:2] != (info.height, info.width):
         raise InputError(f"topic {topic}: image is {img.shape[1]}x{img.shape[0]}, camera_info "
                          f"says {info.width}x{info.height} (use the depth aligned to colour "
