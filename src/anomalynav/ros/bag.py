@@ -139,6 +139,7 @@ class BagReader:
 
     @property
     def reader(self) -> AnyReader:
+        """The open rosbags AnyReader (only inside the ``with`` block)."""
         if self._reader is None:
             raise RuntimeError("BagReader used outside its with block")
         return self._reader

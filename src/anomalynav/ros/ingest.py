@@ -462,6 +462,7 @@ class TfBuffer:
 
     @property
     def frames(self) -> set[str]:
+        """Every frame id in the tree."""
         return set(self.parent) | set(self.parent.values())
 
     def _chain(self, frame: str) -> list[str]:
