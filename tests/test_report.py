@@ -11,9 +11,9 @@ import numpy as np
 from browser import render
 from synthetic import make_patches
 
-from anomalynav.apps.demo import DemoConfig
+from anomalynav.apps.demo_config import DemoConfig
 from anomalynav.apps.demo_report import map_section, write_demo_report
-from anomalynav.viz.html import auroc_color
+from anomalynav.viz.figures import auroc_css
 
 
 def _fake_inputs(tmp: Path) -> dict:
@@ -68,5 +68,5 @@ def test_gradient_matches_the_papers_table() -> None:
     # (AUROC, the paper's \\cellcolor[rgb]) pairs from Table I
     for auroc, paper in [(0.9514, (0.10, 0.70, 0.10)), (0.1855, (1.00, 0.69, 0.69)),
                          (0.4972, (1.00, 1.00, 1.00)), (0.7352, (0.53, 0.84, 0.53))]:
-        ours = [int(v) for v in auroc_color(auroc)[4:-1].split(",")]
+        ours = [int(v) for v in auroc_css(auroc)[4:-1].split(",")]
         assert np.allclose(ours, np.array(paper) * 255, atol=6), (auroc, ours)

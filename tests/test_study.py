@@ -15,6 +15,7 @@ import tempfile
 import textwrap
 import time
 from pathlib import Path
+from typing import Any, TypeVar
 
 import numpy as np
 import pytest
@@ -35,8 +36,16 @@ from anomalynav.experiments.grid import (
     table_grid,
 )
 from anomalynav.experiments.incremental import parse_test_specs, run_incremental
+from anomalynav.experiments.runner import TrainConfig
+from anomalynav.experiments.settings import (
+    BackendSettings,
+    IncrementalSettings,
+    StudySettings,
+    TableSettings,
+)
 from anomalynav.experiments.study import run_table
-from anomalynav.experiments.table import paper_rgb, paper_table1, render_report
+from anomalynav.experiments.table import paper_table1, render_report
+from anomalynav.viz.figures import auroc_rgb
 
 GRID = {"methods": ["ae", "nvp-fixed"], "modalities": ["RGB", "RGB+G+N"], "runs": 2,
         "epochs": 2, "ae_epochs": 2}
@@ -58,10 +67,26 @@ def dataset(tmp_path_factory: pytest.TempPathFactory) -> Path:
     return root
 
 
+_TRAINING = ("preset", "epochs", "ae_epochs", "device")
+_BACKEND = {"backend": "kind", "jobs": "jobs", "address": "address", "threads": "threads",
+            "cpus_per_task": "cpus_per_task", "ray_num_cpus": "ray_num_cpus",
+            "ray_temp_dir": "ray_temp_dir"}
+
+
+S = TypeVar("S", bound=StudySettings)
+
+
+def _settings(cls: type[S], dataset: Path, **kw: Any) -> S:
+    """The settings record ``cls`` from the flat keyword arguments a study takes."""
+    training = TrainConfig(**{k: kw.pop(k) for k in _TRAINING if k in kw})
+    backend = BackendSettings(**{_BACKEND[k]: kw.pop(k) for k in list(kw) if k in _BACKEND})
+    return cls(data_root=dataset, training=training, backend=backend, **kw)
+
+
 def _table(dataset: Path, out: Path, **kw: object) -> Path:
     args = {**GRID, **kw}
-    return run_table(dataset, train=["train"], pos="val/sun_pos", neg="val/sun_neg", out=out,
-                     progress=False, **args)  # type: ignore[arg-type]
+    return run_table(_settings(TableSettings, dataset, train=["train"], pos="val/sun_pos",
+                               neg="val/sun_neg", out=out, progress=False, **args))
 
 
 def _rows(study: Path) -> list[sqlite3.Row]:
@@ -188,11 +213,13 @@ def test_local_and_ray_give_identical_aurocs(local_study: Path, dataset: Path, t
 
 _DRIVER = textwrap.dedent("""
     import sys
+    from anomalynav.experiments import BackendSettings, TableSettings, TrainConfig
     from anomalynav.experiments.study import run_table
-    run_table(sys.argv[1], train=["train"], pos="val/sun_pos", neg="val/sun_neg",
-              methods=["ae", "nvp-fixed"], modalities=["RGB", "RGB+G+N"], runs=2,
-              epochs=3, ae_epochs=3, out=sys.argv[2], backend="local", jobs=2,
-              progress=False)
+    run_table(TableSettings(data_root=sys.argv[1], train=["train"], pos="val/sun_pos",
+                            neg="val/sun_neg", methods=["ae", "nvp-fixed"],
+                            modalities=["RGB", "RGB+G+N"], runs=2,
+                            training=TrainConfig(epochs=3, ae_epochs=3), out=sys.argv[2],
+                            backend=BackendSettings(kind="local", jobs=2), progress=False))
 """)
 
 
@@ -259,9 +286,10 @@ def test_sigkill_mid_grid_then_resume(dataset: Path, tmp_path: Path,
 
     monkeypatch.setattr(backends_mod, "execute", spy)
     t_resume = time.monotonic()
-    run_table(dataset, train=["train"], pos="val/sun_pos", neg="val/sun_neg",
-              methods=["ae", "nvp-fixed"], modalities=["RGB", "RGB+G+N"], runs=2, epochs=3,
-              ae_epochs=3, out=study, backend="local", jobs=1, threads=1, progress=False)
+    run_table(_settings(TableSettings, dataset, train=["train"], pos="val/sun_pos",
+                        neg="val/sun_neg", methods=["ae", "nvp-fixed"],
+                        modalities=["RGB", "RGB+G+N"], runs=2, epochs=3, ae_epochs=3, out=study,
+                        backend="local", jobs=1, threads=1, progress=False))
     assert time.monotonic() - t_resume < LEASE_S, "resume waited for the dead driver's leases"
     after = _rows(study)
     keys = [(r["method"], r["modalities"], r["run"]) for r in after]
@@ -277,14 +305,15 @@ def test_sigkill_mid_grid_then_resume(dataset: Path, tmp_path: Path,
     con.close()
     # A third start has nothing to do.
     executed.clear()
-    run_table(dataset, train=["train"], pos="val/sun_pos", neg="val/sun_neg",
-              methods=["ae", "nvp-fixed"], modalities=["RGB", "RGB+G+N"], runs=2, epochs=3,
-              ae_epochs=3, out=study, backend="local", jobs=1, threads=1, progress=False)
+    run_table(_settings(TableSettings, dataset, train=["train"], pos="val/sun_pos",
+                        neg="val/sun_neg", methods=["ae", "nvp-fixed"],
+                        modalities=["RGB", "RGB+G+N"], runs=2, epochs=3, ae_epochs=3, out=study,
+                        backend="local", jobs=1, threads=1, progress=False))
     assert executed == []
     with pytest.raises(InputError, match="other settings"):
-        run_table(dataset, train=["train"], pos="val/sun_pos", neg="val/sun_neg",
-                  methods=["ae"], modalities=["RGB"], runs=1, epochs=4, out=study,
-                  progress=False)
+        run_table(_settings(TableSettings, dataset, train=["train"], pos="val/sun_pos",
+                            neg="val/sun_neg", methods=["ae"], modalities=["RGB"], runs=1,
+                            epochs=4, out=study, progress=False))
 
 
 # ---------------------------------------------------------------------- reports
@@ -360,7 +389,7 @@ def test_paper_gradient_matches_the_papers_cellcolors() -> None:
              (49.72, (1.00, 1.00, 1.00)), (38.97, (1.00, 0.89, 0.89)),
              (31.14, (1.00, 0.81, 0.81)), (18.55, (1.00, 0.69, 0.69))]
     for auroc, rgb in cells:
-        got = paper_rgb(auroc / 100)
+        got = auroc_rgb(auroc / 100)
         assert np.allclose(got, rgb, atol=0.0051), (auroc, got)
     table = paper_table1()
     assert len(table) == 104 and table[("RGB+G+N", "nvp-fixed")] == (95.14, 1.47)
@@ -384,10 +413,11 @@ def incremental_data(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_incremental_study(incremental_data: Path, tmp_path: Path) -> None:
     test = parse_test_specs(["sun=val/wangen_sun_3_pos,val/wangen_sun_3_neg", "wet=site_wet"])
-    study = run_incremental(incremental_data, base="train/base",
-                            add=["train/wangen_sun_1_pos", "site_rain"], test=test,
-                            out=tmp_path / "inc", modalities="RGB+G+N", epochs=2, ae_epochs=2,
-                            train_limit=30, threads=1, progress=False)
+    study = run_incremental(_settings(
+        IncrementalSettings, incremental_data, base="train/base",
+        add=["train/wangen_sun_1_pos", "site_rain"], test=test, out=tmp_path / "inc",
+        modalities="RGB+G+N", epochs=2, ae_epochs=2, train_limit=30, threads=1,
+        progress=False))
     con = sqlite3.connect(study / DB_NAME)
     runs = con.execute("SELECT variant, n_train FROM runs ORDER BY variant").fetchall()
     results = con.execute("SELECT test, count(*) FROM results GROUP BY test").fetchall()
@@ -405,8 +435,8 @@ def test_incremental_study(incremental_data: Path, tmp_path: Path) -> None:
     html = render_report(study, "html")
     assert 'id="incremental-auroc"' in html and html.count("data:image/png;base64,") == 2
     with pytest.raises(InputError, match="holds negatives"):
-        run_incremental(incremental_data, base="val", add=[], test=test, out=tmp_path / "bad",
-                        progress=False)
+        run_incremental(_settings(IncrementalSettings, incremental_data, base="val", add=[],
+                                  test=test, out=tmp_path / "bad", progress=False))
 
 
 # ---------------------------------------------------------------------- timing
@@ -472,7 +502,8 @@ def test_bad_study_options_write_nothing(kw: dict, needle: str, dataset: Path,
     """Every check runs before the study folder is made: a refused study leaves none."""
     args = {"pos": "val/sun_pos", "neg": "val/sun_neg", **GRID, **kw}
     with pytest.raises(InputError, match=needle):
-        run_table(dataset, train=["train"], out=tmp_path / "new", progress=False, **args)
+        run_table(_settings(TableSettings, dataset, train=["train"], out=tmp_path / "new",
+                            progress=False, **args))
     assert not (tmp_path / "new").exists()
 
 

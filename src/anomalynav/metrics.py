@@ -2,18 +2,13 @@
 
 Scores follow the package convention: higher = more anomalous. scikit-learn computes the
 ROC; TPR@5%FPR is interpolated on it (share of traversable samples accepted when 5 % of
-untraversable ones are accepted).
+untraversable ones are accepted). Figures of these metrics are in ``anomalynav.viz.figures``.
 """
 
 from __future__ import annotations
 
-from collections.abc import Mapping
-from pathlib import Path
-
 import numpy as np
 from sklearn.metrics import roc_auc_score, roc_curve
-
-from anomalynav.atomic import atomic_file
 
 FPR_TARGET = 0.05
 
@@ -54,29 +49,3 @@ def evaluate_scores(pos_scores: np.ndarray, neg_scores: np.ndarray) -> dict[str,
         "n_pos": int(np.size(pos_scores)),
         "n_neg": int(np.size(neg_scores)),
     }
-
-
-def plot_roc(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path: str | Path,
-             title: str = "ROC (traversable = positive)") -> Path:
-    """Write a PNG with one ROC curve per entry ``name -> (pos_scores, neg_scores)``."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, ax = plt.subplots(figsize=(4.5, 4.5), dpi=120)
-    for name, (pos, neg) in curves.items():
-        fpr, tpr = roc(pos, neg)
-        m = evaluate_scores(pos, neg)
-        ax.plot(fpr, tpr, label=f"{name} (AUROC {m['auroc']:.3f})")
-    ax.axvline(FPR_TARGET, color="grey", linestyle="--", linewidth=1, label="5 % FPR")
-    ax.plot([0, 1], [0, 1], color="lightgrey", linewidth=0.8)
-    ax.set(xlim=(0, 1), ylim=(0, 1.01), xlabel="false positive rate (untraversable accepted)",
-           ylabel="true positive rate (traversable accepted)", title=title)
-    ax.legend(loc="lower right", fontsize=7)
-    fig.tight_layout()
-    path = Path(path)
-    with atomic_file(path) as tmp:
-        fig.savefig(tmp, format="png")
-    plt.close(fig)
-    return path

@@ -123,8 +123,9 @@ def evaluate(
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
-    from anomalynav.metrics import evaluate_scores, plot_roc
+    from anomalynav.metrics import evaluate_scores
     from anomalynav.models.detector import Detector
+    from anomalynav.viz.figures import EVALUATE_ROC, roc_figure
 
     _existing_dir(run_dir, "run")
     _existing_dir(data_root, "data root")
@@ -144,8 +145,10 @@ def evaluate(
     if roc is None and json_path is not None:
         roc = json_path.with_name(json_path.stem + "_roc.png")
     if roc is not None:
-        plot_roc({f"{det.method} {det.modalities}": (s_pos, s_neg)}, roc,
-                 title=f"ROC on {pos} vs {neg}")
+        png = roc_figure({f"{det.method} {det.modalities}": (s_pos, s_neg)},
+                         f"ROC on {pos} vs {neg}", EVALUATE_ROC)
+        with atomic_file(roc) as tmp:
+            tmp.write_bytes(png)
         result["roc_png"] = str(roc)
         typer.echo(f"ROC plot: {roc}")
     if json_path is not None:
@@ -400,7 +403,8 @@ def demo(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Simulate, extract, train three models, evaluate on five conditions, write a report."""
-    from anomalynav.apps.demo import DemoConfig, run_demo
+    from anomalynav.apps.demo import run_demo
+    from anomalynav.apps.demo_config import DemoConfig
 
     run_demo(out, DemoConfig(seed=seed), progress=progress)
 

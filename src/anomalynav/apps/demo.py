@@ -14,35 +14,23 @@ import json
 import time
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from anomalynav import __version__
+from anomalynav.apps.demo_config import CONDITIONS, DemoConfig
+from anomalynav.apps.demo_report import map_section, write_demo_report
 from anomalynav.atomic import atomic_file
+from anomalynav.data.anna import load_anna
+from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
-
-CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
-
-
-@dataclass(frozen=True)
-class DemoConfig:
-    """Sizes of the demo; the defaults take about 9 minutes on 2 cores (15 is the budget).
-
-    ``map_frames`` frames are simulated for the sunny site sortie (the one that is mapped),
-    so that consecutive views overlap; the other conditions get ``site_frames``.
-    """
-
-    base_sorties: int = 3
-    base_frames: int = 60
-    site_frames: int = 50
-    map_frames: int = 150
-    test_limit: int = 400
-    seed: int = 0
-    models: tuple[tuple[str, str], ...] = (("nvp-fixed", "RGB+G+N"), ("ae", "RGB+G+N"),
-                                           ("nvp-fixed", "RGB"))
+from anomalynav.metrics import evaluate_scores
+from anomalynav.models.detector import Detector
+from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
+from anomalynav.sim import SimSettings, contact_sheet, simulate_sortie
 
 
 class _Timer:
@@ -60,6 +48,7 @@ class _Timer:
 
 
 def model_name(method: str, modalities: str) -> str:
+    """A model's name in the demo's output: ``nvp-fixed RGB+G+N``."""
     return f"{method} {modalities}"
 
 
@@ -81,91 +70,151 @@ def _check_out(out: Path) -> None:
                              "...); refusing to write into it", out)
 
 
-def run_demo(out: str | Path, config: DemoConfig = DemoConfig(), progress: bool = True
-             ) -> Path:
-    """Run the whole demo into ``out``; returns the path of ``report.html``."""
-    from anomalynav.data.anna import load_anna
-    from anomalynav.metrics import evaluate_scores
-    from anomalynav.models.detector import Detector
-    from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
-    from anomalynav.sim import SimSettings, contact_sheet, simulate_sortie
+@dataclass
+class DemoRun:
+    """One demo in progress: where it writes, and what its steps have produced so far."""
 
-    out = Path(out)
-    _check_out(out)
-    out.mkdir(parents=True, exist_ok=True)
-    timer = _Timer()
-    sorties, patches = out / "sorties", out / "patches"
-    base_names = [f"base_{i}" for i in range(config.base_sorties)]
-    site_names = [f"site_{c}" for c in CONDITIONS]
+    out: Path
+    config: DemoConfig
+    progress: bool
+    timer: _Timer = field(default_factory=_Timer)
+    #: extraction summary per sortie name
+    summaries: dict[str, Any] = field(default_factory=dict)
+    #: contact sheet PNG per sortie name
+    sheets: dict[str, Path] = field(default_factory=dict)
+    #: one row per (model, condition): metrics, threshold, run folder
+    results: list[dict] = field(default_factory=list)
+    #: condition -> model name -> (traversable scores, untraversable scores), float arrays
+    scores: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = field(
+        default_factory=lambda: {c: {} for c in CONDITIONS})
+    #: condition -> (traversable, untraversable) test patches (the last model's modalities)
+    test_sets: dict[str, tuple[PatchSet, PatchSet]] = field(default_factory=dict)
+    #: model name -> its run folder
+    runs: dict[str, Path] = field(default_factory=dict)
 
-    with timer.stage("simulate"):
-        for i, name in enumerate(base_names):
-            simulate_sortie(sorties / name, SimSettings(
+    @property
+    def sorties(self) -> Path:
+        """Folder of the simulated sorties."""
+        return self.out / "sorties"
+
+    @property
+    def patches(self) -> Path:
+        """Folder of the extracted patches (one subfolder per sortie)."""
+        return self.out / "patches"
+
+    @property
+    def base_names(self) -> list[str]:
+        """Names of the training sorties: ``base_0``, ``base_1``, ..."""
+        return [f"base_{i}" for i in range(self.config.base_sorties)]
+
+    @property
+    def site_names(self) -> list[str]:
+        """Names of the test sorties, one per condition: ``site_sun``, ..."""
+        return [f"site_{c}" for c in CONDITIONS]
+
+
+def _simulate(d: DemoRun) -> None:
+    """Simulate the base sorties (training) and one site sortie per condition (testing)."""
+    config, progress = d.config, d.progress
+    with d.timer.stage("simulate"):
+        for i, name in enumerate(d.base_names):
+            simulate_sortie(d.sorties / name, SimSettings(
                 world="base", condition="sun", frames=config.base_frames, seed=config.seed + i),
                 progress=progress)
-        for cond, name in zip(CONDITIONS, site_names, strict=True):
-            simulate_sortie(sorties / name, SimSettings(
+        for cond, name in zip(CONDITIONS, d.site_names, strict=True):
+            simulate_sortie(d.sorties / name, SimSettings(
                 world="site", condition=cond, seed=config.seed + 100,
                 frames=config.map_frames if cond == "sun" else config.site_frames),
                 progress=progress)
-    summaries = {}
-    with timer.stage("extract"):
-        for name in base_names:
-            summaries[name] = extract_sortie(sorties / name, patches / name,
-                                             ExtractSettings(seed=config.seed),
-                                             progress=progress)
-        for name in site_names:
+
+
+def _extract(d: DemoRun) -> None:
+    """Extract foothold patches (base: positives only; site: ground-truth negatives too)
+    and draw the contact sheets."""
+    config, progress, sorties, patches = d.config, d.progress, d.sorties, d.patches
+    with d.timer.stage("extract"):
+        for name in d.base_names:
+            d.summaries[name] = extract_sortie(sorties / name, patches / name,
+                                               ExtractSettings(seed=config.seed),
+                                               progress=progress)
+        for name in d.site_names:
             settings = ExtractSettings(negatives="gt", limit=config.test_limit,
                                        seed=config.seed)
-            summaries[name] = extract_sortie(sorties / name, patches / name, settings,
-                                             progress=progress)
-    with timer.stage("contact sheets"):
-        sheets = {name: contact_sheet(sorties / name, out / "sheets" / f"{name}.png")
-                  for name in [base_names[0], *site_names]}
+            d.summaries[name] = extract_sortie(sorties / name, patches / name, settings,
+                                               progress=progress)
+    with d.timer.stage("contact sheets"):
+        d.sheets = {name: contact_sheet(sorties / name, d.out / "sheets" / f"{name}.png")
+                    for name in [d.base_names[0], *d.site_names]}
 
-    results: list[dict] = []
-    scores: dict[str, dict[str, tuple[np.ndarray, np.ndarray]]] = {c: {} for c in CONDITIONS}
-    test_sets = {}
-    runs: dict[str, Path] = {}
-    for method, modalities in config.models:
-        name = model_name(method, modalities)
-        run = runs[name] = out / "runs" / name.replace(" ", "_")
-        with timer.stage(f"train {name}"):
-            train = load_anna(patches, [f"{b}/pos" for b in base_names], modalities=modalities,
-                              progress=progress)
-            det = Detector(method=method, modalities=modalities, seed=config.seed)
-            det.fit(train, log_dir=None, progress=progress)
-            det.save(run)
-        with timer.stage("evaluate"):
-            for cond, site in zip(CONDITIONS, site_names, strict=True):
-                pos = load_anna(patches, [f"{site}/pos"], modalities=modalities,
-                                progress=False)
-                neg = load_anna(patches, [f"{site}/neg"], modalities=modalities,
-                                progress=False)
-                test_sets[cond] = (pos, neg)
-                s_pos, s_neg = det.score(pos), det.score(neg)
-                scores[cond][name] = (s_pos, s_neg)
-                results.append({"model": name, "method": method, "modalities": modalities,
-                                "condition": cond, **evaluate_scores(s_pos, s_neg),
-                                "threshold": float(det.threshold_), "run": str(run)})
-                print(f"  {name:<20} {cond:<9} AUROC {results[-1]['auroc']:.3f}  "
-                      f"TPR@5%FPR {results[-1]['tpr_at_5fpr']:.3f}", flush=True)
 
-    first = model_name(*config.models[0])
-    with timer.stage(f"map and plan ({first}, site sun)"):
-        route_map = map_and_plan(runs[first], sorties / "site_sun", out / "map_site_sun",
-                                 progress=progress)
-    payload = {"version": __version__, "config": asdict(config), "results": results,
-               "stage_seconds": timer.seconds, "extraction": summaries,
+def _train(d: DemoRun, method: str, modalities: str) -> Detector:
+    """Train one model on the base sorties' footholds and save it under ``runs/``."""
+    name = model_name(method, modalities)
+    run = d.runs[name] = d.out / "runs" / name.replace(" ", "_")
+    with d.timer.stage(f"train {name}"):
+        train = load_anna(d.patches, [f"{b}/pos" for b in d.base_names], modalities=modalities,
+                          progress=d.progress)
+        det = Detector(method=method, modalities=modalities, seed=d.config.seed)
+        det.fit(train, log_dir=None, progress=d.progress)
+        det.save(run)
+    return det
+
+
+def _evaluate(d: DemoRun, det: Detector, method: str, modalities: str) -> None:
+    """Score every site sortie's test patches with ``det``; record and print the metrics."""
+    name = model_name(method, modalities)
+    with d.timer.stage("evaluate"):
+        for cond, site in zip(CONDITIONS, d.site_names, strict=True):
+            pos = load_anna(d.patches, [f"{site}/pos"], modalities=modalities, progress=False)
+            neg = load_anna(d.patches, [f"{site}/neg"], modalities=modalities, progress=False)
+            d.test_sets[cond] = (pos, neg)
+            s_pos, s_neg = det.score(pos), det.score(neg)
+            d.scores[cond][name] = (s_pos, s_neg)
+            d.results.append({"model": name, "method": method, "modalities": modalities,
+                              "condition": cond, **evaluate_scores(s_pos, s_neg),
+                              "threshold": float(det.threshold_), "run": str(d.runs[name])})
+            print(f"  {name:<20} {cond:<9} AUROC {d.results[-1]['auroc']:.3f}  "
+                  f"TPR@5%FPR {d.results[-1]['tpr_at_5fpr']:.3f}", flush=True)
+
+
+def _report(d: DemoRun, route_map: dict[str, Any], first: str) -> Path:
+    """Write ``results.json`` and ``report.html``; returns the report's path."""
+    payload = {"version": __version__, "config": asdict(d.config), "results": d.results,
+               "stage_seconds": d.timer.seconds, "extraction": d.summaries,
                "route_map": {k: v for k, v in route_map.items() if k != "figure"}}
-    with atomic_file(out / "results.json") as tmp:
+    with atomic_file(d.out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
-    from anomalynav.apps.demo_report import map_section, write_demo_report
+    return write_demo_report(d.out / "report.html", results=d.results, scores=d.scores,
+                             test_sets=d.test_sets, sheets=d.sheets, timings=d.timer.seconds,
+                             config=d.config, extra_sections=[map_section(route_map, first)])
 
-    report = write_demo_report(out / "report.html", results=results, scores=scores,
-                               test_sets=test_sets, sheets=sheets, timings=timer.seconds,
-                               config=config, extra_sections=[map_section(route_map, first)])
-    total = sum(timer.seconds.values())
+
+#: The demo ``make demo`` runs.
+DEFAULT_CONFIG = DemoConfig()
+
+
+def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: bool = True
+             ) -> Path:
+    """Run the whole demo into ``out``; returns the path of ``report.html``.
+
+    Steps: simulate, extract, train and evaluate each model of ``config.models``, map and
+    plan with the first model on the sunny site sortie, report.
+    """
+    out = Path(out)
+    _check_out(out)
+    out.mkdir(parents=True, exist_ok=True)
+    d = DemoRun(out=out, config=config, progress=progress)
+    _simulate(d)
+    _extract(d)
+    for method, modalities in config.models:
+        det = _train(d, method, modalities)
+        _evaluate(d, det, method, modalities)
+    first = model_name(*config.models[0])
+    with d.timer.stage(f"map and plan ({first}, site sun)"):
+        route_map = map_and_plan(d.runs[first], d.sorties / "site_sun", out / "map_site_sun",
+                                 progress=progress)
+    report = _report(d, route_map, first)
+    total = sum(d.timer.seconds.values())
     print(f"demo finished in {total / 60:.1f} min; report: {report.resolve()}")
     return report
 

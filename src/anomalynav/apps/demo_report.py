@@ -9,19 +9,11 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from anomalynav.viz.html import (
-    Cell,
-    Figure,
-    Section,
-    Table,
-    auroc_color,
-    patch_grid,
-    roc_figure,
-    write_html,
-)
+from anomalynav.apps.demo_config import DemoConfig
+from anomalynav.viz.figures import auroc_css, patch_grid, roc_figure
+from anomalynav.viz.html import Cell, Figure, Section, Table, write_html
 
 if TYPE_CHECKING:
-    from anomalynav.apps.demo import DemoConfig
     from anomalynav.data.patchset import PatchSet
 
 
@@ -39,7 +31,7 @@ def _results_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[st
                 row.append(Cell("–"))
                 continue
             row.append(Cell(f"{r['auroc']:.3f} / {r['tpr_at_5fpr']:.3f}",
-                            best=r["auroc"] == best[c], color=auroc_color(r["auroc"])))
+                            best=r["auroc"] == best[c], color=auroc_css(r["auroc"])))
         rows.append(row)
     return Table(header=["model", *conditions], rows=rows)
 
@@ -111,7 +103,7 @@ def map_section(route_map: Mapping[str, Any], model: str) -> Section:
             continue
         ok = seg["hazard_cells"] == 0 and seg["ratio"] <= 1.3
         rows.append([*head, Cell(f"{seg['planned_m']:.1f}"), Cell(f"{seg['ratio']:.2f}"),
-                     Cell(str(seg["hazard_cells"]), color=auroc_color(1.0 if ok else 0.0))])
+                     Cell(str(seg["hazard_cells"]), color=auroc_css(1.0 if ok else 0.0))])
     shown = route_map["shown"]
     caption = (f"left: ground-truth hazards; right: P(traversable) fused from {model}'s "
                "score maps (grey: never observed). "

@@ -5,11 +5,14 @@ from __future__ import annotations
 import sys
 from collections.abc import Callable
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
 from anomalynav.errors import InputError, Terminated
+
+if TYPE_CHECKING:
+    from anomalynav.experiments.settings import StudySettings
 
 study_app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
                         help="Reproduce the paper's study: Table I, incremental, timing.")
@@ -17,19 +20,13 @@ study_app = typer.Typer(no_args_is_help=True, pretty_exceptions_enable=False,
 Backend = Annotated[str, typer.Option(help="local (process pool) or ray (Ray core tasks).")]
 
 
-def _backend(value: str) -> str:
-    if value not in ("local", "ray"):
-        raise InputError(f"unknown backend {value!r}; choose local or ray")
-    return value
-
-
-def _resumable(fn: Callable[..., Path], /, **kwargs: Any) -> Path:
+def _resumable(run: Callable[[Any], Path], settings: StudySettings) -> Path:
     """Run a study; Ctrl-C or SIGTERM leaves finished runs in the database and says how to
     resume."""
     try:
-        return fn(**kwargs)
+        return run(settings)
     except (KeyboardInterrupt, Terminated):  # exit codes stay those of an interrupt
-        print(f"anomalynav: {kwargs.get('out')}: finished runs are saved; rerun the same "
+        print(f"anomalynav: {settings.out}: finished runs are saved; rerun the same "
               "command to resume", file=sys.stderr)
         raise
 
@@ -62,13 +59,15 @@ def table(
     progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
 ) -> None:
     """Train and evaluate every cell of Table I; rerunning resumes where it stopped."""
-    from anomalynav.experiments import run_table
+    from anomalynav.experiments import BackendSettings, TableSettings, TrainConfig, run_table
 
-    path = _resumable(run_table, data_root=data_root, train=train, pos=pos, neg=neg,
-                      methods=methods, modalities=modalities, runs=runs, out=out,
-                      backend=_backend(backend), jobs=jobs, address=address, epochs=epochs,
-                      ae_epochs=ae_epochs, train_limit=train_limit, seed=seed,
-                      progress=progress, preset=preset, device=device, threads=threads)
+    settings = TableSettings(
+        data_root=data_root, train=tuple(train), pos=pos, neg=neg, methods=methods,
+        modalities=modalities, runs=runs, out=out,
+        training=TrainConfig(preset=preset, epochs=epochs, ae_epochs=ae_epochs, device=device),
+        backend=BackendSettings(kind=backend, jobs=jobs, address=address, threads=threads),
+        train_limit=train_limit, seed=seed, progress=progress)
+    path = _resumable(run_table, settings)
     typer.echo(f"study in {path}; render it with: anomalynav study report {path}")
 
 
@@ -107,13 +106,21 @@ def incremental(
     progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
 ) -> None:
     """The paper's incremental study: base, then base + each added set; ROC per condition."""
-    from anomalynav.experiments import parse_test_specs, run_incremental
+    from anomalynav.experiments import (
+        BackendSettings,
+        IncrementalSettings,
+        TrainConfig,
+        parse_test_specs,
+        run_incremental,
+    )
 
-    path = _resumable(run_incremental, data_root=data_root, base=base, add=add,
-                      test=parse_test_specs(test), out=out, method=method,
-                      modalities=modalities, runs=runs, backend=_backend(backend), jobs=jobs,
-                      epochs=epochs, ae_epochs=ae_epochs, train_limit=train_limit, seed=seed,
-                      progress=progress)
+    settings = IncrementalSettings(
+        data_root=data_root, base=base, add=tuple(add), test=parse_test_specs(test), out=out,
+        method=method, modalities=modalities, runs=runs,
+        training=TrainConfig(epochs=epochs, ae_epochs=ae_epochs),
+        backend=BackendSettings(kind=backend, jobs=jobs), train_limit=train_limit, seed=seed,
+        progress=progress)
+    path = _resumable(run_incremental, settings)
     typer.echo(f"incremental study in {path}; anomalynav study report {path} --format html")
 
 

@@ -2,9 +2,10 @@
 
 Functions the CLI calls (each command is one call)::
 
-    run_table(data_root, train=[...], pos=..., neg=..., out=STUDY, ...) -> STUDY
+    run_table(TableSettings(data_root=..., train=(...), pos=..., neg=..., out=STUDY)) -> STUDY
     render_report(STUDY, fmt="md" | "latex" | "html", out=None) -> str
-    run_incremental(data_root, base=..., add=[...], test={COND: (POS, NEG)}, out=STUDY)
+    run_incremental(IncrementalSettings(data_root=..., base=..., add=(...),
+                                        test={COND: (POS, NEG)}, out=STUDY)) -> STUDY
     run_timing(methods=..., modalities="RGB+G+N", size=(848, 480), device="auto")
 
 See docs/study.md.
@@ -17,6 +18,11 @@ from typing import Any
 
 _EXPORTS = {
     "run_table": "anomalynav.experiments.study",
+    "TableSettings": "anomalynav.experiments.settings",
+    "IncrementalSettings": "anomalynav.experiments.settings",
+    "StudySettings": "anomalynav.experiments.settings",
+    "BackendSettings": "anomalynav.experiments.settings",
+    "TrainConfig": "anomalynav.experiments.runner",
     "render_report": "anomalynav.experiments.table",
     "run_incremental": "anomalynav.experiments.incremental",
     "parse_test_specs": "anomalynav.experiments.incremental",

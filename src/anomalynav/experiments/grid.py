@@ -15,7 +15,7 @@ from dataclasses import dataclass
 
 from anomalynav.data.modalities import ModalitySet
 from anomalynav.errors import InputError
-from anomalynav.models.detector import METHODS
+from anomalynav.models.methods import METHODS
 
 #: The paper's Table I rows, in its order.
 TABLE1_MODALITIES: tuple[str, ...] = (

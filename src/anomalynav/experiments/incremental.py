@@ -7,11 +7,11 @@ TPR@5%FPR tables (rows: steps, columns: conditions).
 
 Works on ANNA's ``data/incremental`` layout as it is::
 
-    run_incremental("data/incremental", base="train/base",
-                    add=["train/wangen_sun_1_pos", "train/wangen_twilight_2_pos",
-                         "train/wangen_rain_2_pos"],
-                    test={"sun": ("val/wangen_sun_3_pos", "val/wangen_sun_3_neg"), ...},
-                    out="study-incremental", epochs=10, ae_epochs=10)
+    run_incremental(IncrementalSettings(
+        data_root="data/incremental", base="train/base",
+        add=("train/wangen_sun_1_pos", "train/wangen_twilight_2_pos", "train/wangen_rain_2_pos"),
+        test={"sun": ("val/wangen_sun_3_pos", "val/wangen_sun_3_neg"), ...},
+        out="study-incremental", training=TrainConfig(epochs=10, ae_epochs=10)))
 
 and on sorties extracted by this package (``extract_sortie`` writes ``<out>/pos`` and
 ``<out>/neg``): a training folder with ``pos/`` and ``neg/`` stands for its ``pos/``, and a
@@ -25,19 +25,18 @@ from __future__ import annotations
 
 import json
 import sys
-from collections.abc import Mapping, Sequence
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
-from anomalynav.data.modalities import ModalitySet
 from anomalynav.errors import InputError
-from anomalynav.experiments.backends import check_backend_options, make_backend
 from anomalynav.experiments.db import ResultsDB, check_study_out, open_study_db
-from anomalynav.experiments.grid import RunKey, derive_seed, parse_methods
+from anomalynav.experiments.driver import print_summary, run_study_grid
+from anomalynav.experiments.grid import RunKey, derive_seed
 from anomalynav.experiments.runner import (
     DataSpec,
     RunTask,
@@ -47,8 +46,10 @@ from anomalynav.experiments.runner import (
     load_data,
     training_folder,
 )
-from anomalynav.experiments.study import _report_summary, run_grid
+from anomalynav.experiments.settings import IncrementalSettings
 from anomalynav.metrics import FPR_TARGET
+from anomalynav.viz.figures import auroc_css, roc_figure
+from anomalynav.viz.html import Cell, Figure, Section, Table, render_html
 
 STUDY = "incremental"
 COMPARE = ("kind", "base", "test", "preset", "epochs", "ae_epochs", "train_limit", "seed")
@@ -90,82 +91,48 @@ def _step_label(variant: str) -> str:
     return f"base ({last})" if int(step) == 0 else f"+ {last}"
 
 
-def run_incremental(data_root: str | Path, *, base: str, add: Sequence[str],
-                    test: Mapping[str, tuple[str, str]], out: str | Path,
-                    method: str = "nvp-fixed", modalities: str = "RGB+G+N", runs: int = 1,
-                    backend: Literal["local", "ray"] = "local", jobs: int = 1,
-                    address: str | None = None, epochs: int | None = None,
-                    ae_epochs: int | None = None, train_limit: int | None = None,
-                    seed: int = 0, progress: bool = True, preset: str = "fast",
-                    device: str = "auto", threads: int | None = None,
-                    cpus_per_task: int = 1,
-                    ray_num_cpus: int | None = None, ray_temp_dir: str | None = None) -> Path:
+def run_incremental(settings: IncrementalSettings) -> Path:
     """Train on ``base``, then on base + each set of ``add`` cumulatively; test on every condition.
 
-    Args:
-        data_root: root of the patch folders (ANNA ``data/incremental``, or the ``patches``
-            folder of extracted sorties).
-        base: the base training folder.
-        add: folders added one by one (cumulative: step k trains on base + add[:k]).
-        test: {condition: (positive folder, negative folder)}; see ``parse_test_specs``.
-        out: the study folder (results.sqlite, incremental.md / .html, figures/).
-        method, modalities: the detector (paper: nvp-fixed, RGB+D).
-        runs: runs per step (the table gives mean ± std; figures show run 0).
-        train_limit: at most this many patches *per training folder* (seeded; the paper
-            used ~500 per set).
-        Other arguments as for ``run_table``.
-    Returns:
-        The study folder.
+    Writes results.sqlite, incremental.md / .html and figures/ into the study folder, which
+    it returns. Every check runs before the study folder is made.
     """
-    root = Path(data_root).resolve()
-    test = dict(test)
-    if not test:
-        raise InputError("no test condition given (--test COND=POS,NEG)")
-    check_folders(root, [base, *add, *(f for pair in test.values() for f in pair)])
-    ms = str(ModalitySet.parse(modalities))
-    method = parse_methods([method])[0]
-    if runs < 1:
-        raise InputError(f"runs must be at least 1, got {runs}")
-    if train_limit is not None and train_limit < 2:
-        raise InputError(f"--train-limit must be at least 2, got {train_limit}")
-    check_backend_options(backend, jobs=jobs, address=address, threads=threads)
-    folders = [training_folder(root, f) for f in [base, *add]]
-    tests = tuple(TestSpec(c, p, n) for c, (p, n) in test.items())
-    out = check_study_out(out)
-    settings = {"kind": STUDY, "data_root": str(root), "base": folders[0],
-                "add": folders[1:], "test": {c: list(v) for c, v in test.items()},
-                "preset": preset, "epochs": epochs, "ae_epochs": ae_epochs,
-                "train_limit": train_limit, "seed": int(seed), "version": __version__}
+    s = settings
+    root = s.data_root
+    check_folders(root, [s.base, *s.add, *(f for pair in s.test.values() for f in pair)])
+    folders = [training_folder(root, f) for f in [s.base, *s.add]]
+    tests = tuple(TestSpec(c, p, n) for c, (p, n) in s.test.items())
+    out = check_study_out(s.out)
+    record = {"kind": STUDY, "data_root": str(root), "base": folders[0], "add": folders[1:],
+              "test": {c: list(v) for c, v in s.test.items()}, **s.recorded(),
+              "version": __version__}
     specs = []
     for k in range(len(folders)):
         spec = DataSpec(root=str(root), train=tuple(folders[: k + 1]), tests=tests,
-                        train_limit=train_limit, limit_per_folder=True, limit_seed=int(seed))
+                        train_limit=s.train_limit, limit_per_folder=True, limit_seed=s.seed)
         load_data(spec)  # fail on bad files before the study folder or a worker starts
         specs.append(spec)
     db = open_study_db(out)
     try:
-        db.ensure_study(STUDY, settings, COMPARE)
+        db.ensure_study(STUDY, record, COMPARE)
         db.set_meta(f"request:{STUDY}", json.dumps(
-            {"method": method, "modalities": ms, "runs": runs, "add": folders[1:]}))
-        be = make_backend(backend, jobs=jobs, address=address, threads=threads,
-                          **({"cpus_per_task": cpus_per_task, "num_cpus": ray_num_cpus,
-                              "temp_dir": ray_temp_dir} if backend == "ray" else {}))
-        config = TrainConfig(preset=preset, epochs=epochs, ae_epochs=ae_epochs, device=device,
-                             threads=be.threads)
-        tasks = []
-        for r in range(runs):
-            for k, spec in enumerate(specs):
-                variant = _variant(k, spec.train)
-                key = RunKey(STUDY, variant, method, ms, r)
-                tasks.append(RunTask(key=key, seed=derive_seed(seed, method, ms, r, variant),
-                                     data=spec, config=config))
-        summary = run_grid(db, tasks, be, progress=progress, desc="incremental")
+            {"method": s.method, "modalities": s.modalities, "runs": s.runs,
+             "add": folders[1:]}))
+
+        def tasks(config: TrainConfig) -> list[RunTask]:
+            return [RunTask(key=RunKey(STUDY, _variant(k, spec.train), s.method, s.modalities, r),
+                            seed=derive_seed(s.seed, s.method, s.modalities, r,
+                                             _variant(k, spec.train)),
+                            data=spec, config=config)
+                    for r in range(s.runs) for k, spec in enumerate(specs)]
+
+        summary = run_study_grid(db, s, tasks, desc="incremental")
         render_incremental(db, "md", out / "incremental.md", out)
         render_incremental(db, "html", out / "incremental.html", out)
     finally:
         db.close()
-    if progress:
-        _report_summary(summary, out)
+    if s.progress:
+        print_summary(summary, out)
         print(f"report: {out / 'incremental.html'}", file=sys.stderr)
     return out
 
@@ -205,8 +172,6 @@ def _row_label(model: tuple[str, str], step: str, several: bool) -> str:
 
 def _figures(c: dict[str, Any], folder: Path) -> dict[str, Path]:
     """One ROC PNG per condition (run 0 of each step), written to ``folder``."""
-    from anomalynav.viz.html import roc_figure
-
     paths = {}
     several = len(c["models"]) > 1
     for cond in c["conds"]:
@@ -232,8 +197,6 @@ def _figures(c: dict[str, Any], folder: Path) -> dict[str, Path]:
 
 def render_incremental(db: ResultsDB, fmt: str, out: Path | None, study_dir: Path) -> str:
     """The incremental study's tables and ROC figures (written to ``study_dir/figures``)."""
-    from anomalynav.viz.html import Cell, Figure, Section, Table
-
     c = _collect(db)
     figs = _figures(c, study_dir / "figures")
     several = len(c["models"]) > 1
@@ -253,11 +216,9 @@ def render_incremental(db: ResultsDB, fmt: str, out: Path | None, study_dir: Pat
             f"{s.get('ae_epochs') or 'preset'}, train limit per folder "
             f"{s.get('train_limit') or 'none'}, seed {s.get('seed')}.")
     if fmt == "html":
-        from anomalynav.experiments.table import css_color
-
         def table(st: list[list[tuple[float, float, int] | None]], color: bool) -> Table:
             return Table(header=["training set", *c["conds"]], rows=[
-                [Cell(lab), *(Cell(_text(x), color=css_color(x[0]) if color and x else None)
+                [Cell(lab), *(Cell(_text(x), color=auroc_css(x[0]) if color and x else None)
                               for x in row)] for lab, row in zip(labels, st, strict=True)])
 
         sections = [
@@ -269,11 +230,8 @@ def render_incremental(db: ResultsDB, fmt: str, out: Path | None, study_dir: Pat
                 Figure(p.read_bytes(), f"{cond}: one curve per training set; dashed: 5 % FPR")
                 for cond, p in figs.items()]),
         ]
-        from anomalynav.experiments.table import _write_or_render_html
-
-        return _write_or_render_html("anomalynav study: incremental learning", sections, out,
-                                     [])
-    if fmt == "latex":
+        text = render_html("anomalynav study: incremental learning", sections)
+    elif fmt == "latex":
         def tab(st: list[list[tuple[float, float, int] | None]]) -> str:
             body = [f"{lab} & " + " & ".join(_text(x).replace(" ± ", "$\\pm$") for x in row)
                     + " \\\\" for lab, row in zip(labels, st, strict=True)]

@@ -73,6 +73,11 @@ class TrainConfig:
     #: torch intra-op threads for the run (None: leave torch's setting alone).
     threads: int | None = None
 
+    def __post_init__(self) -> None:
+        for name, value in (("epochs", self.epochs), ("ae-epochs", self.ae_epochs)):
+            if value is not None and value < 1:
+                raise InputError(f"--{name} must be at least 1, got {value}")
+
 
 @dataclass(frozen=True)
 class RunTask:

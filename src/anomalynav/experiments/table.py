@@ -3,10 +3,11 @@
 Rows are modality sets (the paper's order first), columns the methods (the paper's order);
 each cell is the mean ± sample standard deviation over the finished runs, in AUROC %, with
 the paper's value in parentheses. The best cell (highest mean) is bold; LaTeX and HTML cells
-get the paper's background gradient (``paper_rgb``: white at 50 %, green towards 100 %, red
-towards 0 %, fitted to the paper's own ``\\cellcolor`` values). A second table gives
-TPR@5%FPR (the share of traversable patches accepted when 5 % of untraversable ones are),
-then the paper's main findings checked on our numbers, and the settings used.
+get the paper's background gradient (``anomalynav.viz.figures.auroc_rgb``: white at 50 %,
+green towards 100 %, red towards 0 %, fitted to the paper's own ``\\cellcolor`` values). A
+second table gives TPR@5%FPR (the share of traversable patches accepted when 5 % of
+untraversable ones are), then the paper's main findings checked on our numbers, and the
+settings used.
 """
 
 from __future__ import annotations
@@ -14,7 +15,6 @@ from __future__ import annotations
 import csv
 import io
 import math
-import tempfile
 from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from importlib import resources
@@ -27,6 +27,10 @@ from anomalynav.atomic import atomic_file
 from anomalynav.errors import InputError
 from anomalynav.experiments.db import ResultsDB, open_study_db
 from anomalynav.experiments.grid import METHOD_ORDER, METHOD_TITLES, TABLE1_MODALITIES
+from anomalynav.experiments.incremental import render_incremental
+from anomalynav.models.methods import METHODS
+from anomalynav.viz.figures import auroc_css, auroc_rgb
+from anomalynav.viz.html import Cell, Section, Table, render_html
 
 Format = Literal["md", "latex", "html"]
 FORMATS = ("md", "latex", "html")
@@ -40,27 +44,6 @@ def paper_table1() -> dict[tuple[str, str], tuple[float, float]]:
         encoding="utf-8")
     return {(r["modalities"], r["method"]): (float(r["auroc_mean"]), float(r["auroc_std"]))
             for r in csv.DictReader(io.StringIO(text))}
-
-
-def paper_rgb(auroc: float) -> tuple[float, float, float]:
-    """The paper's cell colour for an AUROC in [0, 1] as (r, g, b) in [0, 1].
-
-    Fitted to its 104 ``\\cellcolor`` values (to their two printed decimals): with
-    t = |AUROC - 0.5| / 0.5, green (1 - t, 1 - t/3, 1 - t) above 0.5, red (1, 1 - t/2,
-    1 - t/2) below.
-    """
-    a = float(np.clip(auroc, 0.0, 1.0))
-    if a >= 0.5:
-        t = (a - 0.5) / 0.5
-        return 1.0 - t, 1.0 - t / 3.0, 1.0 - t
-    t = (0.5 - a) / 0.5
-    return 1.0, 1.0 - t / 2.0, 1.0 - t / 2.0
-
-
-def css_color(auroc: float) -> str:
-    """``paper_rgb`` as a CSS colour."""
-    r, g, b = paper_rgb(auroc)
-    return f"rgb({round(255 * r)},{round(255 * g)},{round(255 * b)})"
 
 
 # ---------------------------------------------------------------------- aggregation
@@ -200,8 +183,6 @@ def _col_index(method: str) -> int:
 
 def _stage_epochs(method: str, training: Mapping[str, Any]) -> str:
     """``nvp-pre: 30+30``: the epochs of a method's autoencoder and main stages."""
-    from anomalynav.models.detector import METHODS
-
     pre = training.get("pretrain", {}).get("epochs")
     main = training.get("main", {}).get("epochs")
     spec = METHODS.get(method)
@@ -326,7 +307,7 @@ def _latex_cell(stats: Stats | None, best: bool, paper: tuple[float, float] | No
     if paper is not None:
         text += f" {{\\scriptsize({paper[0]:.2f})}}"
     if color and stats is not None:
-        r, g, b = paper_rgb(stats.mean)
+        r, g, b = auroc_rgb(stats.mean)
         text = f"\\cellcolor[rgb]{{{r:.2f},{g:.2f},{b:.2f}}}{text}"
     return text
 
@@ -370,9 +351,7 @@ def render_latex(t: Table1) -> str:
         _latex_tabular(t, "tpr", paper=False, color=False), "}", "\\end{table*}", ""])
 
 
-def _html_sections(t: Table1) -> list[Any]:
-    from anomalynav.viz.html import Cell, Section, Table
-
+def _html_sections(t: Table1) -> list[Section]:
     def table(metric: str, paper: bool, color: bool) -> Table:
         cells = getattr(t, metric)
         best = t.best(metric)
@@ -385,7 +364,7 @@ def _html_sections(t: Table1) -> list[Any]:
                 if paper and (r, c) in t.paper:
                     text += f" ({t.paper[(r, c)][0]:.2f})"
                 row.append(Cell(text, best=(r, c) in best,
-                                color=css_color(st.mean) if color and st is not None else None))
+                                color=auroc_css(st.mean) if color and st is not None else None))
             rows.append(row)
         return Table(header=["", *(METHOD_TITLES.get(c, c) for c in t.cols)], rows=rows)
 
@@ -395,7 +374,7 @@ def _html_sections(t: Table1) -> list[Any]:
         for c in t.cols:
             p = t.paper.get((r, c))
             row.append(Cell("–" if p is None else f"{p[0]:.2f} ± {p[1]:.2f}",
-                            color=None if p is None else css_color(p[0] / 100)))
+                            color=None if p is None else auroc_css(p[0] / 100)))
         paper_rows.append(row)
     return [
         Section("Table I: AUROC (%)", text=[
@@ -423,18 +402,6 @@ def _html_sections(t: Table1) -> list[Any]:
     ]
 
 
-def _write_or_render_html(title: str, sections: list[Any], out: Path | None,
-                          intro: list[str]) -> str:
-    from anomalynav.viz.html import write_html
-
-    if out is not None:
-        write_html(out, title, sections, intro=intro)
-        return out.read_text(encoding="utf-8")
-    with tempfile.TemporaryDirectory() as tmp:
-        path = write_html(Path(tmp) / "report.html", title, sections, intro=intro)
-        return path.read_text(encoding="utf-8")
-
-
 def render_report(study: str | Path, fmt: Format = "md", out: str | Path | None = None) -> str:
     """Render a study folder's results: Table I (or the incremental study's tables).
 
@@ -452,22 +419,20 @@ def render_report(study: str | Path, fmt: Format = "md", out: str | Path | None 
     try:
         studies = db.studies()
         if _STUDY not in studies and "incremental" in studies:
-            from anomalynav.experiments.incremental import render_incremental
-
             return render_incremental(db, fmt, out_path, Path(study))
         t = collect(db)
     finally:
         db.close()
     if fmt == "html":
-        return _write_or_render_html(
-            "anomalynav study: Table I", _html_sections(t), out_path,
-            [f"Study folder {Path(study).resolve()}: {len(t.runs)} finished runs."])
-    text = render_markdown(t) if fmt == "md" else render_latex(t)
+        text = render_html("anomalynav study: Table I", _html_sections(t), intro=[
+            f"Study folder {Path(study).resolve()}: {len(t.runs)} finished runs."])
+    else:
+        text = render_markdown(t) if fmt == "md" else render_latex(t)
     if out_path is not None:
         with atomic_file(out_path) as tmp:
             tmp.write_text(text, encoding="utf-8")
     return text
 
 
-__all__ = ["FORMATS", "Stats", "Table1", "collect", "css_color", "findings", "paper_rgb",
-           "paper_table1", "render_latex", "render_markdown", "render_report"]
+__all__ = ["FORMATS", "Stats", "Table1", "collect", "findings", "paper_table1", "render_latex",
+           "render_markdown", "render_report"]

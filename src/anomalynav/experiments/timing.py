@@ -93,7 +93,8 @@ def run_timing(*, methods: Sequence[str] | str = DEFAULT_METHODS, modalities: st
     import torch
 
     from anomalynav.data.modalities import ModalitySet
-    from anomalynav.models.detector import METHODS, Detector
+    from anomalynav.models.detector import Detector
+    from anomalynav.models.methods import METHODS
 
     if not callable(getattr(Detector, "score_image", None)):
         raise InputError("timing needs Detector.score_image (dense scoring of a full frame), "
