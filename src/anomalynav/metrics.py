@@ -27,7 +27,11 @@ def _labels_and_scores(pos_scores: np.ndarray, neg_scores: np.ndarray
 
 
 def roc(pos_scores: np.ndarray, neg_scores: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """ROC curve (fpr, tpr) of traversable-vs-untraversable from anomaly scores."""
+    """ROC curve (fpr, tpr) of traversable-vs-untraversable from anomaly scores.
+
+    Scores: any-shape float arrays (flattened), higher = more anomalous; returns two 1-D
+    float64 arrays of the ROC vertices, from (0, 0) to (1, 1).
+    """
     y, s = _labels_and_scores(pos_scores, neg_scores)
     fpr, tpr, _ = roc_curve(y, s, drop_intermediate=False)
     return fpr, tpr

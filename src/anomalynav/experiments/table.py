@@ -57,6 +57,7 @@ class Stats:
 
     @classmethod
     def of(cls, values: Iterable[float]) -> Stats:
+        """The statistics of one cell's per-run values."""
         v = np.asarray(list(values), dtype=np.float64)
         return cls(float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0, int(v.size))
 
