@@ -14,7 +14,8 @@ same function as ours (checked).
 
 FLOPs are 2 x multiply-adds of the convolutions and matrix products actually executed
 (element-wise work is not counted): the ae decodes every cell on its own (see
-anomalynav.pipeline.infer), the paper-style full-image decode is timed for reference.
+``Decoder.cell_errors`` in anomalynav.models.autoencoder), the paper-style full-image decode
+is timed for reference.
 
     .venv/bin/python benchmarks/bench_inference.py [--reps 7] [--threads N] [--compile]
 """
@@ -33,11 +34,12 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from anomalynav.data.modalities import ModalitySet
-from anomalynav.models import AnomalyModel
-from anomalynav.models.detector import METHODS, Detector
+from anomalynav.data.modalities import ModalitySet, Preprocessing
+from anomalynav.models.anomaly import AnomalyModel, Architecture
+from anomalynav.models.detector import Detector, FittedState
 from anomalynav.models.encoder import feature_map_size
-from anomalynav.pipeline.infer import FLOW_BLOCK, encode_dense, flow_nll_rows, score_cells
+from anomalynav.models.flow import FLOW_BLOCK
+from anomalynav.models.methods import METHODS
 
 MODS = ModalitySet.parse("RGB+G+N")
 
@@ -172,7 +174,7 @@ class MaskedConvFlow(nn.Module):
 
 def random_model(head: str, seed: int = 0) -> AnomalyModel:
     torch.manual_seed(seed)
-    m = AnomalyModel(MODS.n_channels, head)
+    m = AnomalyModel(Architecture(MODS.n_channels, head))
     with torch.no_grad():
         for p in m.parameters():
             p.add_(torch.randn_like(p) * 0.02)
@@ -182,14 +184,8 @@ def random_model(head: str, seed: int = 0) -> AnomalyModel:
 
 
 def wrap(model: AnomalyModel, method: str) -> Detector:
-    det = Detector(method, str(MODS), device="cpu")
-    det.model_ = model.to(memory_format=torch.channels_last)
-    det.method_ = METHODS[method]
-    det.modalities_ = MODS
-    det.device_ = torch.device("cpu")
-    det.threshold_ = 0.0
-    det.threshold_info_ = {}
-    return det
+    return Detector.from_fitted(FittedState(model, METHODS[method], Preprocessing(MODS), 0.0),
+                                device="cpu")
 
 
 def main() -> None:
@@ -228,16 +224,16 @@ def main() -> None:
 
     nvp = models["nvp"]
     with torch.inference_mode():
-        y_cl = encode_dense(nvp, x_cl)
+        y_cl = nvp.encoder.dense(x_cl)
         vec = y_cl.permute(0, 2, 3, 1).reshape(-1, 128)
-        med, best = timed(lambda: encode_dense(nvp, x_cl), args.reps)
+        med, best = timed(lambda: nvp.encoder.dense(x_cl), args.reps)
         rows.append(("  encoder (channels-last, pool->lrelu)", med, best, enc))
-        med, best = timed(lambda: flow_nll_rows(nvp, vec), args.reps)
+        med, best = timed(lambda: nvp.flow.nll_rows(vec), args.reps)
         rows.append((f"  flow: (N,128) GEMM chain, blocks of {FLOW_BLOCK}", med, best,
                      flow_flops(n, 6)))
-        med, best = timed(lambda: score_cells(nvp, x_cl), args.reps)
+        med, best = timed(lambda: nvp.score_cells(x_cl), args.reps)
         rows.append(("  nvp cells only (no upsampling)", med, best, flops["nvp"]))
-        fast_cells = score_cells(nvp, x_cl)[0]
+        fast_cells = nvp.score_cells(x_cl)[0]
 
     masked = MaskedConvFlow(nvp).eval()
     nvp_nchw = random_model("nvp")               # same weights (same seed), default layout
@@ -250,11 +246,11 @@ def main() -> None:
         rows.append(("nvp masked-conv, straightforward (NCHW, no_grad)", med_sf, best_sf,
                      enc + masked_flow_flops(n, 6)))
     with torch.inference_mode():
-        y_cl = encode_dense(nvp, x_cl)
+        y_cl = nvp.encoder.dense(x_cl)
         med_mf, best_mf = timed(lambda: masked(y_cl), args.reps)
         rows.append(("  masked-conv flow only (channels-last map)", med_mf, best_mf,
                      masked_flow_flops(n, 6)))
-        med_mc, best_mc = timed(lambda: masked(encode_dense(nvp, x_cl)), args.reps)
+        med_mc, best_mc = timed(lambda: masked(nvp.encoder.dense(x_cl)), args.reps)
         rows.append(("nvp masked-conv on our encoder (inference_mode)", med_mc, best_mc,
                      enc + masked_flow_flops(n, 6)))
         if "ae" in models:

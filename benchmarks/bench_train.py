@@ -23,7 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 from synthetic import make_patches, make_split
 
 from anomalynav.metrics import evaluate_scores
-from anomalynav.models.detector import METHODS, Detector
+from anomalynav.models.detector import Detector
+from anomalynav.models.methods import METHODS
 
 
 def _per_epoch(history: list[dict], stage: str) -> float | None:

@@ -10,19 +10,18 @@ import numpy as np
 import pytest
 import torch
 
-from anomalynav.data.modalities import ModalitySet
+from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.sortie import Hazard
 from anomalynav.errors import InputError
-from anomalynav.models import AnomalyModel
-from anomalynav.models.detector import METHODS, Detector
+from anomalynav.models.anomaly import AnomalyModel, Architecture
+from anomalynav.models.cells import cell_centres, cells_to_pixels
+from anomalynav.models.detector import Detector, FittedState
 from anomalynav.models.encoder import feature_map_size
+from anomalynav.models.methods import METHODS
 from anomalynav.pipeline.infer import (
     PixelEvaluation,
-    cell_centres,
-    cells_to_pixels,
     infer_frames,
     infer_sortie,
-    score_cells,
 )
 
 MODS = "RGB+G+N"
@@ -33,19 +32,14 @@ N_HORZ = ModalitySet.parse(MODS).channel_names.index("n_horz")
 def wrap(model: AnomalyModel, method: str, modalities: str = MODS,
          threshold: float = 1.0) -> Detector:
     """A Detector around given weights, as if fitted."""
-    det = Detector(method, modalities, device="cpu")
-    det.model_ = model.eval().to(memory_format=torch.channels_last)
-    det.method_ = METHODS[method]
-    det.modalities_ = ModalitySet.parse(modalities)
-    det.device_ = torch.device("cpu")
-    det.threshold_ = threshold
-    det.threshold_info_ = {"score_quantiles": {"q50": 0.0, "q95": threshold}}
-    return det
+    state = FittedState(model, METHODS[method], Preprocessing(modalities), threshold,
+                        {"score_quantiles": {"q50": 0.0, "q95": threshold}})
+    return Detector.from_fitted(state, device="cpu")
 
 
 def random_model(head: str, channels: int = 7, seed: int = 0) -> AnomalyModel:
     torch.manual_seed(seed)
-    m = AnomalyModel(channels, head, n_couplings=3)
+    m = AnomalyModel(Architecture(channels, head, n_couplings=3))
     with torch.no_grad():
         for p in m.parameters():
             p.add_(torch.randn_like(p) * 0.05)
@@ -64,7 +58,7 @@ def wall_detector() -> Detector:
     component is a positively weighted average of the N_horz channel over the 32x32
     receptive field, all others 0, and the centre is 0, so score = y0^2.
     """
-    m = AnomalyModel(7, "svdd", negative_slope=1.0)
+    m = AnomalyModel(Architecture(7, "svdd", negative_slope=1.0))
     net = m.encoder.net
     with torch.no_grad():
         for layer in (net[0], net[3], net[6], net[8]):
@@ -122,7 +116,7 @@ def test_dense_map_equals_patch_scores_at_cell_centres(head: str, method: str) -
         x = torch.from_numpy(stack[None])
         with torch.inference_mode():
             ref = model.score_map(x)
-        torch.testing.assert_close(score_cells(model, x), ref, rtol=2e-4, atol=1e-3)
+        torch.testing.assert_close(model.score_cells(x), ref, rtol=2e-4, atol=1e-3)
 
 
 def test_wall_edge_lies_at_its_true_column() -> None:

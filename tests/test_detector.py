@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -10,10 +13,13 @@ import pytest
 import torch
 from synthetic import make_patches, make_split
 
+from anomalynav.data.modalities import frame_stack
 from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
-from anomalynav.models.detector import METHODS, Detector
+from anomalynav.models.cells import cell_centres
+from anomalynav.models.detector import Detector
+from anomalynav.models.methods import METHODS, parse_device
 
 TINY = {"epochs": 2, "ae_epochs": 2}
 
@@ -50,6 +56,7 @@ def test_contract(method: str, modalities: str, flat: dict, tmp_path: Path) -> N
     assert pred.dtype == bool and pred.shape == (len(test),)
     np.testing.assert_array_equal(pred, scores > det.threshold_)
     assert det.history_ and all(np.isfinite(r["train_loss"]) for r in det.history_)
+    assert_dense_equals_patch_scores(det)
 
     (tmp_path / "model" / "logs").mkdir(parents=True)  # save() leaves other files alone
     loaded = Detector.load(det.save(tmp_path / "model"))
@@ -60,6 +67,64 @@ def test_contract(method: str, modalities: str, flat: dict, tmp_path: Path) -> N
 
     again = Detector(method, modalities, seed=3, **TINY).fit(train, progress=False)
     np.testing.assert_array_equal(again.score(test), scores)
+
+
+def assert_dense_equals_patch_scores(det: Detector) -> None:
+    """The dense map of a frame at every cell centre equals ``score`` of the patch cut there."""
+    stack = np.random.default_rng(4).uniform(
+        0, 1, (det.modalities_.n_channels, 41, 47)).astype(np.float32)
+    dense = det.score_image(stack)
+    vs, us = np.meshgrid(*cell_centres(41, 47), indexing="ij")
+    patches = np.stack([stack[:, v - 16:v + 16, u - 16:u + 16]
+                        for v, u in zip(vs.ravel(), us.ravel(), strict=True)])
+    expected = det.score(patches)
+    np.testing.assert_allclose(dense[vs.ravel(), us.ravel()], expected, rtol=2e-4,
+                               atol=1e-5 * np.abs(expected).max())
+
+
+def synthetic_frame(height: int = 48, width: int = 64) -> dict[str, np.ndarray]:
+    """A raw RGB-D frame: a slanted wall with a box in front, camera looking along world x."""
+    rng = np.random.default_rng(7)
+    v, u = np.mgrid[0:height, 0:width]
+    depth = (2.0 + 0.02 * v + 0.01 * u).astype(np.float32)
+    depth[15:35, 20:40] = 1.4
+    depth[:3, :5] = 0.0  # no return
+    return {"rgb": rng.integers(0, 256, (height, width, 3), dtype=np.uint8), "depth": depth,
+            "K": np.array([[40.0, 0, width / 2], [0, 40.0, height / 2], [0, 0, 1]]),
+            "R": np.array([[0.0, 0, 1], [-1, 0, 0], [0, -1, 0]])}
+
+
+_FRESH_PROCESS = """
+import sys
+import numpy as np
+from anomalynav.models.detector import Detector
+frame = np.load(sys.argv[2])
+det = Detector.load(sys.argv[1])
+stack, valid = det.frame_input(frame["rgb"], frame["depth"], frame["K"], frame["R"])
+np.save(sys.argv[3], det.score_image(stack, valid), allow_pickle=False)
+"""
+
+
+def test_saved_model_scores_a_frame_identically_in_a_fresh_process(
+        flat: dict, tmp_path: Path) -> None:
+    """Pre-processing (here a non-default normals window) travels in model.json alone."""
+    train = dataclasses.replace(flat["RGB+G+N"][0], normals_window=11)
+    det = Detector("svdd-hard", "RGB+G+N", epochs=1).fit(train, progress=False)
+    folder = det.save(tmp_path / "model")
+    frame = synthetic_frame()
+    np.savez(tmp_path / "frame.npz", **frame)
+    expected = det.score_image(*det.frame_input(frame["rgb"], frame["depth"], frame["K"],
+                                                frame["R"]))
+    subprocess.run([sys.executable, "-c", _FRESH_PROCESS, str(folder),
+                    str(tmp_path / "frame.npz"), str(tmp_path / "scores.npy")], check=True)
+    scores = np.load(tmp_path / "scores.npy")
+    assert scores.dtype == np.float32 and np.isfinite(scores).any()
+    assert np.array_equal(scores, expected, equal_nan=True)
+    desc = json.loads((folder / "model.json").read_text())
+    assert desc["preprocessing"]["normals_window"] == 11
+    default = det.score_image(*frame_stack("RGB+G+N", frame["rgb"], frame["depth"],
+                                           frame["K"], frame["R"]))
+    assert not np.array_equal(default, expected, equal_nan=True)
 
 
 def test_nvp_fixed_on_gn_separates_steps_and_walls_from_ground() -> None:
@@ -201,6 +266,10 @@ def _set(path: str, value: object):
     ("params.bogus", 1, "unknown parameters"),
     ("params.method", "ae", "differs"),
     ("history", {"a": 1}, "history"),
+    ("preprocessing.normals_window", 14, "normals_window"),
+    ("preprocessing.depth_scale_m", 5.0, "depth_scale_m"),
+    ("preprocessing.modalities", "RGB", "differ"),
+    ("preprocessing", None, "preprocessing"),
 ])
 def test_model_json_is_validated_at_load(path: str, value: object, needle: str | None,
                                          saved: tuple, tmp_path: Path) -> None:
@@ -238,6 +307,32 @@ def test_format_1_models_still_load(saved: tuple, tmp_path: Path, flat: dict) ->
     test = flat["RGB+G+N"][1]
     assert np.array_equal(loaded.score(test), det.score(test))
     assert loaded.get_params() == det.get_params()
+
+
+def test_format_2_models_load_with_the_default_preprocessing(saved: tuple, tmp_path: Path,
+                                                            flat: dict) -> None:
+    """Version 2 recorded the scaling as prose and no normals window: defaults apply."""
+    det, folder = saved
+
+    def v2(desc: dict) -> None:
+        desc["format_version"] = 2
+        desc["scaling"] = desc.pop("preprocessing") and "RGB/255, D/10 m, ..."
+
+    loaded = Detector.load(_edited_copy(folder, tmp_path / "m", v2))
+    assert loaded.preprocessing_ == det.preprocessing_
+    assert loaded.preprocessing_.normals_window == 15
+    test = flat["RGB+G+N"][1]
+    assert np.array_equal(loaded.score(test), det.score(test))
+
+
+def test_device_specs_are_checked_in_one_place(flat: dict) -> None:
+    with pytest.raises(InputError, match=r"unknown device 'gpu'"):
+        Detector("svdd-hard", "D", epochs=1, device="gpu").fit(flat["D"][0], progress=False)
+    for bad in ("cuda:x", "cuda:", "CPU"):
+        with pytest.raises(InputError, match="unknown device"):
+            parse_device(bad)
+    assert [parse_device(d) for d in ("auto", "cpu", "cuda", "cuda:1", "mps")] == [
+        "auto", "cpu", "cuda", "cuda:1", "mps"]
 
 
 def test_scores_are_always_finite(saved: tuple) -> None:

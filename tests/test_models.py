@@ -7,7 +7,7 @@ import math
 import pytest
 import torch
 
-from anomalynav.models import AnomalyModel
+from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
 from anomalynav.models.encoder import Encoder, feature_map_size
 from anomalynav.models.flow import FlowHead, RealNVP
@@ -121,10 +121,10 @@ def test_svdd_center_rule_and_soft_boundary() -> None:
 
 @pytest.mark.parametrize("head", ["ae", "svdd", "nvp"])
 def test_model_score_maps(head: str) -> None:
-    model = AnomalyModel(4, head)  # type: ignore[arg-type]
+    model = AnomalyModel(Architecture(4, head))  # type: ignore[arg-type]
     with torch.no_grad():
         assert model.score(torch.rand(3, 4, 32, 32)).shape == (3,)
         expected = (64, 96) if head == "ae" else feature_map_size(64, 96)
         assert model.score_map(torch.rand(2, 4, 64, 96)).shape == (2, *expected)
-    rebuilt = AnomalyModel.from_architecture(model.architecture)
+    rebuilt = AnomalyModel(Architecture.from_dict(model.architecture))
     assert rebuilt.state_dict().keys() == model.state_dict().keys()

@@ -18,6 +18,7 @@ import typer
 from anomalynav.apps.study_cli import study_app
 from anomalynav.atomic import check_apart
 from anomalynav.errors import InputError, Terminated, naming
+from anomalynav.models.methods import METHODS, method_spec, parse_device
 
 app = typer.Typer(
     add_completion=False,
@@ -28,10 +29,7 @@ app = typer.Typer(
 
 app.add_typer(study_app, name="study")
 
-METHODS = ("ae", "svdd-soft", "svdd-hard", "svdd-soft-pre", "svdd-hard-pre", "nvp", "nvp-pre",
-           "nvp-fixed")
 PRESETS = ("fast", "paper")
-DEVICES = ("auto", "cpu", "cuda")
 
 
 def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
@@ -67,7 +65,8 @@ def train(
                           ] = None,
     lr: Annotated[float | None, typer.Option(help="Learning rate (overrides preset).")] = None,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same numbers.")] = 0,
-    device: Annotated[str, typer.Option(help="auto (CUDA if present), cpu or cuda.")] = "auto",
+    device: Annotated[str, typer.Option(
+        help="auto (CUDA if present), cpu, cuda, cuda:N or mps.")] = "auto",
     monitor_pos: Annotated[str | None, typer.Option(
         help="Folder of traversable patches whose AUROC is logged (monitoring only).")] = None,
     monitor_neg: Annotated[str | None, typer.Option(
@@ -77,9 +76,9 @@ def train(
     """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
     from anomalynav.data.modalities import ModalitySet
 
-    _choice(method, METHODS, "method")
+    method_spec(method)
     _choice(preset, PRESETS, "preset")
-    _choice(device, DEVICES, "device")
+    parse_device(device)
     ms = ModalitySet.parse(modalities)
     from anomalynav.atomic import atomic_dir, check_apart, check_replaceable
     from anomalynav.data.anna import load_anna

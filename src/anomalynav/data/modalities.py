@@ -2,12 +2,16 @@
 
 Raw values (colour, z-depth, gravity-aligned points and normals) are kept as they are
 stored in the ANNA dataset; ``stack`` scales them exactly as the authors' loader did, so
-models trained on ANNA patches run on frames computed by this package.
+models trained on ANNA patches run on frames computed by this package. ``Preprocessing``
+records all of it (modalities, scaling, FALS normal settings) for a model file, and turns a
+raw frame into the network input exactly as the model's training patches were made.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import asdict, dataclass, fields
+from typing import Any
 
 import cv2
 import numba
@@ -15,6 +19,7 @@ import numpy as np
 
 from anomalynav.camera import ray_axes
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import finite_number
 
 #: Modalities in canonical stack order, with their channel counts.
 CHANNELS: dict[str, int] = {"RGB": 3, "D": 1, "G": 2, "N": 2, "A": 1}
@@ -33,6 +38,13 @@ DEPTH_SCALE_M = 10.0
 #: networks (a 1e30 depth gives an infinite score).
 MAX_RANGE_M = 1000.0
 MAX_NORMAL_COMPONENT = 1.0 + 1e-3
+#: RGB values are multiplied by this (8-bit colour to [0, 1]).
+RGB_SCALE = 1 / 255
+#: Scaled G channels are kept where G_HORZ_MIN <= horz <= G_HORZ_MAX and vert <= G_VERT_MAX
+#: (beyond 10 m from the camera or 10 m above it), else 0, as the ANNA loader did.
+G_HORZ_MIN, G_HORZ_MAX, G_VERT_MAX = 0.0, 1.0, 1.0
+#: A = atan2(n_vert, n_horz) divided by this, in [-1, 1].
+ANGLE_SCALE = math.pi
 
 
 @dataclass(frozen=True)
@@ -115,7 +127,7 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
     for m in ms.names:
         if m == "RGB":
             for c in range(3):
-                np.multiply(rgb[..., c], np.float32(1 / 255), out=out[..., k + c, :, :],
+                np.multiply(rgb[..., c], np.float32(RGB_SCALE), out=out[..., k + c, :, :],
                             dtype=np.float32)
         elif m == "D":
             np.divide(depth, np.float32(DEPTH_SCALE_M), out=out[..., k, :, :],
@@ -123,7 +135,7 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
         elif m == "G":
             horz, vert = _horz_vert(points)
             horz, vert = horz / np.float32(DEPTH_SCALE_M), vert / np.float32(DEPTH_SCALE_M)
-            keep = (horz <= 1.0) & (horz >= 0.0) & (vert <= 1.0)
+            keep = (horz <= G_HORZ_MAX) & (horz >= G_HORZ_MIN) & (vert <= G_VERT_MAX)
             np.multiply(horz, keep, out=out[..., k, :, :])
             np.multiply(vert, keep, out=out[..., k + 1, :, :])
         elif m == "N":
@@ -132,7 +144,7 @@ def stack(modalities: str | ModalitySet, *, rgb: np.ndarray | None = None,
             out[..., k + 1, :, :] = vert
         else:  # "A"
             horz, vert = _horz_vert(normals)
-            np.divide(np.arctan2(vert, horz), np.float32(np.pi), out=out[..., k, :, :])
+            np.divide(np.arctan2(vert, horz), np.float32(ANGLE_SCALE), out=out[..., k, :, :])
         k += CHANNELS[m]
     if not np.isfinite(out).all():
         np.nan_to_num(out, copy=False, nan=0.0, posinf=0.0, neginf=0.0)
@@ -474,3 +486,88 @@ def frame_stack(modalities: str | ModalitySet, rgb: np.ndarray | None,
         valid &= valid_normals
     out = stack(ms, rgb=rgb, depth=d, points=points, normals=normals)
     return out, valid
+
+
+#: Scaling of this package, fixed (the ANNA loader's): a model file recording other values is
+#: refused rather than misread.
+_FIXED_SCALING: dict[str, float] = {
+    "rgb_scale": RGB_SCALE, "depth_scale_m": DEPTH_SCALE_M, "g_horz_min": G_HORZ_MIN,
+    "g_horz_max": G_HORZ_MAX, "g_vert_max": G_VERT_MAX, "angle_scale": ANGLE_SCALE,
+    "max_range_m": MAX_RANGE_M, "max_normal_component": MAX_NORMAL_COMPONENT}
+
+
+@dataclass(frozen=True)
+class Preprocessing:
+    """How a raw frame becomes the network input; what model.json records as ``preprocessing``.
+
+    ``modalities`` and the FALS normal settings (``normals_window`` px, odd;
+    ``normals_min_valid_fraction``; ``normals_max_jump``; see ``fals_normals``) are applied
+    by ``frame_input``. The scaling fields state the fixed scaling of ``stack`` (RGB x
+    ``rgb_scale``; D and G / ``depth_scale_m`` metres; G kept inside the ``g_*`` limits;
+    A = atan2 / ``angle_scale``; raw values beyond ``max_range_m`` / ``max_normal_component``
+    invalid); other values are refused. Validated once, here (InputError).
+    """
+
+    modalities: ModalitySet
+    normals_window: int = DEFAULT_WINDOW
+    normals_min_valid_fraction: float = 0.5
+    normals_max_jump: float = DEFAULT_MAX_JUMP
+    rgb_scale: float = RGB_SCALE
+    depth_scale_m: float = DEPTH_SCALE_M
+    g_horz_min: float = G_HORZ_MIN
+    g_horz_max: float = G_HORZ_MAX
+    g_vert_max: float = G_VERT_MAX
+    angle_scale: float = ANGLE_SCALE
+    max_range_m: float = MAX_RANGE_M
+    max_normal_component: float = MAX_NORMAL_COMPONENT
+
+    def __post_init__(self) -> None:
+        object.__setattr__(self, "modalities", ModalitySet.parse(self.modalities))
+        w = self.normals_window
+        if (isinstance(w, bool) or not isinstance(w, int | np.integer)
+                or not 3 <= w <= MAX_WINDOW or w % 2 == 0):
+            raise InputError(f"preprocessing.normals_window must be an odd integer from 3 to "
+                             f"{MAX_WINDOW}, got {w!r}")
+        object.__setattr__(self, "normals_window", int(w))
+        frac = finite_number(self.normals_min_valid_fraction,
+                             "preprocessing.normals_min_valid_fraction")
+        if not 0.0 < frac <= 1.0:
+            raise InputError(f"preprocessing.normals_min_valid_fraction must be in (0, 1], "
+                             f"got {frac}")
+        if finite_number(self.normals_max_jump, "preprocessing.normals_max_jump") <= 0:
+            raise InputError(f"preprocessing.normals_max_jump must be positive, got "
+                             f"{self.normals_max_jump}")
+        for key, value in _FIXED_SCALING.items():
+            if finite_number(getattr(self, key), f"preprocessing.{key}") != value:
+                raise InputError(f"preprocessing.{key} is {getattr(self, key)!r}; this "
+                                 f"anomalynav scales with {value!r} only")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form (modalities as a string)."""
+        return {**asdict(self), "modalities": str(self.modalities)}
+
+    @classmethod
+    def from_dict(cls, record: object) -> Preprocessing:
+        """Inverse of ``to_dict``, validated; InputError for a missing or unknown key."""
+        if not isinstance(record, dict):
+            raise InputError("'preprocessing' must be a JSON object")
+        names = {f.name for f in fields(cls)}
+        unknown, missing = sorted(set(record) - names), sorted(names - set(record))
+        if unknown or missing:
+            raise InputError(f"preprocessing: unknown keys {unknown}, missing keys {missing}")
+        if not isinstance(record["modalities"], str):
+            raise InputError(f"preprocessing.modalities must be a string, got "
+                             f"{record['modalities']!r}")
+        return cls(**record)
+
+    def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
+                    K: np.ndarray | None, R_oc: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(C, H, W) float32 network input and (H, W) bool validity of one frame.
+
+        ``frame_stack`` with these modalities and normal settings; rgb (H, W, 3) uint8,
+        depth (H, W) float32 metres, K 3x3, R_oc 3x3 optical -> gravity-aligned rotation.
+        """
+        return frame_stack(self.modalities, rgb, depth, K, R_oc, self.normals_window,
+                           min_valid_fraction=self.normals_min_valid_fraction,
+                           max_jump=self.normals_max_jump)

@@ -8,7 +8,7 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
-from anomalynav.data.modalities import ModalitySet, stack
+from anomalynav.data.modalities import DEFAULT_WINDOW, ModalitySet, stack
 
 PATCH_SIZE = 32
 
@@ -24,6 +24,8 @@ class PatchSet:
         normals: (N, 32, 32, 3) float32 gravity-aligned unit normals.
         names: N sample names (prefix paths relative to the data root).
         modalities: what ``x`` stacks.
+        normals_window: FALS window (px) the normals were computed with (recorded by a
+            model trained on these patches, which then computes frames' normals alike).
     """
 
     rgb: np.ndarray
@@ -32,6 +34,7 @@ class PatchSet:
     normals: np.ndarray
     names: tuple[str, ...]
     modalities: ModalitySet = field(default_factory=lambda: ModalitySet.parse("RGB+G+N"))
+    normals_window: int = DEFAULT_WINDOW
 
     def __post_init__(self) -> None:
         n = len(self.names)
@@ -74,4 +77,5 @@ class PatchSet:
                    depth=np.concatenate([s.depth for s in sets]),
                    points=np.concatenate([s.points for s in sets]),
                    normals=np.concatenate([s.normals for s in sets]),
-                   names=tuple(n for s in sets for n in s.names), modalities=sets[0].modalities)
+                   names=tuple(n for s in sets for n in s.names), modalities=sets[0].modalities,
+                   normals_window=sets[0].normals_window)

@@ -6,14 +6,55 @@ encoder's shapes exactly: (B, 128, 1, 1) -> (B, C, 32, 32), and a (B, 128, H/4 -
 map -> (B, C, H, W) when H and W are multiples of 4. It is used as the `ae` method
 (reconstruction error is the anomaly score) and to pretrain the encoder of the `-pre`
 methods and of `nvp-fixed`.
+
+``Decoder.cell_errors`` is the dense form of the ``ae`` score over a frame: every cell's
+embedding is decoded on its own (as in training, so each cell's value is its patch's
+reconstruction error), with each "nearest x2 up-sampling + 5x5 transposed convolution" pair
+folded into one stride-2 6x6 transposed convolution (exact; ~4x fewer operations), the last
+one run as a sub-pixel 3x3 convolution with 4x the output channels (a 7-channel transposed
+convolution is slow) compared with the pixel-unshuffled input.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
-from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder
+from anomalynav.models.encoder import (
+    FEATURE_DIM,
+    NEGATIVE_SLOPE,
+    PATCH,
+    STRIDE,
+    Encoder,
+    feature_rows,
+)
+
+#: Cells decoded per block by ``Decoder.cell_errors``.
+AE_BLOCK = 256
+
+
+def _fused_up_convt(weight: torch.Tensor) -> torch.Tensor:
+    """Weights of ConvT(stride 2, k+1) equal to nearest-x2 up-sampling then ConvT(k).
+
+    ``out[o] = sum_q x[q] (w[o - 2q] + w[o - 2q - 1])``, so the fused kernel is the 2x2 box
+    sum of the original one, zero-padded: (Cin, Cout, k, k) -> (Cin, Cout, k + 1, k + 1).
+    """
+    w = F.pad(weight, (0, 1, 0, 1))
+    return w + w.roll(1, 2) + w.roll(1, 3) + w.roll(1, 2).roll(1, 3)
+
+
+def _subpixel(weight: torch.Tensor) -> torch.Tensor:
+    """Conv weights (4 Cout, Cin, 3, 3) with ``pixel_shuffle(conv2d(x, g, padding=2), 2)``
+    equal to ``conv_transpose2d(x, weight, stride=2)`` for a (Cin, Cout, 6, 6) kernel.
+
+    Output pixel 2a + p gets taps k = 2i + p of inputs a - i (i = 0, 1, 2): per phase p a
+    3x3 correlation with the flipped taps; the four phases become 4 Cout output channels
+    (index c * 4 + 2p + q, pixel_shuffle's order).
+    """
+    cin, cout = weight.shape[:2]
+    g = weight.reshape(cin, cout, 3, 2, 3, 2).flip(2).flip(4)   # (cin, c, i, p, j, q)
+    return g.permute(1, 3, 5, 0, 2, 4).reshape(4 * cout, cin, 3, 3)
 
 
 class Decoder(nn.Module):
@@ -39,6 +80,52 @@ class Decoder(nn.Module):
     def forward(self, y: torch.Tensor) -> torch.Tensor:
         """Decode an embedding (map); see the class docstring for shapes."""
         return self.net(y)
+
+    def _cell_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+                                  float]:
+        """Weights for per-cell decoding: two GEMMs, a fused stride-2 ConvT and a sub-pixel
+        convolution (the last up-sampling + ConvT, with 4x the output channels)."""
+        net = self.net
+        w1 = net[0].weight.detach()[:, :, 0, 0].contiguous()               # (D, 128)
+        w2 = net[2].weight.detach().reshape(net[2].weight.shape[0], -1)     # (128, 64*5*5)
+        w3 = _fused_up_convt(net[5].weight.detach())                        # (64, 32, 6, 6)
+        w4 = _subpixel(_fused_up_convt(net[8].weight.detach()))             # (4C, 32, 3, 3)
+        return (w1, w2.contiguous(), w3.contiguous(memory_format=torch.channels_last),
+                w4.contiguous(memory_format=torch.channels_last), float(net[1].negative_slope))
+
+    def cell_errors(self, x: torch.Tensor, y: torch.Tensor, block: int = AE_BLOCK
+                    ) -> torch.Tensor:
+        """Per-cell patch reconstruction error (B, h, w), the dense form of the ``ae`` score.
+
+        Every cell's embedding is decoded on its own to a 32x32 patch and compared with the
+        32x32 input window of that cell: exactly the score of the patch cut there. Call
+        without autograd.
+
+        Args:
+            x: (B, C, H, W) float32 input; y: its (B, 128, h, w) encoder map.
+        """
+        w1, w2, w3, w4, slope = self._cell_plan()
+        b, _, hh, ww = y.shape
+        vec = feature_rows(y)
+        # The last layer's output stays in pixel_unshuffle order (4C, 16, 16); the targets
+        # are cut from the pixel-unshuffled frame, whose 16x16 windows at stride 2 are
+        # exactly the unshuffled 32x32 patches at stride 4.
+        xu = F.pixel_unshuffle(x[:, :, :STRIDE * (hh - 1) + PATCH, :STRIDE * (ww - 1) + PATCH],
+                               2)
+        half, step = PATCH // 2, STRIDE // 2
+        windows = xu.unfold(2, half, step).unfold(3, half, step)      # (B, 4C, h, w, 16, 16)
+        windows = windows.permute(0, 2, 3, 1, 4, 5).reshape(b * hh * ww, xu.shape[1], half,
+                                                            half)
+        out = torch.empty(vec.shape[0], dtype=x.dtype, device=x.device)
+        c64 = w3.shape[0]
+        for lo in range(0, vec.shape[0], block):
+            v = F.leaky_relu_(vec[lo:lo + block] @ w1, slope)
+            v = F.leaky_relu_(v @ w2, slope).reshape(-1, c64, 5, 5)
+            v = v.contiguous(memory_format=torch.channels_last)
+            v = F.leaky_relu_(F.conv_transpose2d(v, w3, stride=2), slope)
+            v = torch.tanh_(F.conv2d(v, w4, padding=2))
+            out[lo:lo + block] = (v - windows[lo:lo + block]).square_().mean(dim=(1, 2, 3))
+        return out.reshape(b, hh, ww)
 
 
 def reconstruction_error(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:

@@ -9,16 +9,20 @@ patches (a seeded ``val_fraction`` split), i.e. of positives the model never tra
 the monitor set passed to ``fit`` is only logged and never selects an epoch or threshold.
 
 A saved model is a folder with ``model.safetensors`` (tensors only) and ``model.json``
-(everything else, including the tensors' SHA-256); loading never unpickles anything.
+(everything else, including the tensors' SHA-256 and the pre-processing that turns a raw
+frame into the network input); loading never unpickles anything. Fitted state is set in one
+place (``Detector.from_fitted`` with a ``FittedState``), for ``fit``, ``load`` and callers
+that bring their own weights.
 """
 
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import json
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -27,14 +31,18 @@ import torch
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
-from anomalynav.data.modalities import ModalitySet
+from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json
 from anomalynav.metrics import evaluate_scores
-from anomalynav.models import AnomalyModel, AutoEncoder, Decoder, Head, per_sample
+from anomalynav.models.anomaly import AnomalyModel, Architecture, per_sample
+from anomalynav.models.autoencoder import AutoEncoder, Decoder
+from anomalynav.models.cells import cells_to_pixels
+from anomalynav.models.methods import Method, method_spec, parse_device
 from anomalynav.models.train import (
-    Schedule,
+    Stage,
+    StageRun,
     TrainLog,
     TrainSettings,
     batched,
@@ -45,58 +53,65 @@ from anomalynav.models.train import (
 MODEL_JSON = "model.json"
 MODEL_TENSORS = "model.safetensors"
 FORMAT = "anomalynav-detector"
-#: 2: ``method`` and ``modalities`` are stored once, at the top level (1: also in ``params``).
-FORMAT_VERSION = 2
+#: 3: ``preprocessing`` records how frames become the network input (1, 2: none recorded,
+#: read as ``Preprocessing(modalities)``, the defaults they were made with). 2: ``method`` and
+#: ``modalities`` are stored once, at the top level (1: also in ``params``).
+FORMAT_VERSION = 3
 #: Fewest training patches ``fit`` accepts: the held-out share for the threshold takes at
 #: least one, and the flow's standardisation and SVDD's centre need a spread of embeddings
 #: (with 2 patches Real-NVP's loss is NaN).
 MIN_TRAIN_PATCHES = 10
 
 
-@dataclass(frozen=True)
-class Method:
-    """One column of Table I: which head, and how the encoder is trained.
-
-    ``pretrain``: the encoder is first trained as an autoencoder (for ``ae`` that stage is
-    the whole method). ``frozen``: the encoder is frozen after pretraining and the head is
-    trained on its cached features.
-    """
-
-    name: str
-    title: str
-    head: Head
-    pretrain: bool
-    frozen: bool = False
-    soft: bool = False
-
-
-METHODS: dict[str, Method] = {m.name: m for m in (
-    Method("ae", "Autoencoder", "ae", pretrain=True),
-    Method("svdd-soft", "SVDD Soft, no pretraining", "svdd", pretrain=False, soft=True),
-    Method("svdd-hard", "SVDD Hard, no pretraining", "svdd", pretrain=False),
-    Method("svdd-soft-pre", "SVDD Soft, pretrained", "svdd", pretrain=True, soft=True),
-    Method("svdd-hard-pre", "SVDD Hard, pretrained", "svdd", pretrain=True),
-    Method("nvp", "NVP, no pretraining", "nvp", pretrain=False),
-    Method("nvp-pre", "NVP, pretrained", "nvp", pretrain=True),
-    Method("nvp-fixed", "NVP, fixed features", "nvp", pretrain=True, frozen=True),
-)}
-
 _Scorer = Callable[[torch.Tensor], torch.Tensor]
 
 
-def _method(name: str) -> Method:
-    if name not in METHODS:
-        raise InputError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
-    return METHODS[name]
-
-
 def _device(spec: str | torch.device) -> torch.device:
-    if str(spec) == "auto":
+    """The torch device of a spec checked by ``parse_device`` (``auto``: CUDA if present)."""
+    text = parse_device(spec)
+    if text == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    try:
-        return torch.device(spec)
-    except (RuntimeError, TypeError) as exc:
-        raise InputError(f"unknown device {spec!r} (use auto, cpu, cuda or cuda:N)") from exc
+    return torch.device(text)
+
+
+@dataclass(frozen=True, eq=False)
+class FittedState:
+    """Everything a fitted ``Detector`` holds besides its hyperparameters.
+
+    ``model``: the trained network; ``method``: its ``METHODS`` entry; ``preprocessing``:
+    how frames become its input (its modalities are the detector's); ``threshold``: score
+    above which a patch is anomalous; the rest is what ``model.json`` records of training
+    (``threshold_info``: the rule and held-out score quantiles; ``settings``: resolved
+    schedules; ``history``: one record per epoch; ``train_summary``: the training data).
+    """
+
+    model: AnomalyModel
+    method: Method
+    preprocessing: Preprocessing
+    threshold: float
+    threshold_info: dict[str, Any] = field(default_factory=dict)
+    settings: dict[str, Any] = field(default_factory=dict)
+    history: list[dict[str, Any]] = field(default_factory=list)
+    train_summary: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True, eq=False)
+class _Split:
+    """A stage's (N, ...) inputs on the training device: training, held-out, monitor pair."""
+
+    train: torch.Tensor
+    val: torch.Tensor
+    monitor: tuple[torch.Tensor, ...] | None
+
+
+def _scores(model: AnomalyModel, device: torch.device, x: torch.Tensor | np.ndarray
+            ) -> np.ndarray:
+    """(N,) float64 patch scores; one that overflowed (NaN, +inf) is the most anomalous."""
+    with torch.inference_mode():
+        out = batched(lambda b: model.score(_as_model_input(b, device)), torch.as_tensor(x))
+    big = np.finfo(np.float64).max
+    return np.nan_to_num(out.double().cpu().numpy().reshape(-1), nan=big, posinf=big,
+                         neginf=-big)
 
 
 def _as_model_input(data: torch.Tensor | np.ndarray, device: torch.device) -> torch.Tensor:
@@ -133,14 +148,17 @@ class Detector:
             (for ``nvp-fixed`` the flow on cached features); ``ae_epochs``: the autoencoder
             stage, i.e. the pretraining of ``-pre`` / ``nvp-fixed`` and the whole of ``ae``.
         seed: seeds initialisation, split and shuffling, without touching global RNGs.
-        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ...
+        device: ``"auto"`` (CUDA when available), ``"cpu"``, ``"cuda"``, ``"cuda:N"``,
+            ``"mps"`` (``anomalynav.models.methods.parse_device``).
         n_couplings: Real-NVP coupling layers (paper: 6).
         val_fraction: share of the training patches held out for the threshold.
         threshold_quantile: quantile of held-out scores used as threshold.
 
-    Fitted state: ``model_``, ``threshold_``, ``threshold_info_``, ``history_`` (one
-    record per epoch and stage), ``settings_``, ``train_summary_``, ``val_index_`` (indices
-    of the held-out patches; after ``fit`` only).
+    Fitted state (``FittedState``, set by ``from_fitted``): ``model_``, ``method_``,
+    ``preprocessing_`` (how frames become the input), ``modalities_``, ``device_``,
+    ``threshold_``, ``threshold_info_``, ``history_`` (one record per epoch and stage),
+    ``settings_``, ``train_summary_``; ``val_index_`` (indices of the held-out patches;
+    after ``fit`` only).
     """
 
     def __init__(self, method: str = "nvp-fixed", modalities: str | ModalitySet = "RGB+G+N", *,
@@ -176,7 +194,7 @@ class Detector:
 
     # ------------------------------------------------------------------ validation
     def _check_params(self) -> tuple[Method, ModalitySet, TrainSettings]:
-        spec = _method(self.method)
+        spec = method_spec(self.method)
         modalities = ModalitySet.parse(self.modalities)
         if not 0.0 <= self.val_fraction < 1.0:
             raise InputError(f"val_fraction must be in [0, 1), got {self.val_fraction}")
@@ -263,71 +281,91 @@ class Detector:
         device = _device(self.device)
         train_idx, val_idx = _heldout_split(len(train), self.val_fraction, self.seed)
         x_all = train.x
-        x_train = _as_model_input(x_all[train_idx], device)
-        x_val = _as_model_input(x_all[val_idx], device)
-        mon = None if monitor is None else tuple(_as_model_input(m.x, device) for m in monitor)
-
-        log = TrainLog(log_dir)
-        fork = ([torch.cuda.current_device() if device.index is None else device.index]
-                if device.type == "cuda" else [])
-        try:
-            with torch.random.fork_rng(devices=fork):
-                torch.manual_seed(self.seed)
-                gen = torch.Generator().manual_seed(self.seed)
-                model = AnomalyModel(modalities.n_channels, spec.head, soft=spec.soft,
-                                     n_couplings=int(self.n_couplings))
-                model = model.to(device, memory_format=torch.channels_last)
-                history: list[dict[str, Any]] = []
-                common = {"generator": gen, "log": log, "progress": progress}
-                if spec.pretrain:
-                    ae = (model.autoencoder() if spec.head == "ae" else AutoEncoder(
-                        model.encoder, Decoder(modalities.n_channels).to(
-                            device, memory_format=torch.channels_last)))
-                    history += _stage(f"{spec.name} pretrain", "pretrain", ae.loss, ae.loss,
-                                      lambda b, e, ae=ae: ae.loss(b).mean(), ae.parameters(),
-                                      x_train, x_val, mon, settings.pretrain, **common)
-                if spec.head != "ae":
-                    history += _train_head(spec, model, settings, x_train, x_val, mon,
-                                           **common)
-        finally:
-            log.close()
-
+        split = _Split(_as_model_input(x_all[train_idx], device),
+                       _as_model_input(x_all[val_idx], device),
+                       None if monitor is None else tuple(_as_model_input(m.x, device)
+                                                          for m in monitor))
+        model, history = self._train(spec, settings, split, device, TrainLog(log_dir),
+                                     progress)
         model.eval()
         model.requires_grad_(False)
-        self.model_ = model
-        self.method_ = spec
-        self.modalities_ = modalities
-        self.device_ = device
-        self.settings_ = settings.to_dict()
-        self.history_ = history
-        self.val_index_ = val_idx
-        held = x_val if len(val_idx) else x_train
-        scores = self._score_tensor(held)
-        self.threshold_ = float(np.quantile(scores, self.threshold_quantile))
-        self.threshold_info_ = {
+        held = split.val if len(val_idx) else split.train
+        scores = _scores(model, device, held)
+        threshold_info = {
             "rule": ("quantile of held-out training (positive) scores" if len(val_idx)
                      else "quantile of training scores (val_fraction=0: nothing held out)"),
             "quantile": float(self.threshold_quantile), "n_scores": len(scores),
             "val_fraction": float(self.val_fraction), "split_seed": int(self.seed),
             "score_quantiles": _score_quantiles(scores)}
-        self.train_summary_ = {
-            "n_patches": len(train), "n_train": len(train_idx),
-            "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
-            "modalities": str(modalities),
-            "centre_depth_m": _centre_depth_quantiles(train)}
+        self._adopt(FittedState(
+            model, spec, Preprocessing(modalities, normals_window=train.normals_window),
+            float(np.quantile(scores, self.threshold_quantile)), threshold_info,
+            settings.to_dict(), history,
+            {"n_patches": len(train), "n_train": len(train_idx),
+             "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
+             "modalities": str(modalities),
+             "centre_depth_m": _centre_depth_quantiles(train)}))
+        self.val_index_ = val_idx
         return self
 
-    # ------------------------------------------------------------------ scoring
-    def _score_tensor(self, x: torch.Tensor | np.ndarray) -> np.ndarray:
-        """Scores of a batch; a score that overflowed (NaN, +inf) is the most anomalous value."""
-        model, device = self.model_, self.device_
-        with torch.inference_mode():
-            out = batched(lambda b: model.score(_as_model_input(b, device)),
-                          torch.as_tensor(x))
-        big = np.finfo(np.float64).max
-        return np.nan_to_num(out.double().cpu().numpy().reshape(-1), nan=big, posinf=big,
-                             neginf=-big)
+    def _train(self, spec: Method, settings: TrainSettings, split: _Split,
+               device: torch.device, log: TrainLog, progress: bool
+               ) -> tuple[AnomalyModel, list[dict[str, Any]]]:
+        """Build and train the model of ``spec`` under a forked, seeded torch RNG."""
+        fork = ([torch.cuda.current_device() if device.index is None else device.index]
+                if device.type == "cuda" else [])
+        channels = int(split.train.shape[1])
+        try:
+            with torch.random.fork_rng(devices=fork):
+                torch.manual_seed(self.seed)
+                run = StageRun(torch.Generator().manual_seed(self.seed), log, progress)
+                model = AnomalyModel(Architecture(channels, spec.head, soft=spec.soft,
+                                                  n_couplings=int(self.n_couplings)))
+                model = model.to(device, memory_format=torch.channels_last)
+                history: list[dict[str, Any]] = []
+                if spec.pretrain:
+                    ae = (model.autoencoder() if spec.head == "ae" else AutoEncoder(
+                        model.encoder, Decoder(channels).to(
+                            device, memory_format=torch.channels_last)))
+                    stage = Stage("pretrain", ae.parameters(),
+                                  lambda b, e, ae=ae: ae.loss(b).mean(), settings.pretrain,
+                                  desc=f"{spec.name} pretrain")
+                    history += _stage(stage, ae.loss, ae.loss, split, run)
+                if spec.head != "ae":
+                    history += _train_head(spec, model, settings, split, run)
+        finally:
+            log.close()
+        return model, history
 
+    @classmethod
+    def from_fitted(cls, state: FittedState, **params: Any) -> Detector:
+        """A fitted Detector holding ``state``, on ``params["device"]`` (default ``auto``).
+
+        ``params``: the other hyperparameters of ``__init__`` (method and modalities come
+        from the state). The one way fitted state is set: ``fit`` and ``load`` use it too.
+        """
+        det = cls(method=state.method.name, modalities=str(state.preprocessing.modalities),
+                  **params)
+        det._check_params()
+        det._adopt(state)
+        return det
+
+    def _adopt(self, state: FittedState) -> None:
+        """Set the trailing-underscore state; the model goes to this detector's device in
+        eval mode, channels-last, without gradients."""
+        self.device_ = _device(self.device)
+        self.model_ = state.model.to(self.device_, memory_format=torch.channels_last).eval()
+        self.model_.requires_grad_(False)
+        self.method_ = state.method
+        self.preprocessing_ = state.preprocessing
+        self.modalities_ = state.preprocessing.modalities
+        self.threshold_ = float(state.threshold)
+        self.threshold_info_ = state.threshold_info
+        self.settings_ = state.settings
+        self.history_ = state.history
+        self.train_summary_ = state.train_summary
+
+    # ------------------------------------------------------------------ scoring
     def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64.
 
@@ -336,7 +374,7 @@ class Detector:
         float (most anomalous: what cannot be judged is not traversable).
         """
         self._check_fitted()
-        return self._score_tensor(self._input(x))
+        return _scores(self.model_, self.device_, self._input(x))
 
     def predict(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """(N,) bool: True = anomalous (score above ``threshold_``)."""
@@ -349,22 +387,20 @@ class Detector:
         field at a stride of 4 px (output stride 4), identical to ``score`` of the patch
         cut at that centre. Cell (i, j) is placed at pixel (u, v) = (4j + 16, 4i + 16), the
         centre pixel of its patch as ``anomalynav.pipeline.extract.cut_patches`` cuts patches, and
-        the cells are upsampled bilinearly to pixels (``anomalynav.pipeline.infer``). Pixels without
+        the cells are upsampled bilinearly to pixels (``anomalynav.models.cells``). Pixels without
         a full 32x32 patch around them (the image border: 16 px top/left, 15 px bottom/
         right, up to 3 px more if H or W is not a multiple of 4) are NaN = unknown, and so
         are the pixels where ``valid`` is False (pass the depth mask: invalid depth is
         unknown, never traversable). Runs under ``torch.inference_mode``, channels-last, on
-        the fast dense paths of ``anomalynav.pipeline.infer.score_cells``.
+        the fast dense paths of ``AnomalyModel.score_cells``.
 
         Args:
-            stack: (C, H, W) float32 frame stack with this model's modalities
-                (``anomalynav.data.modalities.frame_stack``), finite, H and W >= 32.
+            stack: (C, H, W) float32 frame stack made by this model's pre-processing
+                (``frame_input``), finite, H and W >= 32.
             valid: optional (H, W) bool mask; False pixels become NaN.
         Returns:
             (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
         """
-        from anomalynav.pipeline.infer import cells_to_pixels, score_cells
-
         self._check_fitted()
         ms: ModalitySet = self.modalities_
         arr = np.asarray(stack, dtype=np.float32)
@@ -381,11 +417,27 @@ class Detector:
         if not np.isfinite(arr).all():
             raise InputError("stack contains NaN or infinite values (invalid pixels must be 0)")
         x = _as_model_input(arr[None], self.device_)
-        cells = score_cells(self.model_, x)[0].float().cpu().numpy()
+        cells = self.model_.score_cells(x)[0].float().cpu().numpy()
         out = cells_to_pixels(cells, height, width)
         if valid is not None:
             out[~np.asarray(valid, dtype=bool)] = np.nan
         return out
+
+    def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
+                    K: np.ndarray | None, R_world_camera: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """Network input of one raw frame by this model's recorded pre-processing.
+
+        Args:
+            rgb: (H, W, 3) uint8 R,G,B (for RGB); depth: (H, W) float32 z-depth, metres,
+                0 = invalid; K: 3x3 camera matrix of the depth image; R_world_camera: 3x3
+                rotation from the camera's optical frame into the gravity-aligned world.
+        Returns:
+            (C, H, W) float32 stack for ``score_image`` and its (H, W) bool validity
+            (``Preprocessing.frame_input``: modalities and FALS window from model.json).
+        """
+        self._check_fitted()
+        return self.preprocessing_.frame_input(rgb, depth, K, R_world_camera)
 
     # ------------------------------------------------------------------ persistence
     def _description(self) -> dict[str, Any]:
@@ -396,8 +448,7 @@ class Detector:
             "method": self.method_.name, "method_title": self.method_.title,
             "modalities": str(ms), "n_channels": ms.n_channels,
             "channel_names": list(ms.channel_names),
-            "scaling": "anomalynav.data.modalities.stack (ANNA loader): RGB/255, D/10 m, "
-                       "G=[horz, vert]/10 m (0 outside [0, 1] / above 1), N=[horz, vert]",
+            "preprocessing": self.preprocessing_.to_dict(),
             "architecture": model.architecture,
             "score": {"ae": "mean squared reconstruction error",
                       "svdd": "||f(x) - c||^2" + (" - R^2" if self.method_.soft else ""),
@@ -447,10 +498,10 @@ class Detector:
         jpath = folder / MODEL_JSON
         desc = _read_description(jpath)
         try:
-            params, spec, modalities = _checked_identity(desc)
-            det = cls(method=spec.name, modalities=str(modalities), **params)
-            det._check_params()
-            model = _checked_model(desc, spec, modalities)
+            params, spec, preprocessing = _checked_identity(desc)
+            cls(method=spec.name, modalities=str(preprocessing.modalities),
+                **params)._check_params()
+            model = _checked_model(desc, spec, preprocessing.modalities)
             threshold_value, threshold = _checked_threshold(desc["threshold"])
             extras = {key: _checked_type(desc, key, kind) for key, kind in
                       (("training", dict), ("history", list), ("training_data", dict))}
@@ -462,18 +513,10 @@ class Detector:
                              f"{exc})", jpath) from None
         _load_tensors(model, folder / MODEL_TENSORS, desc.get("tensors_sha256"))
         if device is not None:
-            det.device = device
-        det.device_ = _device(det.device)
-        det.model_ = model.to(det.device_, memory_format=torch.channels_last).eval()
-        det.model_.requires_grad_(False)
-        det.method_ = spec
-        det.modalities_ = modalities
-        det.threshold_ = threshold_value
-        det.threshold_info_ = threshold
-        det.settings_ = extras["training"]
-        det.history_ = extras["history"]
-        det.train_summary_ = extras["training_data"]
-        return det
+            params["device"] = device
+        state = FittedState(model, spec, preprocessing, threshold_value, threshold,
+                            extras["training"], extras["history"], extras["training_data"])
+        return cls.from_fitted(state, **params)
 
 
 #: Hyperparameters stored once at the top level of model.json, not again in ``params``.
@@ -488,13 +531,14 @@ def _checked_type(desc: dict[str, Any], key: str, kind: type) -> Any:
     return value
 
 
-def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, ModalitySet]:
-    """(other hyperparameters, method, modalities), checked against each other.
+def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, Preprocessing]:
+    """(other hyperparameters, method, pre-processing), checked against each other.
 
     The channel count and names recorded beside the modalities must be theirs, so a
     modality set edited to another one with as many channels is refused, not misread.
+    Files before format 3 record no pre-processing: they were made with the defaults.
     """
-    spec = _method(desc["method"])
+    spec = method_spec(desc["method"])
     if not isinstance(desc["modalities"], str):
         raise InputError(f"modalities must be a string, got {desc['modalities']!r}")
     modalities = ModalitySet.parse(desc["modalities"])
@@ -521,7 +565,13 @@ def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, Mod
     for key in ("val_fraction", "threshold_quantile"):
         if key in params:
             finite_number(params[key], f"params.{key}")
-    return params, spec, modalities
+    if desc["format_version"] < 3:
+        return params, spec, Preprocessing(modalities)
+    preprocessing = Preprocessing.from_dict(desc.get("preprocessing"))
+    if preprocessing.modalities != modalities:
+        raise InputError(f"preprocessing.modalities {preprocessing.modalities} differ from "
+                         f"modalities {modalities}")
+    return params, spec, preprocessing
 
 
 #: Largest architecture sizes a model file may ask for: far above the paper's (7 channels,
@@ -549,7 +599,7 @@ def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
         if key in _ARCH_MAX and (not isinstance(value, int) or value > _ARCH_MAX[key]):
             raise InputError(f"architecture.{key} must be an integer of at most "
                              f"{_ARCH_MAX[key]}, got {value!r}")
-    return AnomalyModel.from_architecture(arch)
+    return AnomalyModel(Architecture.from_dict(arch))
 
 
 def _checked_threshold(threshold: Any) -> tuple[float, dict[str, Any]]:
@@ -634,30 +684,25 @@ def _load_tensors(model: AnomalyModel, path: Path, sha256: str | None) -> None:
     model.load_state_dict(tensors, strict=True)
 
 
-def _stage(desc: str, name: str, val_loss: _Scorer, score: _Scorer,
-           loss_fn: Callable[[torch.Tensor, int], torch.Tensor], params: Any,
-           data: torch.Tensor, val: torch.Tensor, monitor: tuple[torch.Tensor, ...] | None,
-           schedule: Schedule, *, generator: torch.Generator, log: TrainLog,
-           progress: bool) -> list[dict[str, Any]]:
-    """One training stage with held-out loss and monitor AUROC hooks (per-sample fns)."""
+def _stage(stage: Stage, val_loss: _Scorer, score: _Scorer, split: _Split, run: StageRun
+           ) -> list[dict[str, Any]]:
+    """Run ``stage`` on ``split.train`` with held-out loss (``val_loss``) and monitor AUROC
+    (``score``) hooks; both are per-sample functions of a batch."""
     def val_fn() -> float:
-        return float(batched(val_loss, val).mean())
+        return float(batched(val_loss, split.val).mean())
 
     def monitor_fn() -> float:
-        assert monitor is not None
-        pos, neg = (batched(score, m).double().cpu().numpy() for m in monitor)
+        assert split.monitor is not None
+        pos, neg = (batched(score, m).double().cpu().numpy() for m in split.monitor)
         return evaluate_scores(pos, neg)["auroc"]
 
-    return run_stage(name, params, loss_fn, data, schedule, generator=generator,
-                     val_fn=val_fn if len(val) else None,
-                     monitor_fn=None if monitor is None else monitor_fn,
-                     log=log, progress=progress, desc=desc)
+    hooked = dataclasses.replace(stage, val_fn=val_fn if len(split.val) else None,
+                                 monitor_fn=None if split.monitor is None else monitor_fn)
+    return run_stage(hooked, split.train, run)
 
 
-def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings,
-                x_train: torch.Tensor, x_val: torch.Tensor,
-                monitor: tuple[torch.Tensor, ...] | None, **common: Any
-                ) -> list[dict[str, Any]]:
+def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, split: _Split,
+                run: StageRun) -> list[dict[str, Any]]:
     """Main stage of the svdd / nvp methods (with a trainable or frozen encoder).
 
     A frozen encoder embeds the training, held-out and monitor patches once; the head is
@@ -669,12 +714,13 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings,
         model.encoder.requires_grad_(False)
         def encode(x: torch.Tensor) -> torch.Tensor:
             return batched(lambda b: model.encoder(b).flatten(1), x)
-        x_train, x_val = encode(x_train), encode(x_val)
-        monitor = None if monitor is None else tuple(encode(m) for m in monitor)
+        split = _Split(encode(split.train), encode(split.val),
+                       None if split.monitor is None else tuple(encode(m)
+                                                                for m in split.monitor))
         embed: _Scorer = torch.nn.Identity()
     else:
         embed = model.encoder
-    y0 = batched(lambda b: embed(b).flatten(1), x_train)
+    y0 = batched(lambda b: embed(b).flatten(1), split.train)
     if model.svdd is not None:
         model.svdd.set_center(y0)
     if model.flow is not None:
@@ -688,11 +734,11 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings,
             model.svdd.update_radius(model.svdd.distance(y))
         return loss
 
-    with _single_thread(spec.frozen and x_train.device.type == "cpu"):
-        return _stage(f"{spec.name} main", "main",
-                      lambda b: per_sample(model.head_loss(embed(b))),
-                      lambda b: per_sample(model.head_score(embed(b))), loss_fn,
-                      model.parameters(), x_train, x_val, monitor, settings.main, **common)
+    stage = Stage("main", model.parameters(), loss_fn, settings.main,
+                  desc=f"{spec.name} main")
+    with _single_thread(spec.frozen and split.train.device.type == "cpu"):
+        return _stage(stage, lambda b: per_sample(model.head_loss(embed(b))),
+                      lambda b: per_sample(model.head_score(embed(b))), split, run)
 
 
 @contextlib.contextmanager
@@ -711,4 +757,5 @@ def _single_thread(enabled: bool) -> Iterator[None]:
         torch.set_num_threads(before)
 
 
-__all__ = ["METHODS", "Detector", "Method"]
+__all__ = ["FORMAT", "FORMAT_VERSION", "MIN_TRAIN_PATCHES", "MODEL_JSON", "MODEL_TENSORS",
+           "SCORE_QUANTILES", "Detector", "FittedState"]

@@ -6,11 +6,16 @@ the paper and Deep SVDD, where a bias would let the network map everything onto 
 so it is fully convolutional: a 32x32 patch gives one 128-d vector, (B, 128, 1, 1), and an
 H x W image gives a (B, 128, H/4 - 7, W/4 - 7) feature map (H, W multiples of 4), one vector
 per 32x32 receptive field at a stride of 4 pixels.
+
+``Encoder.dense`` is the fast pass of the same network over a whole frame: channels-last, and
+leaky ReLU applied after max-pooling (the two commute because leaky ReLU is increasing),
+which halves the element-wise traffic of the first two blocks.
 """
 
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 #: Width of the embedding y.
@@ -21,6 +26,14 @@ NEGATIVE_SLOPE = 0.01
 PATCH = 32
 #: Total down-sampling of the encoder (two max-pools of 2).
 STRIDE = 4
+
+
+def feature_rows(y: torch.Tensor) -> torch.Tensor:
+    """(B, D, h, w) feature map -> (B*h*w, D) rows, row-major over (b, i, j).
+
+    Free (a view) for a channels-last map.
+    """
+    return y.permute(0, 2, 3, 1).reshape(-1, y.shape[1])
 
 
 def feature_map_size(height: int, width: int) -> tuple[int, int]:
@@ -53,3 +66,18 @@ class Encoder(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Embed patches or images; see the module docstring for shapes."""
         return self.net(x)
+
+    def dense(self, x: torch.Tensor) -> torch.Tensor:
+        """Feature map (B, 128, h, w) of a (B, C, H, W) frame batch; equals ``self(x)``.
+
+        The fast form: channels-last, leaky ReLU after max-pool instead of before.
+        """
+        net = self.net
+        slope = float(net[1].negative_slope)
+        x = x.contiguous(memory_format=torch.channels_last)
+        y = F.conv2d(x, net[0].weight)
+        y = F.leaky_relu_(F.max_pool2d(y, 2), slope)
+        y = F.conv2d(y, net[3].weight)
+        y = F.leaky_relu_(F.max_pool2d(y, 2), slope)
+        y = F.leaky_relu_(F.conv2d(y, net[6].weight), slope)
+        return F.conv2d(y, net[8].weight)

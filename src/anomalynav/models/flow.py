@@ -10,12 +10,16 @@ ones after the first, so every feature is mixed with every other. The last layer
 MLP starts at zero, so an untrained flow is the identity.
 
 Everything acts per vector, (N, D) -> (N, D): a (B, D, h, w) feature map is scored by
-viewing it as (B * h * w, D) (see ``FlowHead``).
+viewing it as (B * h * w, D) (see ``FlowHead``). ``FlowHead.nll_rows`` is the fast form of
+``nll`` for the many rows of a frame: per coupling one GEMM chain (``addmm``) on transposed
+weights, the scale and shift from one fused MLP output, the split done by slicing, all in
+cache-sized row blocks of ``FLOW_BLOCK``.
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -27,6 +31,8 @@ SCALE_CLAMP = 2.0
 #: Seed of the fixed shuffles (an architecture constant; the buffers are saved anyway).
 _PERM_SEED = 1234
 _LOG_2PI = math.log(2.0 * math.pi)
+#: Rows of (N, 128) vectors per block of the dense GEMM chain (~1-2 MB working set).
+FLOW_BLOCK = 2048
 
 
 def _permutation(index: int, dim: int) -> torch.Tensor:
@@ -36,6 +42,21 @@ def _permutation(index: int, dim: int) -> torch.Tensor:
     if index % 2 == 1:
         return torch.roll(torch.arange(dim), dim // 2)
     return torch.randperm(dim, generator=torch.Generator().manual_seed(_PERM_SEED + index))
+
+
+@dataclass(frozen=True)
+class _CouplingPlan:
+    """One coupling's weights laid out for ``FlowHead.nll_rows`` (transposed, detached)."""
+
+    perm: torch.Tensor | None  # None: identity
+    split: int
+    w1: torch.Tensor  # (split, hidden) = W1^T
+    b1: torch.Tensor
+    w2: torch.Tensor
+    b2: torch.Tensor
+    w3: torch.Tensor  # (hidden, 2 * (D - split)): [scale | shift] outputs, fused
+    b3: torch.Tensor
+    clamp: float
 
 
 class AffineCoupling(nn.Module):
@@ -67,6 +88,18 @@ class AffineCoupling(nn.Module):
         x1, x2 = x[:, :self.split], x[:, self.split:]
         s, t = self._scale_shift(x1)
         return torch.cat([x1, x2 * torch.exp(s) + t], dim=1), s.sum(dim=1)
+
+    def plan(self) -> _CouplingPlan:
+        """Transposed, detached weights of this coupling for the dense GEMM chain."""
+        lin = [self.net[0], self.net[2], self.net[4]]
+        perm = self.perm
+        identity = bool(torch.equal(perm, torch.arange(perm.numel(), device=perm.device)))
+        return _CouplingPlan(
+            perm=None if identity else perm.clone(), split=int(self.split),
+            w1=lin[0].weight.detach().t().contiguous(), b1=lin[0].bias.detach().clone(),
+            w2=lin[1].weight.detach().t().contiguous(), b2=lin[1].bias.detach().clone(),
+            w3=lin[2].weight.detach().t().contiguous(), b3=lin[2].bias.detach().clone(),
+            clamp=float(self.scale_clamp))
 
     def inverse(self, z: torch.Tensor) -> torch.Tensor:
         """(N, D) -> x with forward(x)[0] == z."""
@@ -134,3 +167,35 @@ class FlowHead(nn.Module):
         flat = vectors.reshape(-1, vectors.shape[-1])
         log_p = self.flow.log_prob((flat - self.mean) / self.std) - self.std.log().sum()
         return -log_p.reshape(vectors.shape[:-1])
+
+    def nll_rows(self, y: torch.Tensor, block: int = FLOW_BLOCK) -> torch.Tensor:
+        """``nll`` of (N, D) float32 embedding rows -> (N,), the fast dense form.
+
+        Standardise, then per coupling one GEMM chain (``addmm``: D/2 -> 256 -> 256 ->
+        [scale | shift]) on the conditioning half, in row blocks of ``block`` vectors so
+        that the element-wise work stays in cache. Call without autograd.
+        """
+        couplings = [c.plan() for c in self.flow.couplings]
+        inv_std = (1.0 / self.std).detach().clone()
+        shift = (-self.mean * inv_std).detach().clone()
+        const = float(0.5 * self.flow.dim * math.log(2 * math.pi) + self.std.log().sum())
+        n, d = y.shape
+        out = torch.empty(n, dtype=y.dtype, device=y.device)
+        for lo in range(0, n, block):
+            x = torch.addcmul(shift, y[lo:lo + block], inv_std)
+            logdet = None
+            for c in couplings:
+                if c.perm is not None:
+                    x = x.index_select(1, c.perm)
+                x1, x2 = x[:, :c.split], x[:, c.split:]
+                h = torch.addmm(c.b1, x1, c.w1).relu_()
+                h = torch.addmm(c.b2, h, c.w2).relu_()
+                st = torch.addmm(c.b3, h, c.w3)
+                half = d - c.split
+                s = st[:, :half].mul_(1.0 / c.clamp).tanh_().mul_(c.clamp)
+                logdet = s.sum(dim=1) if logdet is None else logdet.add_(s.sum(dim=1))
+                x2 = torch.addcmul(st[:, half:], x2, s.exp_())
+                x = torch.cat([x1, x2], dim=1)
+            nll = x.square().sum(dim=1).mul_(0.5).add_(const)
+            out[lo:lo + block] = nll if logdet is None else nll.sub_(logdet)
+        return out

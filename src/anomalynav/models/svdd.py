@@ -57,6 +57,11 @@ class SVDDHead(nn.Module):
         dist = self.distance(y)
         return dist - self.radius.square() if self.soft else dist
 
+    def score_rows(self, rows: torch.Tensor) -> torch.Tensor:
+        """``score`` of (N, D) embedding rows -> (N,), the dense form (in-place square)."""
+        dist = (rows - self.center).square_().sum(dim=1)
+        return dist - self.radius.square() if self.soft else dist
+
     @torch.no_grad()
     def update_radius(self, dist: torch.Tensor) -> None:
         """R = (1 - nu) quantile of sqrt(distances) of a batch (soft boundary only)."""

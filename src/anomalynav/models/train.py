@@ -177,49 +177,71 @@ def batched(fn: Callable[[torch.Tensor], torch.Tensor], data: torch.Tensor,
     return torch.cat(out) if out else data.new_zeros((0,))
 
 
-def run_stage(name: str, params: Iterable[nn.Parameter],
-              loss_fn: Callable[[torch.Tensor, int], torch.Tensor], data: torch.Tensor,
-              schedule: Schedule, *, generator: torch.Generator,
-              val_fn: Callable[[], float] | None = None,
-              monitor_fn: Callable[[], float] | None = None,
-              log: TrainLog | None = None, progress: bool = True,
-              desc: str | None = None) -> list[dict[str, Any]]:
-    """Train ``params`` by minibatch Adam on ``loss_fn(batch, epoch)`` (a scalar mean loss).
+@dataclass(frozen=True, eq=False)
+class Stage:
+    """One training stage: what is trained, on which loss, with which schedule and hooks.
+
+    ``loss_fn(batch, epoch)`` is a scalar mean loss; ``val_fn`` (held-out mean loss) and
+    ``monitor_fn`` (monitor AUROC, logged only) are called after every epoch.
+    """
+
+    name: str
+    params: Iterable[nn.Parameter]
+    loss_fn: Callable[[torch.Tensor, int], torch.Tensor]
+    schedule: Schedule
+    val_fn: Callable[[], float] | None = None
+    monitor_fn: Callable[[], float] | None = None
+    desc: str | None = None
+
+
+@dataclass(frozen=True, eq=False)
+class StageRun:
+    """What every stage of one fit shares: the shuffling generator, the log, the bars.
+
+    ``generator``: CPU generator for the per-epoch shuffles (determinism without global
+    seeding).
+    """
+
+    generator: torch.Generator
+    log: TrainLog | None = None
+    progress: bool = True
+
+
+def run_stage(stage: Stage, data: torch.Tensor, run: StageRun) -> list[dict[str, Any]]:
+    """Train ``stage.params`` by minibatch Adam on ``stage.loss_fn``.
 
     Args:
-        name: stage name for logs and the progress bar ("pretrain", "main").
+        stage: the stage ("pretrain", "main"); ``stage.desc`` labels the progress bar
+            (default its name).
         data: (N, ...) training inputs on the training device (patches or features).
-        generator: CPU generator for the per-epoch shuffles (determinism without global
-            seeding).
-        val_fn: held-out mean loss, called after every epoch.
-        monitor_fn: monitor AUROC, called after every epoch (logged only).
-        desc: label of the progress bar (default ``name``).
+        run: generator, log and progress shared by the fit's stages.
     Returns:
         One record per epoch: stage, epoch, train_loss, val_loss, monitor_auroc, lr, seconds.
     """
-    params = [p for p in params if p.requires_grad]
+    name, schedule = stage.name, stage.schedule
+    params = [p for p in stage.params if p.requires_grad]
     opt = torch.optim.Adam(params, lr=schedule.lr, weight_decay=schedule.weight_decay)
     sched = torch.optim.lr_scheduler.MultiStepLR(opt, list(schedule.milestones),
                                                  gamma=schedule.gamma)
     n, bs = data.shape[0], schedule.batch_size
     records: list[dict[str, Any]] = []
-    bar = tqdm(range(schedule.epochs), desc=desc or name, unit="epoch", disable=not progress,
-               dynamic_ncols=True)
+    bar = tqdm(range(schedule.epochs), desc=stage.desc or name, unit="epoch",
+               disable=not run.progress, dynamic_ncols=True)
     for epoch in bar:
         start = time.perf_counter()
         lr = opt.param_groups[0]["lr"]
-        order = torch.randperm(n, generator=generator).to(data.device)
+        order = torch.randperm(n, generator=run.generator).to(data.device)
         total = torch.zeros((), device=data.device)
         for i in range(0, n, bs):
             batch = data[order[i:i + bs]]
-            loss = loss_fn(batch, epoch)
+            loss = stage.loss_fn(batch, epoch)
             opt.zero_grad(set_to_none=True)
             loss.backward()
             opt.step()
             total += loss.detach() * batch.shape[0]
         sched.step()
         train_loss = float(total) / max(n, 1)
-        val_loss = None if val_fn is None else float(val_fn())
+        val_loss = None if stage.val_fn is None else float(stage.val_fn())
         for what, value in (("loss", train_loss), ("held-out loss", val_loss)):
             if value is not None and not math.isfinite(value):
                 raise InputError(f"training diverged: the {name} {what} became {value} at "
@@ -227,11 +249,11 @@ def run_stage(name: str, params: Iterable[nn.Parameter],
         record: dict[str, Any] = {
             "stage": name, "epoch": epoch, "train_loss": train_loss,
             "val_loss": val_loss,
-            "monitor_auroc": None if monitor_fn is None else float(monitor_fn()),
+            "monitor_auroc": None if stage.monitor_fn is None else float(stage.monitor_fn()),
             "lr": lr, "seconds": time.perf_counter() - start}
         records.append(record)
-        if log is not None:
-            log.log(record)
+        if run.log is not None:
+            run.log.log(record)
         bar.set_postfix({k: f"{v:.4g}" for k, v in record.items()
                          if k in ("train_loss", "val_loss", "monitor_auroc") and v is not None})
     bar.close()

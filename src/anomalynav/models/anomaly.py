@@ -1,0 +1,143 @@
+"""``AnomalyModel``: the shared encoder plus one head (ae, svdd or nvp), and its architecture.
+
+``AnomalyModel`` is what a fitted ``Detector`` holds and saves. Its score is written once
+per head, for patches and, because every part is fully convolutional or per vector, for
+whole images (``score_map``, the straightforward forward used in training):
+
+| head | score map of a (B, C, H, W) input |
+|---|---|
+| ``ae`` | squared reconstruction error, mean over channels: (B, H, W) |
+| ``svdd`` | ||f(x) - c||^2 (soft boundary: minus R^2): (B, H/4 - 7, W/4 - 7) |
+| ``nvp`` | -log p(f(x)) under the Real-NVP density: (B, H/4 - 7, W/4 - 7) |
+
+For a 32x32 patch the map is one value (ae: the mean over its pixels), so ``score`` gives
+(B,). ``score_cells`` is the one dense scoring of frames: per cell of the encoder grid, the
+score of the 32x32 patch of that cell, by each module's fast dense path.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from anomalynav.errors import InputError
+from anomalynav.models.autoencoder import AutoEncoder, Decoder, reconstruction_error
+from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
+from anomalynav.models.flow import HIDDEN, SCALE_CLAMP, FlowHead
+from anomalynav.models.methods import HEADS, Head
+from anomalynav.models.svdd import NU, SVDDHead
+
+#: Keys of ``Architecture.to_dict`` beyond the common ones, per head (model.json content).
+_HEAD_KEYS: dict[str, tuple[str, ...]] = {
+    "ae": (), "svdd": ("soft", "nu"), "nvp": ("n_couplings", "hidden", "scale_clamp")}
+
+
+def per_sample(values: torch.Tensor) -> torch.Tensor:
+    """(B, ...) per-pixel or per-cell values -> (B,) their mean per sample."""
+    return values.flatten(1).mean(dim=1) if values.dim() > 1 else values
+
+
+@dataclass(frozen=True)
+class Architecture:
+    """Sizes of an ``AnomalyModel`` (recorded in model.json as ``architecture``)."""
+
+    in_channels: int
+    head: Head
+    feature_dim: int = FEATURE_DIM
+    negative_slope: float = NEGATIVE_SLOPE
+    soft: bool = False
+    nu: float = NU
+    n_couplings: int = 6
+    hidden: int = HIDDEN
+    scale_clamp: float = SCALE_CLAMP
+
+    def __post_init__(self) -> None:
+        if self.head not in HEADS:
+            raise InputError(f"unknown head {self.head!r}; choose from {', '.join(HEADS)}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready form: the common sizes plus those of this head only."""
+        full = asdict(self)
+        keys = ("in_channels", "head", "feature_dim", "negative_slope", *_HEAD_KEYS[self.head])
+        return {k: full[k] for k in keys}
+
+    @classmethod
+    def from_dict(cls, arch: dict[str, Any]) -> Architecture:
+        """Inverse of ``to_dict``; InputError for a key this head does not have."""
+        allowed = {"in_channels", "head", "feature_dim", "negative_slope",
+                   *_HEAD_KEYS.get(arch.get("head"), ())}
+        unknown = sorted(set(arch) - allowed)
+        if unknown:
+            raise InputError(f"unknown architecture keys {unknown}")
+        return cls(**arch)
+
+
+class AnomalyModel(nn.Module):
+    """Encoder + one head; ``score_map`` / ``score`` are higher for more anomalous input."""
+
+    def __init__(self, arch: Architecture) -> None:
+        super().__init__()
+        self.head = arch.head
+        self.architecture: dict[str, Any] = arch.to_dict()
+        self.encoder = Encoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
+        self.decoder = self.svdd = self.flow = None
+        if arch.head == "ae":
+            self.decoder = Decoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
+        elif arch.head == "svdd":
+            self.svdd = SVDDHead(arch.feature_dim, soft=arch.soft, nu=arch.nu)
+        else:
+            self.flow = FlowHead(arch.feature_dim, arch.n_couplings, arch.hidden,
+                                 arch.scale_clamp)
+
+    def autoencoder(self) -> AutoEncoder:
+        """The encoder with this model's decoder (``ae`` head only)."""
+        if self.decoder is None:
+            raise ValueError("this model has no decoder")
+        return AutoEncoder(self.encoder, self.decoder)
+
+    def head_loss(self, y: torch.Tensor) -> torch.Tensor:
+        """Per-vector training loss of the svdd / nvp head on embeddings (B, D[, h, w])."""
+        if self.svdd is not None:
+            return self.svdd.loss(y)
+        if self.flow is not None:
+            return self.flow.nll(y)
+        raise ValueError("the ae head has no loss on embeddings")
+
+    def head_score(self, y: torch.Tensor) -> torch.Tensor:
+        """Per-vector anomaly score of the svdd / nvp head on embeddings (B, D[, h, w])."""
+        if self.svdd is not None:
+            return self.svdd.score(y)
+        if self.flow is not None:
+            return self.flow.nll(y)
+        raise ValueError("the ae head has no score on embeddings")
+
+    def score_map(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, H, W) -> (B, h, w) anomaly scores; see the module docstring for h, w."""
+        if self.decoder is not None:
+            return reconstruction_error(x, self.decoder(self.encoder(x)))
+        return self.head_score(self.encoder(x))
+
+    def score(self, x: torch.Tensor) -> torch.Tensor:
+        """(B, C, 32, 32) patches -> (B,) anomaly scores."""
+        return per_sample(self.score_map(x))
+
+    def score_cells(self, x: torch.Tensor) -> torch.Tensor:
+        """Cell scores (B, h, w) of a (B, C, H, W) float32 frame batch (H, W >= 32).
+
+        Cell (i, j) scores the 32x32 patch at rows 4i.., columns 4j.. and equals ``score``
+        of that patch (to float32 rounding). Fast dense paths of the modules; runs under
+        ``torch.inference_mode``.
+        """
+        with torch.inference_mode():
+            y = self.encoder.dense(x)
+            b, _, h, w = y.shape
+            if self.decoder is not None:
+                return self.decoder.cell_errors(x, y)
+            rows = feature_rows(y)
+            if self.svdd is not None:
+                return self.svdd.score_rows(rows).reshape(b, h, w)
+            assert self.flow is not None
+            return self.flow.nll_rows(rows).reshape(b, h, w)
