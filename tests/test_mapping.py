@@ -10,11 +10,17 @@ import numpy as np
 import pytest
 
 from anomalynav.camera import intrinsics
-from anomalynav.data.artifacts import ModelRecord, load_map, save_map
+from anomalynav.data.artifacts import ModelRecord, load_map
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
+from anomalynav.data.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
 from anomalynav.errors import InputError
-from anomalynav.pipeline.mapping import FusionParams, MapSettings, ScoreRamp, fuse_observations
-from anomalynav.ros.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
+from anomalynav.pipeline.mapping import (
+    FusionParams,
+    MapSettings,
+    ScoreRamp,
+    fuse_observations,
+    save_map,
+)
 from anomalynav.viz.maps import map_figure
 
 K = intrinsics(50.0, 50.0, 31.5, 23.5)

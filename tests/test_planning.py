@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from anomalynav.data.artifacts import read_path_csv, save_plan
+from anomalynav.data.artifacts import read_path_csv
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.sortie import Sortie
 from anomalynav.errors import InputError
@@ -18,6 +18,7 @@ from anomalynav.pipeline.planning import (
     cost_grid,
     hazard_cells_crossed,
     plan,
+    save_plan,
     truth_shortest_path,
 )
 
@@ -256,7 +257,7 @@ def cli_error(argv: list[str], capsys: pytest.CaptureFixture[str]) -> str:
 @pytest.mark.filterwarnings("error")  # a RuntimeWarning would be a second stderr line
 def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixture[str],
                                     extra: list[str], message: str) -> None:
-    from anomalynav.data.artifacts import save_map
+    from anomalynav.pipeline.mapping import save_map
 
     m = save_map(corridor_map(), tmp_path / "map")
     argv = ["plan", str(m), "--start", "2,2", "--goal", "8,2", "--out", str(tmp_path / "p"),
@@ -268,7 +269,7 @@ def test_plan_command_names_the_map(tmp_path: Path, capsys: pytest.CaptureFixtur
 
 def test_plan_command_no_path_names_the_map(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    from anomalynav.data.artifacts import save_map
+    from anomalynav.pipeline.mapping import save_map
 
     closed = corridor_map()
     closed.prob[:, 48:52] = 0.05

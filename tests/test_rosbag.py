@@ -746,7 +746,7 @@ def test_export_cli_errors(source: Sortie, tmp_path: Path, capsys: pytest.Captur
         (["export", str(tmp_path / "junk"), "--to", str(tmp_path / "a"), "--format", "ros3"],
          "unknown --format"),
     ]
-    from anomalynav.data.artifacts import save_map
+    from anomalynav.pipeline.mapping import save_map
 
     infer = tmp_path / "infer"
     infer.mkdir()

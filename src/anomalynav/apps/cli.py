@@ -315,9 +315,9 @@ def map_(
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
-    from anomalynav.data.artifacts import check_map_out, read_score_maps, save_map
+    from anomalynav.data.artifacts import check_map_out, read_score_maps
     from anomalynav.pipeline.infer import score_maps
-    from anomalynav.pipeline.mapping import MapSettings, build_map
+    from anomalynav.pipeline.mapping import MapSettings, build_map, save_map
 
     if len(inputs) == 1 and (inputs[0] / "infer.json").is_file():
         source = read_score_maps(inputs[0])
@@ -353,8 +353,9 @@ def plan(
                        ] = 0.0,
 ) -> None:
     """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
-    from anomalynav.data.artifacts import load_map, save_plan
+    from anomalynav.data.artifacts import load_map
     from anomalynav.pipeline.planning import plan as plan_path
+    from anomalynav.pipeline.planning import save_plan
 
     tmap = load_map(map_dir)
     with naming(map_dir):  # options, start, goal, "no path": all about this map

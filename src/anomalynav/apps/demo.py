@@ -235,11 +235,15 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     (``anomalynav map`` files) and the first successful plan beside it.
     Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
     """
-    from anomalynav.data.artifacts import save_map, save_plan
     from anomalynav.data.sortie import read_sortie
     from anomalynav.pipeline.infer import infer_sortie
-    from anomalynav.pipeline.mapping import build_map
-    from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
+    from anomalynav.pipeline.mapping import build_map, save_map
+    from anomalynav.pipeline.planning import (
+        hazard_cells_crossed,
+        plan,
+        save_plan,
+        truth_shortest_path,
+    )
     from anomalynav.viz.maps import map_figure
 
     sortie = read_sortie(sortie_dir)

@@ -1,4 +1,9 @@
-"""The folders the stages hand on, one writer and one reader each: infer, map and plan.
+"""The folders the stages hand on: infer, map and plan; how each is read and checked.
+
+One writer and one reader per folder. The infer folder's writer is here (``InferWriter``);
+the map and plan folders also hold figures and nav2 maps, so their writers are their stages'
+(``anomalynav.pipeline.mapping.save_map``, ``anomalynav.pipeline.planning.save_plan``:
+the layers above this one draw the figures) and use the formats and checks defined here.
 
 infer folder (``anomalynav infer``; ``InferWriter`` / ``read_infer``)::
 
@@ -10,7 +15,7 @@ infer folder (``anomalynav infer``; ``InferWriter`` / ``read_infer``)::
                            map's probability ramp and range need), the overlay threshold,
                            geometry, per-frame shares, pixel metrics when labelled
 
-map folder (``save_map`` / ``load_map``)::
+map folder (``pipeline.mapping.save_map`` / ``load_map``)::
 
     map.png        for people: P(traversable) colour map (red = anomalous, green =
                    traversable), unknown grey, axes in metres
@@ -23,8 +28,8 @@ map folder (``save_map`` / ``load_map``)::
     nav2_cost.yaml ROS map_server / nav2 map, mode raw: cell value round(100 (1 - P))
     nav2_cost.pgm    (0 = surely traversable .. 100 = surely anomalous), 255 = unknown
 
-plan files (``save_plan`` / ``read_path_csv``): ``path.csv`` (header ``x,y``, world metres),
-``plan.json``, ``plan.png``.
+plan files (``pipeline.planning.save_plan`` / ``read_path_csv``): ``path.csv`` (header
+``x,y``, world metres), ``plan.json``, ``plan.png``.
 
 Every reader checks what it returns, once: a damaged, truncated or inconsistent file is an
 InputError naming it, so later stages can trust the artifact.
@@ -44,19 +49,17 @@ from typing import Any
 import cv2
 import numpy as np
 
-from anomalynav.atomic import atomic_dir, atomic_file, check_replaceable
+from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.grid import GridGeometry, PlannedPath, TraversabilityMap
-from anomalynav.data.sortie import Sortie, WorldTruth, read_sortie
+from anomalynav.data.sortie import Sortie, read_sortie
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json_object
-from anomalynav.ros.nav2 import OccupancyGrid, write_nav2_map
-from anomalynav.viz.maps import map_figure
 
-__all__ = ["INFER_FORMAT", "MAP_FORMAT", "MAX_CELLS", "PLAN_FORMAT", "InferFrame",
+__all__ = ["INFER_FORMAT", "MAP_FORMAT", "MAX_CELLS", "PLAN_FILES", "PLAN_FORMAT", "InferFrame",
            "InferOutput", "InferWriter", "ModelRecord", "ScoreMaps", "check_infer_out",
            "check_map_out", "check_plan_out", "folder_kind", "load_array", "load_map",
-           "read_infer", "read_path_csv", "read_score_maps", "recorded_sortie", "save_map",
-           "save_plan"]
+           "map_description", "path_csv", "plan_description", "read_infer", "read_path_csv",
+           "read_score_maps", "recorded_sortie"]
 
 INFER_FORMAT = "anomalynav.infer"
 INFER_VERSION = 1
@@ -310,50 +313,24 @@ def check_map_out(out: str | Path, sortie: str | Path | None = None) -> None:
     check_replaceable(out, "map.json", MAP_FORMAT, "a map folder", source=sortie)
 
 
-def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.5,
-             occupied_p: float = 0.5) -> Path:
-    """Write a map folder (module docstring); returns ``out_dir``.
-
-    Written atomically: the folder appears complete or not at all; an existing folder is
-    replaced only if it is an earlier map folder, and never the sortie of ``tmap.meta``.
-
-    Args:
-        tmap: the map.
-        out_dir: the folder.
-        free_p, occupied_p: P(traversable) thresholds of the trinary nav2 map: free if
-            P >= free_p, occupied (lethal) if P < occupied_p, unknown in between.
-    """
-    out = Path(out_dir)
-    sortie = tmap.meta.get("sortie")
-    check_map_out(out, sortie if isinstance(sortie, str) else None)
-    trinary = tmap.occupancy(free_p, occupied_p)
-    with atomic_dir(out) as tmp:
-        np.save(tmp / "prob.npy", np.ascontiguousarray(tmap.prob, dtype=np.float32),
-                allow_pickle=False)
-        np.save(tmp / "count.npy", np.ascontiguousarray(tmap.count, dtype=np.int32),
-                allow_pickle=False)
-        origin = [float(tmap.origin[0]), float(tmap.origin[1])]
-        write_nav2_map(tmp / "nav2.yaml", OccupancyGrid(trinary, tmap.grid), mode="trinary")
-        write_nav2_map(tmp / "nav2_cost.yaml", OccupancyGrid(tmap.cost_percent(), tmap.grid),
-                       mode="raw")
-        (tmp / "map.png").write_bytes(map_figure(tmap))
-        info = {"format": MAP_FORMAT, "version": MAP_VERSION,
-                "resolution": tmap.resolution, "origin": origin,
-                "shape": list(tmap.shape), "frame_id": tmap.frame_id,
-                "grid": "prob[j, i] covers x in [origin_x + i*res, origin_x + (i+1)*res), "
-                        "y in [origin_y + j*res, ...); row 0 = smallest y; origin = lower-left "
-                        "corner of cell (0, 0)",
-                "prob": "P(traversable), float32, NaN = unknown (never observed)",
-                "count": "frames that observed the cell, int32",
-                "nav2": {"trinary": {"yaml": "nav2.yaml", "free_p": free_p,
-                                     "occupied_p": occupied_p},
-                         "raw": {"yaml": "nav2_cost.yaml",
-                                 "value": "round(100 * (1 - P)), 255 unknown"}},
-                "known_cells": int(tmap.known.sum()), "meta": tmap.meta}
-        (tmp / "map.json").write_text(json.dumps(info, indent=1, allow_nan=False,
-                                                 default=_json_default) + "\n",
-                                      encoding="utf-8")
-    return out
+def map_description(tmap: TraversabilityMap, free_p: float, occupied_p: float) -> str:
+    """The text of a map folder's ``map.json``: geometry, conventions, the nav2 thresholds
+    (``free_p``, ``occupied_p``) and ``tmap.meta``."""
+    origin = [float(tmap.origin[0]), float(tmap.origin[1])]
+    info = {"format": MAP_FORMAT, "version": MAP_VERSION,
+            "resolution": tmap.resolution, "origin": origin,
+            "shape": list(tmap.shape), "frame_id": tmap.frame_id,
+            "grid": "prob[j, i] covers x in [origin_x + i*res, origin_x + (i+1)*res), "
+                    "y in [origin_y + j*res, ...); row 0 = smallest y; origin = lower-left "
+                    "corner of cell (0, 0)",
+            "prob": "P(traversable), float32, NaN = unknown (never observed)",
+            "count": "frames that observed the cell, int32",
+            "nav2": {"trinary": {"yaml": "nav2.yaml", "free_p": free_p,
+                                 "occupied_p": occupied_p},
+                     "raw": {"yaml": "nav2_cost.yaml",
+                             "value": "round(100 * (1 - P)), 255 unknown"}},
+            "known_cells": int(tmap.known.sum()), "meta": tmap.meta}
+    return json.dumps(info, indent=1, allow_nan=False, default=_json_default) + "\n"
 
 
 def _json_default(obj: Any) -> Any:
@@ -434,7 +411,7 @@ def load_map(out_dir: str | Path) -> TraversabilityMap:
 # plan files
 # --------------------------------------------------------------------------------------------
 
-#: The files ``save_plan`` writes; ``plan.json`` marks them as a plan's.
+#: The files ``pipeline.planning.save_plan`` writes; ``plan.json`` marks them as a plan's.
 PLAN_FILES = ("path.csv", "plan.json", "plan.png")
 
 
@@ -454,7 +431,7 @@ def check_plan_out(out: Path) -> None:
                          "refusing to replace them", out)
 
 
-def _path_csv(path: PlannedPath) -> str:
+def path_csv(path: PlannedPath) -> str:
     """``path.csv`` text: header ``x,y``, one waypoint per line, exact floats."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
@@ -464,28 +441,13 @@ def _path_csv(path: PlannedPath) -> str:
     return buf.getvalue()
 
 
-def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *,
-              hazard_truth: WorldTruth | None = None) -> Path:
-    """Write ``path.csv`` (header ``x,y``: world metres), ``plan.json`` and ``plan.png``.
-
-    Files are written atomically into ``out_dir`` (created if needed; other files there
-    are left alone, so a plan can sit beside its map), all three made before any is
-    written; plan files that are not an earlier plan's are refused. ``plan.png`` is
-    ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
-    Returns ``out_dir``.
-    """
-    out = Path(out_dir)
-    check_plan_out(out)
-    info = {"format": PLAN_FORMAT, "version": 1, "frame_id": tmap.frame_id,
+def plan_description(path: PlannedPath, frame_id: str) -> str:
+    """The text of ``plan.json``: format, the map's frame, length, cost and how it was
+    planned."""
+    info = {"format": PLAN_FORMAT, "version": 1, "frame_id": frame_id,
             "length_m": path.length, "cost": path.cost, "waypoints": len(path.xy),
             "params": path.params}
-    contents = {"path.csv": _path_csv(path).encode("utf-8"),
-                "plan.json": (json.dumps(info, indent=1, allow_nan=False) + "\n").encode(),
-                "plan.png": map_figure(tmap, hazard_truth=hazard_truth, path=path)}
-    for name in PLAN_FILES:
-        with atomic_file(out / name) as tmp:
-            tmp.write_bytes(contents[name])
-    return out
+    return json.dumps(info, indent=1, allow_nan=False) + "\n"
 
 
 def read_path_csv(csv_path: str | Path) -> np.ndarray:

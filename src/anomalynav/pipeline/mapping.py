@@ -8,8 +8,8 @@ square cell of side ``resolution``; the score becomes a probability of being tra
 (``ScoreRamp``, from the model's record: no network is run here); the pixels of one frame
 in one cell are averaged in log-odds, and the cell's log-odds are updated once per frame
 with a weight < 1 and clamped (``FusionParams``). Cells no frame saw stay unknown (NaN
-probability, count 0). The grid is a ``anomalynav.data.grid.TraversabilityMap``; its files
-are ``anomalynav.data.artifacts.save_map`` / ``load_map``.
+probability, count 0). The grid is a ``anomalynav.data.grid.TraversabilityMap``; its folder
+is written by ``save_map`` and read by ``anomalynav.data.artifacts.load_map``.
 """
 
 from __future__ import annotations
@@ -23,14 +23,24 @@ from typing import Any
 
 import numpy as np
 
+from anomalynav.atomic import atomic_dir
 from anomalynav.camera import ray_axes
-from anomalynav.data.artifacts import MAX_CELLS, ModelRecord, ScoreMaps, read_score_maps
+from anomalynav.data.artifacts import (
+    MAX_CELLS,
+    ModelRecord,
+    ScoreMaps,
+    check_map_out,
+    map_description,
+    read_score_maps,
+)
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
+from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
 from anomalynav.data.sortie import Frame
 from anomalynav.errors import InputError, naming
+from anomalynav.viz.maps import map_figure
 
 __all__ = ["FusionParams", "MapSettings", "ScoreRamp", "build_map", "fuse_observations",
-           "model_range"]
+           "model_range", "save_map"]
 
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
@@ -411,3 +421,39 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
                          "source": ramp.source,
                          "formula": "P = 1 / (1 + exp((score - threshold) / scale))"}
     return tmap
+
+
+# --------------------------------------------------------------------------------------------
+# The map folder
+# --------------------------------------------------------------------------------------------
+
+def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.5,
+             occupied_p: float = 0.5) -> Path:
+    """Write a map folder (``anomalynav.data.artifacts``: arrays, map.json, nav2 maps, a
+    figure; read back by ``load_map``); returns ``out_dir``.
+
+    Written atomically: the folder appears complete or not at all; an existing folder is
+    replaced only if it is an earlier map folder, and never the sortie of ``tmap.meta``.
+
+    Args:
+        tmap: the map.
+        out_dir: the folder.
+        free_p, occupied_p: P(traversable) thresholds of the trinary nav2 map: free if
+            P >= free_p, occupied (lethal) if P < occupied_p, unknown in between.
+    """
+    out = Path(out_dir)
+    sortie = tmap.meta.get("sortie")
+    check_map_out(out, sortie if isinstance(sortie, str) else None)
+    trinary = tmap.occupancy(free_p, occupied_p)
+    with atomic_dir(out) as tmp:
+        np.save(tmp / "prob.npy", np.ascontiguousarray(tmap.prob, dtype=np.float32),
+                allow_pickle=False)
+        np.save(tmp / "count.npy", np.ascontiguousarray(tmap.count, dtype=np.int32),
+                allow_pickle=False)
+        write_nav2_map(tmp / "nav2.yaml", OccupancyGrid(trinary, tmap.grid), mode="trinary")
+        write_nav2_map(tmp / "nav2_cost.yaml", OccupancyGrid(tmap.cost_percent(), tmap.grid),
+                       mode="raw")
+        (tmp / "map.png").write_bytes(map_figure(tmap))
+        (tmp / "map.json").write_text(map_description(tmap, free_p, occupied_p),
+                                      encoding="utf-8")
+    return out

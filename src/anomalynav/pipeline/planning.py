@@ -9,25 +9,29 @@ as P = ``unknown_p``), and, with ``inflate_m`` > 0, every cell within that dista
 impassable *anomalous* cell (a margin for the robot's body). ``MCP_Geometric`` with
 ``sampling=(res, res)`` moves 8-connected between cell centres, diagonals weighted sqrt(2),
 half of each step's length in each of the two cells, so cumulative costs are in metres x
-cost units. A path is a ``anomalynav.data.grid.PlannedPath``; its files are
-``anomalynav.data.artifacts.save_plan`` / ``read_path_csv``.
+cost units. A path is a ``anomalynav.data.grid.PlannedPath``; ``save_plan`` writes its files,
+``anomalynav.data.artifacts.read_path_csv`` reads the path back.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 from scipy import ndimage
 
+from anomalynav.atomic import atomic_file
+from anomalynav.data.artifacts import PLAN_FILES, check_plan_out, path_csv, plan_description
 from anomalynav.data.grid import PlannedPath, TraversabilityMap
 from anomalynav.data.sortie import WorldTruth
 from anomalynav.errors import InputError
+from anomalynav.viz.maps import map_figure
 
 __all__ = ["check_inflation", "cost_grid", "hazard_cells_crossed", "inflate", "plan",
-           "truth_shortest_path"]
+           "save_plan", "truth_shortest_path"]
 
 
 def _polyline_length(xy: np.ndarray) -> float:
@@ -202,3 +206,28 @@ def hazard_cells_crossed(xy: np.ndarray, truth: WorldTruth, step: float | None =
     j, i = truth.index(samples)
     bad = truth.hazard[j, i] != 0
     return len(set(zip(j[bad].tolist(), i[bad].tolist(), strict=True)))
+
+
+# --------------------------------------------------------------------------------------------
+# Plan files
+# --------------------------------------------------------------------------------------------
+
+def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *,
+              hazard_truth: WorldTruth | None = None) -> Path:
+    """Write ``path.csv`` (header ``x,y``: world metres), ``plan.json`` and ``plan.png``.
+
+    Files are written atomically into ``out_dir`` (created if needed; other files there
+    are left alone, so a plan can sit beside its map), all three made before any is
+    written; plan files that are not an earlier plan's are refused. ``plan.png`` is
+    ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
+    Read back with ``anomalynav.data.artifacts.read_path_csv``. Returns ``out_dir``.
+    """
+    out = Path(out_dir)
+    check_plan_out(out)
+    contents = {"path.csv": path_csv(path).encode("utf-8"),
+                "plan.json": plan_description(path, tmap.frame_id).encode(),
+                "plan.png": map_figure(tmap, hazard_truth=hazard_truth, path=path)}
+    for name in PLAN_FILES:
+        with atomic_file(out / name) as tmp:
+            tmp.write_bytes(contents[name])
+    return out

@@ -1,4 +1,7 @@
-"""ROS map_server / nav2 occupancy maps: an image plus a YAML file, read and written.
+"""ROS map_server / nav2 occupancy map files: an image plus a YAML file, read and written.
+
+A file format of the grid type (no ROS installation or message involved), so it sits with
+the other formats in ``anomalynav.data``; the map stage writes these files into its folder.
 
 The semantics follow nav2's ``nav2_map_server/src/map_io.cpp`` (and ROS 1 map_server,
 which agrees for everything written here):
