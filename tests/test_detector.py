@@ -127,6 +127,25 @@ def test_saved_model_scores_a_frame_identically_in_a_fresh_process(
     assert not np.array_equal(default, expected, equal_nan=True)
 
 
+def test_training_data_brings_its_extract_window(flat: dict, tmp_path: Path) -> None:
+    """load_anna reads the window of an extract's summary.json; fit records it."""
+    from anomalynav.data.anna import EXTRACT_FORMAT, load_anna, write_anna
+
+    patches = flat["D"][0].subset(slice(0, 12))
+    for name, window in (("a", 11), ("b", 21), ("plain", None)):
+        write_anna(tmp_path / name / "pos", patches)
+        if window is not None:
+            (tmp_path / name / "summary.json").write_text(json.dumps(
+                {"format": EXTRACT_FORMAT, "options": {"window": window}}))
+    loaded = load_anna(tmp_path, ["a/pos"], modalities="D", progress=False)
+    assert loaded.normals_window == 11
+    assert load_anna(tmp_path, ["plain/pos"], progress=False).normals_window == 15
+    with pytest.raises(InputError, match="different normals windows"):
+        load_anna(tmp_path, ["a/pos", "b/pos"], progress=False)
+    det = Detector("svdd-hard", "D", epochs=1).fit(loaded, progress=False)
+    assert det.preprocessing_.normals_window == 11
+
+
 def test_nvp_fixed_on_gn_separates_steps_and_walls_from_ground() -> None:
     train, pos, neg = make_split(300, 100, seed=0, modalities="G+N")
     det = Detector("nvp-fixed", "G+N", ae_epochs=5, epochs=20).fit(train, progress=False)

@@ -35,9 +35,10 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir
-from anomalynav.data.modalities import MAX_RANGE_M, ModalitySet, invalid_raw
+from anomalynav.data.modalities import DEFAULT_WINDOW, MAX_RANGE_M, ModalitySet, invalid_raw
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json
 from anomalynav.pngfile import read_png
 
 __all__ = ["FLOAT_SUFFIXES", "REQUIRED_SUFFIXES", "RGB_SUFFIX", "load_anna", "write_anna"]
@@ -49,6 +50,8 @@ DEPTH_SUFFIX = "_depth.png"
 POINTS_SUFFIXES = ("_depth_3d_x.png", "_depth_3d_y.png", "_depth_3d_z.png")
 NORMALS_SUFFIXES = ("_normals_x.png", "_normals_y.png", "_normals_z.png")
 IR_SUFFIX = "_ir.png"
+#: ``format`` of the summary.json an extract output holds (``anomalynav.pipeline.extract``).
+EXTRACT_FORMAT = "anomalynav.extract"
 #: Float32-in-RGBA files, in the order they are read.
 FLOAT_SUFFIXES = (DEPTH_SUFFIX, *POINTS_SUFFIXES, *NORMALS_SUFFIXES)
 #: Every file a sample must have.
@@ -152,6 +155,36 @@ def _find_samples(root: Path, folders: Sequence[str | os.PathLike[str]]) -> list
     return result
 
 
+def recorded_normals_window(root: Path, folders: Sequence[str | os.PathLike[str]]) -> int:
+    """FALS window (px) the patches of ``folders`` were extracted with.
+
+    Read from the nearest extract summary.json (``options.window``) at or above each folder,
+    up to ``root``; ``DEFAULT_WINDOW`` where none is found. InputError if they differ.
+    """
+    top = root.resolve()
+    windows: dict[int, Path] = {}
+    for folder in folders:
+        path = (root / folder).resolve()
+        for parent in (path, *path.parents):
+            summary = parent / "summary.json"
+            if summary.is_file():
+                desc = read_json(summary, what="extract summary")
+                if isinstance(desc, dict) and desc.get("format") == EXTRACT_FORMAT:
+                    window = (desc.get("options") or {}).get("window", DEFAULT_WINDOW)
+                    if isinstance(window, bool) or not isinstance(window, int):
+                        raise InputError(f"options.window must be an integer, got {window!r}",
+                                         summary)
+                    windows.setdefault(window, summary)
+                    break
+            if parent == top or top not in parent.parents:
+                break
+    if len(windows) > 1:
+        raise InputError(f"the folders were extracted with different normals windows "
+                         f"({', '.join(map(str, sorted(windows)))} px); a model "
+                         f"trains on one", root)
+    return next(iter(windows), DEFAULT_WINDOW)
+
+
 def _run_chunks(n: int, work: Callable[[int, int], int], progress: bool, desc: str,
                 workers: int | None) -> int:
     """Run ``work(lo, hi)`` over [0, n) in chunks on threads; sum the results.
@@ -196,11 +229,11 @@ def load_anna(root: str | os.PathLike[str],
         progress: show a tqdm bar (only on a terminal).
         workers: reader threads (default: the thread pool's default); cv2 releases the GIL.
     Returns:
-        The raw patches. NaN and +-inf in the float files are set to 0 (= invalid); other
-        values are kept bit for bit, and those outside their physical range
-        (``anomalynav.data.modalities.invalid_raw``: depth 0..1000 m, points within 1000 m,
-        normals within 1), which ``PatchSet.x`` turns into 0 too, are counted in a warning
-        that names the first sample holding one.
+        The raw patches (``normals_window``: ``recorded_normals_window``). NaN and +-inf
+        in the float files are set to 0 (= invalid); other values are kept bit for bit,
+        and those outside their physical range (``anomalynav.data.modalities.invalid_raw``:
+        depth 0..1000 m, points within 1000 m, normals within 1), which ``PatchSet.x``
+        turns into 0 too, are counted in a warning that names the first sample holding one.
     Raises:
         InputError: naming the file or folder: missing folder, folder without samples, a
             sample missing one of its 8 files, an undecodable PNG, a PNG of the wrong kind
@@ -247,7 +280,7 @@ def load_anna(root: str | os.PathLike[str],
                     "(0)", min(first_bad), n_bad, MAX_RANGE_M, MAX_RANGE_M)
     names = tuple(Path(os.path.relpath(pre, root)).as_posix() for pre in prefixes)
     return PatchSet(rgb=rgb, depth=depth, points=points, normals=normals, names=names,
-                    modalities=mods)
+                    modalities=mods, normals_window=recorded_normals_window(root, folders))
 
 
 def _float_png(arr: np.ndarray) -> np.ndarray:

@@ -37,7 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir, check_replaceable
-from anomalynav.data.anna import write_anna
+from anomalynav.data.anna import EXTRACT_FORMAT, write_anna
 from anomalynav.data.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.data.sortie import (
@@ -66,7 +66,7 @@ __all__ = ["FORMAT_NAME", "CutPlan", "Cuts", "ExtractPlan", "ExtractSettings", "
            "PatchSample", "Selection", "cut_frame", "cut_patches", "cut_sortie", "extract_sortie",
            "extract_summary", "plan_extract", "select_samples", "write_extract"]
 
-FORMAT_NAME = "anomalynav.extract"
+FORMAT_NAME = EXTRACT_FORMAT
 FORMAT_VERSION = 1
 #: Class key of negatives whose frame has a label image but no hazard image.
 UNKNOWN_HAZARD = -1
