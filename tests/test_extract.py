@@ -159,7 +159,7 @@ def check_positives(sortie_path: Path, out: Path) -> tuple[int, int, int]:
 
 
 # --------------------------------------------------------------------------------------------
-# labels.py units
+# pipeline/footholds.py units
 # --------------------------------------------------------------------------------------------
 
 def test_visibility_rule() -> None:

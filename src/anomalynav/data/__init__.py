@@ -1,1 +1,1 @@
-"""On-disk formats: ANNA patch folders (and, later, sorties and ROS bags)."""
+"""Data and on-disk formats: patches (ANNA), sorties, modalities, grids, nav2 maps, stage folders."""

@@ -1,0 +1,1 @@
+"""Pipeline stages, one module each: footholds -> extract -> (train) -> infer -> mapping -> planning."""

@@ -1,0 +1,1 @@
+"""What people look at: figures and colours (figures, maps) and self-contained HTML pages (html)."""
