@@ -141,7 +141,7 @@ def _tree_hashes(root: Path, skip: Path | None = None) -> dict[str, str]:
 
 def build_world(root: Path) -> World:
     """Simulate, extract, train, infer, map, plan, write bags and a study (about 20 s)."""
-    from test_rosbag import Spec, write_bag, write_config
+    from bags import Spec, write_bag, write_config
 
     from anomalynav.data.sortie import read_sortie
 
