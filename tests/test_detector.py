@@ -352,6 +352,9 @@ def test_device_specs_are_checked_in_one_place(flat: dict) -> None:
             parse_device(bad)
     assert [parse_device(d) for d in ("auto", "cpu", "cuda", "cuda:1", "mps")] == [
         "auto", "cpu", "cuda", "cuda:1", "mps"]
+    missing = f"cuda:{torch.cuda.device_count()}"  # one past the last GPU (cuda:0 on CPU)
+    with pytest.raises(InputError, match="not available"):
+        Detector("svdd-hard", "D", epochs=1, device=missing).fit(flat["D"][0], progress=False)
 
 
 def test_scores_are_always_finite(saved: tuple) -> None:

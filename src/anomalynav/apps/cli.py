@@ -117,6 +117,9 @@ def evaluate(
     json_path: Annotated[Path | None, typer.Option(
         "--json", help="Write the metrics here (the ROC plot goes next to it).")] = None,
     roc: Annotated[Path | None, typer.Option(help="Write the ROC plot (PNG) here.")] = None,
+    device: Annotated[str | None, typer.Option(
+        help="Device to score on: auto, cpu, cuda, cuda:N or mps (default: the model's).")
+                      ] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
@@ -128,7 +131,7 @@ def evaluate(
 
     _existing_dir(run_dir, "run")
     _existing_dir(data_root, "data root")
-    det = Detector.load(run_dir)
+    det = Detector.load(run_dir, device=None if device is None else parse_device(device))
     for path in (json_path, roc):
         if path is not None and path.is_dir():
             raise InputError("is a folder; give the name of the file to write", path)
@@ -283,6 +286,9 @@ def infer(
     evaluate: Annotated[bool, typer.Option(
         help="Also compute per-pixel AUROC against the sortie's ground-truth labels.")
                         ] = False,
+    device: Annotated[str | None, typer.Option(
+        help="Device to score on: auto, cpu, cuda, cuda:N or mps (default: the model's).")
+                      ] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
@@ -291,7 +297,7 @@ def infer(
     from anomalynav.models.detector import Detector
     from anomalynav.pipeline.infer import infer_sortie
 
-    det = Detector.load(run_dir)
+    det = Detector.load(run_dir, device=None if device is None else parse_device(device))
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
         summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
                                progress=progress)
@@ -312,10 +318,14 @@ def map_(
     every: Annotated[int, typer.Option(help="Fuse every N-th frame.")] = 1,
     frame_id: Annotated[str | None, typer.Option(
         help="Map frame id (default: the sortie's odometry frame, else odom).")] = None,
+    device: Annotated[str | None, typer.Option(
+        help="With a run folder: device to score on (auto, cpu, cuda, cuda:N, mps; default: "
+             "the model's).")] = None,
     progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
     from anomalynav.data.artifacts import check_map_out, read_score_maps
+    from anomalynav.models.detector import Detector
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import MapSettings, build_map, save_map
 
@@ -334,7 +344,9 @@ def map_(
     with naming(sortie):  # --resolution, --every: what they make of this sortie
         settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id)
         if len(inputs) == 2:
-            source = score_maps(run_dir, sortie, every=every, progress=progress)
+            det = Detector.load(run_dir,
+                                device=None if device is None else parse_device(device))
+            source = score_maps(det, sortie, every=every, progress=progress)
         tmap = build_map(source, settings, progress=progress and len(inputs) == 1)
     typer.echo(f"map written to {save_map(tmap, out)}")
 

@@ -170,10 +170,12 @@ def recorded_normals_window(root: Path, folders: Sequence[str | os.PathLike[str]
             if summary.is_file():
                 desc = read_json(summary, what="extract summary")
                 if isinstance(desc, dict) and desc.get("format") == EXTRACT_FORMAT:
-                    window = (desc.get("options") or {}).get("window", DEFAULT_WINDOW)
+                    options = desc.get("options")
+                    window = (options.get("window", DEFAULT_WINDOW)
+                              if isinstance(options, dict) else None)
                     if isinstance(window, bool) or not isinstance(window, int):
-                        raise InputError(f"options.window must be an integer, got {window!r}",
-                                         summary)
+                        raise InputError(f"options.window must be an integer, got "
+                                         f"{str(window)[:40]!r}", summary)
                     windows.setdefault(window, summary)
                     break
             if parent == top or top not in parent.parents:

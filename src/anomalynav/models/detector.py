@@ -71,7 +71,14 @@ def _device(spec: str | torch.device) -> torch.device:
     text = parse_device(spec)
     if text == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    return torch.device(text)
+    device = torch.device(text)
+    if device.type == "cuda" and (not torch.cuda.is_available() or (
+            device.index is not None and device.index >= torch.cuda.device_count())):
+        raise InputError(f"device {text!r} is not available here ({torch.cuda.device_count()} "
+                         f"CUDA devices); use auto or cpu")
+    if device.type == "mps" and not torch.backends.mps.is_available():
+        raise InputError("device 'mps' is not available here; use auto or cpu")
+    return device
 
 
 @dataclass(frozen=True, eq=False)
