@@ -8,6 +8,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+from frames import random_model, wrap, write_sortie
 
 from anomalynav.camera import intrinsics
 from anomalynav.data.artifacts import ModelRecord, load_map
@@ -207,7 +208,6 @@ def test_map_figure_is_a_png() -> None:
 
 
 def test_build_map_from_a_sortie(tmp_path: Path) -> None:
-    from test_dense import random_model, wrap, write_sortie
 
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import build_map
@@ -398,7 +398,6 @@ def depth_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 def test_build_map_names_the_sortie(tmp_path: Path, depth_run: Path) -> None:
     """ "no pixel could be projected" and a bad --every name the sortie folder."""
-    from test_dense import write_sortie
 
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import build_map
@@ -429,8 +428,6 @@ def test_map_command_refuses_bad_options(tmp_path: Path, depth_run: Path,
                                          extra: list[str], expect: str, message: str) -> None:
     import shutil
 
-    from test_dense import write_sortie
-
     from anomalynav.apps.cli import main
 
     sortie = write_sortie(tmp_path / "sortie", n_frames=2)
@@ -449,7 +446,6 @@ def test_map_command_refuses_bad_options(tmp_path: Path, depth_run: Path,
 
 def test_export_refuses_bad_maps_and_places(tmp_path: Path,
                                             capsys: pytest.CaptureFixture[str]) -> None:
-    from test_dense import write_sortie
 
     from anomalynav.apps.cli import main
     from anomalynav.ros.export import export_folders
@@ -482,8 +478,6 @@ def test_map_from_an_infer_folder_runs_no_network(tmp_path: Path, depth_run: Pat
     the model (its folder deleted, scoring made to raise) and gives the map that scoring on
     the fly gives; the CLI's ``map INFER`` and ``map RUN SORTIE`` write identical arrays."""
     import shutil
-
-    from test_dense import write_sortie
 
     from anomalynav.apps.cli import main
     from anomalynav.models.detector import Detector
