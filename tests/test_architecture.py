@@ -198,6 +198,11 @@ def test_functions_are_small() -> None:
     assert oversized(PACKAGE_DIR) == []
 
 
+def test_public_api_names_resolve() -> None:
+    for name in anomalynav.__all__:
+        assert getattr(anomalynav, name) is not None, name
+
+
 # --- each rule catches what it is for ----------------------------------------------------
 
 def _write_package(root: Path, files: dict[str, str]) -> Path:

@@ -2,7 +2,7 @@
 
 Public API (imported lazily so that the CLI starts fast)::
 
-    from anomalynav import Detector, PatchSet, load_anna, ModalitySet
+    from anomalynav import Detector, PatchSet, load_anna, ModalitySet, read_sortie
 """
 
 from __future__ import annotations
@@ -18,6 +18,11 @@ _EXPORTS = {
     "load_anna": "anomalynav.data.anna",
     "write_anna": "anomalynav.data.anna",
     "ModalitySet": "anomalynav.data.modalities",
+    "Preprocessing": "anomalynav.data.modalities",
+    "Sortie": "anomalynav.data.sortie",
+    "read_sortie": "anomalynav.data.sortie",
+    "TraversabilityMap": "anomalynav.data.grid",
+    "METHODS": "anomalynav.models.methods",
     "InputError": "anomalynav.errors",
     "evaluate_scores": "anomalynav.metrics",
 }

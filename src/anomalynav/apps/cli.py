@@ -31,6 +31,11 @@ app.add_typer(study_app, name="study")
 
 PRESETS = ("fast", "paper")
 
+#: Options several commands share, written once.
+Progress = Annotated[bool, typer.Option(help="Show progress bars.")]
+ScoringDevice = Annotated[str | None, typer.Option(
+    help="Device to score on: auto, cpu, cuda, cuda:N or mps (default: the model's).")]
+
 
 def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
     """Validate an option against its allowed values with a one-line error."""
@@ -71,7 +76,7 @@ def train(
         help="Folder of traversable patches whose AUROC is logged (monitoring only).")] = None,
     monitor_neg: Annotated[str | None, typer.Option(
         help="Folder of untraversable patches for the monitored AUROC.")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
     from anomalynav.data.modalities import ModalitySet
@@ -117,10 +122,8 @@ def evaluate(
     json_path: Annotated[Path | None, typer.Option(
         "--json", help="Write the metrics here (the ROC plot goes next to it).")] = None,
     roc: Annotated[Path | None, typer.Option(help="Write the ROC plot (PNG) here.")] = None,
-    device: Annotated[str | None, typer.Option(
-        help="Device to score on: auto, cpu, cuda, cuda:N or mps (default: the model's).")
-                      ] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    device: ScoringDevice = None,
+    progress: Progress = True,
 ) -> None:
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
     from anomalynav.atomic import atomic_file
@@ -183,7 +186,7 @@ def simulate(
         help="WIDTHxHEIGHT (default: 640x480 base, 848x480 site).")] = None,
     pitch: Annotated[float | None, typer.Option(
         help="Camera downward pitch in degrees (default varies with the seed).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Simulate a sortie: RGB-D frames, poses, footholds and ground truth of a legged robot."""
     if frames < 1:
@@ -227,7 +230,7 @@ def extract(
                          ] = 3,
     window: Annotated[int, typer.Option(help="FALS normal window in pixels (odd).")] = 15,
     seed: Annotated[int, typer.Option(help="Random seed for the subsampling.")] = 0,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Cut foothold patches (positives) and, for test sorties, negatives into ANNA folders."""
     _existing_dir(sortie, "sortie")
@@ -252,7 +255,7 @@ def ingest(
     every: Annotated[int, typer.Option(help="Keep every N-th paired frame.")] = 1,
     max_frames: Annotated[int | None, typer.Option(help="Stop after this many frames.")
                           ] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Turn a robot's bag into a sortie: paired colour+depth, poses from TF, footholds."""
     if every < 1:
@@ -286,10 +289,8 @@ def infer(
     evaluate: Annotated[bool, typer.Option(
         help="Also compute per-pixel AUROC against the sortie's ground-truth labels.")
                         ] = False,
-    device: Annotated[str | None, typer.Option(
-        help="Device to score on: auto, cpu, cuda, cuda:N or mps (default: the model's).")
-                      ] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    device: ScoringDevice = None,
+    progress: Progress = True,
 ) -> None:
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
     _existing_dir(run_dir, "run")
@@ -321,7 +322,7 @@ def map_(
     device: Annotated[str | None, typer.Option(
         help="With a run folder: device to score on (auto, cpu, cuda, cuda:N, mps; default: "
              "the model's).")] = None,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
     from anomalynav.data.artifacts import check_map_out, read_score_maps
@@ -391,7 +392,7 @@ def export(
     camera_frame: Annotated[str | None, typer.Option(
         help="Frame id of the masks (default: the sortie's camera frame).")] = None,
     overlays: Annotated[bool, typer.Option(help="Also write the colour overlays.")] = True,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Results back to a bag: score masks and overlays (Image), the map (OccupancyGrid,
     GridMap), with the input log's frames and stamps, for RViz, Foxglove and nav2."""
@@ -412,7 +413,7 @@ def export(
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("demo-output"),
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
-    progress: Annotated[bool, typer.Option(help="Show progress bars.")] = True,
+    progress: Progress = True,
 ) -> None:
     """Simulate, extract, train three models, evaluate on five conditions, write a report."""
     from anomalynav.apps.demo import run_demo

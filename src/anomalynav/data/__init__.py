@@ -1,1 +1,1 @@
-"""Data and on-disk formats: patches (ANNA), sorties, modalities, grids, nav2 maps, stage folders."""
+"""Data and on-disk formats: ANNA patches, sorties, modalities, grids, nav2 maps, stage folders."""

@@ -1,1 +1,1 @@
-"""Pipeline stages, one module each: footholds -> extract -> (train) -> infer -> mapping -> planning."""
+"""Pipeline stages, one module each: footholds, extract, (train), infer, mapping, planning."""

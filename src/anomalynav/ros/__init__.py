@@ -1,1 +1,1 @@
-"""ROS logs without ROS: bags in (ingest) and results out (export); messages is the one converter."""
+"""ROS logs without ROS: bags in (ingest), results out (export); messages is the one converter."""
