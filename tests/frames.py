@@ -41,7 +41,8 @@ def random_model(head: str, channels: int = 7, seed: int = 0) -> AnomalyModel:
     return m
 
 
-def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 64) -> Path:
+def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 64,
+                 footholds: np.ndarray | None = None) -> Path:
     """A small sortie of a camera 0.6 m above level ground, pitched 25 deg down.
 
     Pixels above the horizon (and a hole) have no depth; the right third is labelled as a
@@ -69,4 +70,7 @@ def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 6
             rgb = rng.integers(60, 200, (height, width, 3), dtype=np.uint8)
             w.add_frame(float(i), rgb, depth.astype(np.float32), T, label=label,
                         hazard=hazard)
+        if footholds is not None:  # (M, 3) world points, touched down during the walk
+            w.set_footholds(np.linspace(0.0, n_frames - 1, len(footholds)),
+                            ["LF"] * len(footholds), footholds)
     return root

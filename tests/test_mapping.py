@@ -214,7 +214,8 @@ def test_build_map_from_a_sortie(tmp_path: Path) -> None:
 
     det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)
     sortie = write_sortie(tmp_path / "s", n_frames=2)
-    tmap = build_map(score_maps(det, sortie), MapSettings(resolution=0.2))
+    frames_only = MapSettings(resolution=0.2, experience=None)  # what the camera saw
+    tmap = build_map(score_maps(det, sortie), frames_only)
     assert tmap.known.any() and (~tmap.known).any()
     assert np.nanmin(tmap.prob) > 0.5       # everything below the (huge) threshold
     assert tmap.count.max() == 2            # the two frames overlap
@@ -224,12 +225,61 @@ def test_build_map_from_a_sortie(tmp_path: Path) -> None:
     assert tmap.meta["fusion"]["max_range_m"] == FusionParams().max_range_m
     # The default range is the one the model was trained at, when it records it.
     det.train_summary_ = {"centre_depth_m": {"q99": 1.5}}
-    near = build_map(score_maps(det, sortie), MapSettings(resolution=0.2))
+    near = build_map(score_maps(det, sortie), frames_only)
     assert near.meta["fusion"]["max_range_m"] == 1.5
     assert near.known.sum() < tmap.known.sum()
     # Camera at x = 0.5 (second frame), 0.6 m up: ground within 1.5 m of depth ends
     # before x = 0.5 + 1.5 / cos(25 deg) + a cell.
     assert near.grid.extent[1] <= 0.5 + 1.5 / np.cos(np.radians(25)) + 0.4
+
+
+def test_the_robots_own_walk_is_known_traversable(tmp_path: Path) -> None:
+    """Footholds and the ground under the camera's path are traversable whatever the frames
+    say, and the robot's start pose lies in the map (the camera never sees below itself)."""
+    from anomalynav.pipeline.experience import Experience
+    from anomalynav.pipeline.infer import score_maps
+    from anomalynav.pipeline.mapping import build_map
+
+    det = wrap(random_model("svdd"), "svdd-hard", threshold=-1e9)   # every pixel anomalous
+    feet = np.array([[0.35, 0.45, 0.0], [2.05, -0.45, 0.0]])
+    sortie = write_sortie(tmp_path / "s", n_frames=3, footholds=feet)
+    seen = build_map(score_maps(det, sortie), MapSettings(experience=None))
+    assert np.nanmax(seen.prob) < 0.5
+    assert not seen.grid.cell_of(np.array([[0.0, 0.0]]))[2][0]       # start: outside
+    tmap = build_map(score_maps(det, sortie), MapSettings())
+    walked = np.array([[0.0, 0.0], [0.5, 0.0], [0.75, 0.15], [1.0, -0.2],   # body
+                       [0.35, 0.45], [0.45, 0.45], [0.35, 0.55],            # foot 1
+                       [2.05, -0.45], [2.15, -0.45]])                       # foot 2
+    j, i, inside = tmap.grid.cell_of(walked)
+    assert inside.all()
+    clamp = 1.0 / (1.0 + np.exp(-FusionParams().clamp_max))
+    np.testing.assert_allclose(tmap.prob[j, i], clamp, rtol=1e-6)
+    assert (tmap.count[j, i] >= 1).all()
+    # Beyond the discs the frames' verdict stands: 0.6 m to the side, 0.3 m past a foot.
+    j, i, inside = tmap.grid.cell_of(np.array([[2.0, 0.6], [2.35, -0.45]]))
+    assert inside.all() and (tmap.prob[j, i] < 0.5).all()
+    assert tmap.meta["start_xy"] == [0.0, 0.0]
+    assert tmap.meta["experience"]["footholds"] == 2
+    # Wider discs cover more; the rule's radii are validated once.
+    wide = build_map(score_maps(det, sortie), MapSettings(experience=Experience(0.3, 0.5)))
+    assert (wide.prob > 0.5).sum() > (tmap.prob > 0.5).sum()
+    with pytest.raises(InputError, match="body_radius_m must be between 0 and 2 m"):
+        Experience(body_radius_m=-1.0)
+
+
+def test_plan_starts_at_the_robots_first_pose_by_default(tmp_path: Path) -> None:
+    from anomalynav.apps.cli import main
+
+    det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)    # everything traversable
+    sortie = write_sortie(tmp_path / "s", n_frames=3)
+    det.save(tmp_path / "run")
+    assert main(["map", str(tmp_path / "run"), str(sortie), "--out", str(tmp_path / "map"),
+                 "--no-progress"]) == 0
+    assert main(["plan", str(tmp_path / "map"), "--goal", "1.5,0", "--out",
+                 str(tmp_path / "plan")]) == 0
+    path = np.loadtxt(tmp_path / "plan" / "path.csv", delimiter=",", skiprows=1, ndmin=2)
+    assert np.hypot(*(path[0, :2] - [0.0, 0.0])) < 0.1
+    assert np.hypot(*(path[-1, :2] - [1.5, 0.0])) < 0.1
 
 
 def test_fit_records_what_the_map_needs(tmp_path: Path) -> None:

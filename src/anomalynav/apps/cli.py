@@ -355,7 +355,6 @@ def map_(
 @app.command()
 def plan(
     map_dir: Annotated[Path, typer.Argument(help="Map folder written by 'map'.")],
-    start: Annotated[str, typer.Option(help="Start X,Y in the map frame (metres).")],
     goal: Annotated[str, typer.Option(help="Goal X,Y in the map frame (metres).")],
     out: Annotated[Path, typer.Option("--out", help="Folder for path.csv and plan.png.")],
     allow_unknown: Annotated[bool, typer.Option(help="Let the path cross unknown cells.")
@@ -364,6 +363,9 @@ def plan(
         help="Cells whose traversable probability is below this are impassable.")] = 0.5,
     inflate: Annotated[float, typer.Option(help="Grow obstacles by this many metres.")
                        ] = 0.0,
+    start: Annotated[str | None, typer.Option(
+        help="Start X,Y in the map frame (metres); default: the robot's first pose, which "
+             "'map' records and marks traversable.")] = None,
 ) -> None:
     """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
     from anomalynav.data.artifacts import load_map
@@ -372,7 +374,10 @@ def plan(
 
     tmap = load_map(map_dir)
     with naming(map_dir):  # options, start, goal, "no path": all about this map
-        path = plan_path(tmap, _xy(start, "--start"), _xy(goal, "--goal"),
+        if start is None and "start_xy" not in tmap.meta:
+            raise InputError("this map records no robot start pose; give --start X,Y")
+        start_xy = _xy(start, "--start") if start is not None else tmap.meta["start_xy"]
+        path = plan_path(tmap, start_xy, _xy(goal, "--goal"),
                          allow_unknown=allow_unknown, max_anomaly=max_anomaly,
                          inflate_m=inflate)
     save_plan(path, tmap, out)

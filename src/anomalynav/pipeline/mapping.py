@@ -17,7 +17,7 @@ from __future__ import annotations
 import contextlib
 import math
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -37,6 +37,7 @@ from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
 from anomalynav.data.sortie import Frame
 from anomalynav.errors import InputError, naming
+from anomalynav.pipeline.experience import Experience, experience_cells, start_xy
 from anomalynav.viz.maps import map_figure
 
 __all__ = ["FusionParams", "MapSettings", "ScoreRamp", "build_map", "fuse_observations",
@@ -236,12 +237,39 @@ def _bounds_cells(bounds: Any, res: float, source: Path | None) -> tuple[np.ndar
     return lo, hi
 
 
+def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
+                 K: np.ndarray, res: float, params: FusionParams,
+                 window: tuple[np.ndarray, np.ndarray] | None, src: Path | None
+                 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
+    """Per frame, its cells and their mean log-odds (``_frame_means``), kept inside
+    ``window`` (first, last cell) if given; and the first and last cell seen (float, inf
+    if none)."""
+    per_frame: list[tuple[np.ndarray, np.ndarray]] = []
+    lo = np.array([np.inf, np.inf])
+    hi = np.array([-np.inf, -np.inf])
+    for depth, logit, T in observations:
+        xy, lg = _project(depth, logit, T, K, params)
+        f = _floor_cells(xy, res, src)
+        if window is not None:
+            inside = ((f >= window[0]) & (f <= window[1])).all(axis=1)
+            f, lg = f[inside], lg[inside]
+        if len(f) == 0:
+            continue
+        cells, mean = _frame_means(_int_cells(f, res, src), lg, params)
+        per_frame.append((cells, mean))
+        if len(cells):
+            lo = np.minimum(lo, cells.min(axis=0))
+            hi = np.maximum(hi, cells.max(axis=0))
+            _check_cells(lo, hi, res, src)
+    return per_frame, lo, hi
+
+
 def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
                       K: np.ndarray, *, resolution: float = 0.1,
                       params: FusionParams = FusionParams(),
                       bounds: tuple[float, float, float, float] | None = None,
-                      frame_id: str = "odom", meta: dict[str, Any] | None = None,
-                      source: str | Path | None = None) -> TraversabilityMap:
+                      source: str | Path | None = None,
+                      walked: np.ndarray | None = None) -> TraversabilityMap:
     """Fuse per-pixel log-odds of traversability of many frames into a grid.
 
     Args:
@@ -252,11 +280,14 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
         resolution: cell side in metres.
         params: fusion parameters (see ``FusionParams``).
         bounds: (xmin, ymin, xmax, ymax) of the map in metres; default: the extent of all
-            projected pixels. Cell edges lie on multiples of ``resolution`` either way.
-        frame_id, meta: stored in the map.
+            projected pixels (and walked cells). Cell edges lie on multiples of
+            ``resolution`` either way.
         source: the input (sortie folder) that errors name.
+        walked: (M, 2) int64 cells (column, row; floor(xy / resolution)) the robot walked on
+            (``pipeline.experience``): inside the map (unless ``bounds`` cut them), set to
+            the traversable clamp after fusion and counted as one more observation.
     Returns:
-        The fused map.
+        The fused map (frame id "odom"; ``meta`` records the fusion).
     Raises:
         InputError: bad resolution or bounds, no pixel projected, non-finite world points,
             or a grid of more than ``MAX_CELLS`` cells.
@@ -267,30 +298,18 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
         raise InputError(f"resolution must be a positive number of metres, got {resolution!r}",
                          src)
     res = float(resolution)
-    per_frame: list[tuple[np.ndarray, np.ndarray]] = []
-    lo = np.array([np.inf, np.inf])
-    hi = np.array([-np.inf, -np.inf])
-    if bounds is not None:
-        cmin, cmax = _bounds_cells(bounds, res, src)
-    for depth, logit, T in observations:
-        xy, lg = _project(depth, logit, T, K, params)
-        f = _floor_cells(xy, res, src)
-        if bounds is not None:
-            inside = ((f >= cmin) & (f <= cmax)).all(axis=1)
-            f, lg = f[inside], lg[inside]
-        if len(f) == 0:
-            continue
-        cells, mean = _frame_means(_int_cells(f, res, src), lg, params)
-        per_frame.append((cells, mean))
-        if len(cells):
-            lo = np.minimum(lo, cells.min(axis=0))
-            hi = np.maximum(hi, cells.max(axis=0))
-            _check_cells(lo, hi, res, src)
-    if bounds is not None:
-        lo, hi = cmin.astype(np.float64), cmax.astype(np.float64)
-    if not np.isfinite(lo).all():
+    window = None if bounds is None else _bounds_cells(bounds, res, src)
+    per_frame, lo, hi = _frame_cells(observations, K, res, params, window, src)
+    if window is None and not np.isfinite(lo).all():
         raise InputError("no pixel could be projected into the map (no depth in range, or "
                          "no finite scores)", src)
+    walked = np.zeros((0, 2), np.int64) if walked is None else walked
+    if window is not None:
+        walked = walked[((walked >= window[0]) & (walked <= window[1])).all(axis=1)]
+        lo, hi = window[0].astype(np.float64), window[1].astype(np.float64)
+    elif len(walked):
+        lo, hi = np.minimum(lo, walked.min(axis=0)), np.maximum(hi, walked.max(axis=0))
+        _check_cells(lo, hi, res, src)
     lo_i, hi_i = lo.astype(np.int64), hi.astype(np.int64)
     w, h = (hi_i - lo_i + 1).tolist()
     L = np.zeros((h, w), dtype=np.float64)
@@ -300,14 +319,17 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
         L[c[:, 1], c[:, 0]] = np.clip(L[c[:, 1], c[:, 0]] + params.weight * mean,
                                       params.clamp_min, params.clamp_max)
         count[c[:, 1], c[:, 0]] += 1
+    c = walked - lo_i
+    L[c[:, 1], c[:, 0]] = params.clamp_max
+    count[c[:, 1], c[:, 0]] += 1
     prob = (1.0 / (1.0 + np.exp(-L))).astype(np.float32)
     prob[count == 0] = np.nan
     info = {"fusion": {"method": "log-odds, one weighted update per frame per cell, clamped",
                        **{k: getattr(params, k) for k in params.__dataclass_fields__}},
-            "n_frames_fused": len(per_frame), **(meta or {})}
+            "n_frames_fused": len(per_frame)}
     origin = lo_i.astype(np.float64) * res
     grid = GridGeometry((float(origin[0]), float(origin[1])), res, (h, w))
-    return TraversabilityMap(prob=prob, count=count, grid=grid, frame_id=frame_id, meta=info)
+    return TraversabilityMap(prob=prob, count=count, grid=grid, meta=info)
 
 
 @dataclass(frozen=True)
@@ -324,6 +346,8 @@ class MapSettings:
         bounds: (xmin, ymin, xmax, ymax) in metres; default: what the frames saw.
         frame_id: the world frame's name (written to map.json and used by nav2 users);
             default the sortie's odometry frame (ingested logs record it), else "odom".
+        experience: the robot's own footholds and swept path as known traversable cells
+            (``pipeline.experience.Experience``); None leaves the map to the frames alone.
     """
 
     resolution: float = 0.1
@@ -333,6 +357,7 @@ class MapSettings:
     params: FusionParams | None = None
     bounds: tuple[float, float, float, float] | None = None
     frame_id: str | None = None
+    experience: Experience | None = field(default_factory=Experience)
 
     def __post_init__(self) -> None:
         if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution)
@@ -412,10 +437,21 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
     meta: dict[str, Any] = {
         "model": {"method": model.method, "modalities": model.modalities, "run": model.run},
         "sortie": str(sortie.root), "every": settings.every,
-        "max_range_source": range_source}
+        "max_range_source": range_source, "start_xy": list(start_xy(sortie))}
+    walked = None
+    if settings.experience is not None:
+        walked = experience_cells(sortie, float(settings.resolution), settings.experience,
+                                  MAX_CELLS)
+        meta["experience"] = {
+            "foot_radius_m": settings.experience.foot_radius_m,
+            "body_radius_m": settings.experience.body_radius_m,
+            "cells": len(walked), "footholds": len(sortie.footholds),
+            "rule": "cells within foot_radius_m of a foothold or body_radius_m of the camera's "
+                    "swept ground track: traversable clamp, one more observation"}
     tmap = fuse_observations(observations(), sortie.K, resolution=settings.resolution,
-                             params=params, bounds=settings.bounds, frame_id=frame_id,
-                             meta=meta, source=sortie.root)
+                             params=params, bounds=settings.bounds, source=sortie.root,
+                             walked=walked)
+    tmap = replace(tmap, frame_id=frame_id, meta={**tmap.meta, **meta})
     ramp = ramps[0]
     tmap.meta["ramp"] = {"threshold": ramp.threshold, "scale": ramp.scale,
                          "source": ramp.source,
