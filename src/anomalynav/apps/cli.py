@@ -11,7 +11,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -19,6 +19,9 @@ from anomalynav.apps.study_cli import study_app
 from anomalynav.atomic import check_apart
 from anomalynav.errors import InputError, Terminated, naming
 from anomalynav.models.methods import METHODS, method_spec, parse_device
+
+if TYPE_CHECKING:
+    from anomalynav.models.detector import Detector
 
 app = typer.Typer(
     add_completion=False,
@@ -42,6 +45,13 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
     if value not in allowed:
         raise InputError(f"unknown {what} {value!r}; choose from {', '.join(allowed)}")
     return value
+
+
+def _load_detector(run_dir: Path, device: str | None) -> Detector:
+    """The run's Detector on ``--device`` (default: the device it records)."""
+    from anomalynav.models.detector import Detector
+
+    return Detector.load(run_dir, device=None if device is None else parse_device(device))
 
 
 def _existing_dir(path: Path, what: str) -> Path:
@@ -129,12 +139,11 @@ def evaluate(
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
     from anomalynav.metrics import evaluate_scores
-    from anomalynav.models.detector import Detector
     from anomalynav.viz.figures import EVALUATE_ROC, roc_figure
 
     _existing_dir(run_dir, "run")
     _existing_dir(data_root, "data root")
-    det = Detector.load(run_dir, device=None if device is None else parse_device(device))
+    det = _load_detector(run_dir, device)
     for path in (json_path, roc):
         if path is not None and path.is_dir():
             raise InputError("is a folder; give the name of the file to write", path)
@@ -295,10 +304,9 @@ def infer(
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
     _existing_dir(run_dir, "run")
     _existing_dir(sortie, "sortie")
-    from anomalynav.models.detector import Detector
     from anomalynav.pipeline.infer import infer_sortie
 
-    det = Detector.load(run_dir, device=None if device is None else parse_device(device))
+    det = _load_detector(run_dir, device)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
         summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
                                progress=progress)
@@ -326,7 +334,6 @@ def map_(
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
     from anomalynav.data.artifacts import check_map_out, read_score_maps
-    from anomalynav.models.detector import Detector
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import MapSettings, build_map, save_map
 
@@ -345,8 +352,7 @@ def map_(
     with naming(sortie):  # --resolution, --every: what they make of this sortie
         settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id)
         if len(inputs) == 2:
-            det = Detector.load(run_dir,
-                                device=None if device is None else parse_device(device))
+            det = _load_detector(run_dir, device)
             source = score_maps(det, sortie, every=every, progress=progress)
         tmap = build_map(source, settings, progress=progress and len(inputs) == 1)
     typer.echo(f"map written to {save_map(tmap, out)}")
