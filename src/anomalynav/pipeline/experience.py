@@ -11,13 +11,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
 from anomalynav.data.sortie import Sortie
 from anomalynav.errors import InputError
 
-__all__ = ["Experience", "experience_cells", "start_xy"]
+__all__ = ["Experience", "experience_cells", "start_xy", "walked_cells"]
 
 #: Points of the swept path handled at once (bounds the memory of the disc offsets).
 _CHUNK = 4096
@@ -87,6 +88,18 @@ def experience_cells(sortie: Sortie, res: float, experience: Experience,
     """
     feet = np.asarray(sortie.footholds.xyz, dtype=np.float64).reshape(-1, 3)[:, :2]
     path = np.asarray(sortie.poses[:, :2, 3], dtype=np.float64)
+    return walked_cells(feet, path, res, experience, max_cells, sortie.root)
+
+
+def walked_cells(feet: np.ndarray, path: np.ndarray, res: float, experience: Experience,
+                 max_cells: int, source: Path | None = None) -> np.ndarray:
+    """(M, 2) int64 cells within ``experience``'s radii of (F, 2) foothold xy and of the
+    (N, 2) polyline ``path`` (the ground below the camera), world metres.
+
+    Raises:
+        InputError: the points span more than ``max_cells`` cells (a bad pose?); it names
+            ``source``.
+    """
     reach = max(experience.foot_radius_m, experience.body_radius_m) + res
     points = np.concatenate([feet, path])
     with np.errstate(over="ignore", invalid="ignore"):
@@ -95,14 +108,13 @@ def experience_cells(sortie: Sortie, res: float, experience: Experience,
         n = float(np.prod(last - first + 1))
     if not n <= max_cells:  # NaN and inf too
         raise InputError(f"at {res:g} m per cell the robot's walk spans {n:.3g} cells, more "
-                         f"than the {max_cells:,} allowed: use a coarser resolution",
-                         sortie.root)
+                         f"than the {max_cells:,} allowed: use a coarser resolution", source)
     lo, hi = first.astype(np.int64), last.astype(np.int64)
     w, h = (hi - lo + 1).tolist()
     length = float(np.hypot(*np.diff(path, axis=0).T).sum()) if len(path) > 1 else 0.0
     if length / (res / 2) > MAX_PATH_POINTS:
         raise InputError(f"the camera's path is {length / 1000:.3g} km long; at {res:g} m "
-                         "cells that is too long to sweep (a bad pose?)", sortie.root)
+                         "cells that is too long to sweep (a bad pose?)", source)
     mask = np.zeros((h, w), dtype=bool)
     _mark_discs(mask, lo, feet, experience.foot_radius_m, res)
     _mark_discs(mask, lo, swept_path(path, res / 2), experience.body_radius_m, res)

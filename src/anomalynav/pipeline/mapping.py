@@ -40,8 +40,8 @@ from anomalynav.errors import InputError, naming
 from anomalynav.pipeline.experience import Experience, experience_cells, start_xy
 from anomalynav.viz.maps import map_figure
 
-__all__ = ["FusionParams", "MapSettings", "ScoreRamp", "build_map", "fuse_observations",
-           "model_range", "save_map"]
+__all__ = ["FusionGrid", "FusionParams", "MapSettings", "ScoreRamp", "build_map",
+           "fuse_observations", "model_range", "save_map"]
 
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
@@ -305,31 +305,83 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
                          "no finite scores)", src)
     walked = np.zeros((0, 2), np.int64) if walked is None else walked
     if window is not None:
-        walked = walked[((walked >= window[0]) & (walked <= window[1])).all(axis=1)]
         lo, hi = window[0].astype(np.float64), window[1].astype(np.float64)
     elif len(walked):
         lo, hi = np.minimum(lo, walked.min(axis=0)), np.maximum(hi, walked.max(axis=0))
         _check_cells(lo, hi, res, src)
     lo_i, hi_i = lo.astype(np.int64), hi.astype(np.int64)
     w, h = (hi_i - lo_i + 1).tolist()
-    L = np.zeros((h, w), dtype=np.float64)
-    count = np.zeros((h, w), dtype=np.int32)
-    for cells, mean in per_frame:
-        c = cells - lo_i
-        L[c[:, 1], c[:, 0]] = np.clip(L[c[:, 1], c[:, 0]] + params.weight * mean,
-                                      params.clamp_min, params.clamp_max)
-        count[c[:, 1], c[:, 0]] += 1
-    c = walked - lo_i
-    L[c[:, 1], c[:, 0]] = params.clamp_max
-    count[c[:, 1], c[:, 0]] += 1
-    prob = (1.0 / (1.0 + np.exp(-L))).astype(np.float32)
-    prob[count == 0] = np.nan
-    info = {"fusion": {"method": "log-odds, one weighted update per frame per cell, clamped",
-                       **{k: getattr(params, k) for k in params.__dataclass_fields__}},
-            "n_frames_fused": len(per_frame)}
     origin = lo_i.astype(np.float64) * res
-    grid = GridGeometry((float(origin[0]), float(origin[1])), res, (h, w))
-    return TraversabilityMap(prob=prob, count=count, grid=grid, meta=info)
+    fusion = FusionGrid(GridGeometry((float(origin[0]), float(origin[1])), res, (h, w)), K,
+                        params)
+    for cells, mean in per_frame:
+        fusion.add_cell_means(cells, mean)
+    fusion.add_walked(walked)
+    return fusion.to_map()
+
+
+class FusionGrid:
+    """Log-odds fusion into a fixed grid, one frame at a time (``fuse_observations`` and the
+    closed loop of ``anomalynav navigate``, which updates its map as it walks).
+
+    Cells are addressed absolutely: (column, row) = floor(world xy / resolution); the
+    grid's origin must lie on a multiple of its resolution. Observations outside the grid
+    are dropped.
+    """
+
+    def __init__(self, grid: GridGeometry, K: np.ndarray,
+                 params: FusionParams = FusionParams()) -> None:
+        self.grid, self.K, self.params = grid, np.asarray(K, dtype=np.float64), params
+        self.first_cell = np.rint(np.asarray(grid.origin) / grid.resolution).astype(np.int64)
+        self.L = np.zeros(grid.shape, dtype=np.float64)
+        self.count = np.zeros(grid.shape, dtype=np.int32)
+        self.walked = np.zeros(grid.shape, dtype=bool)
+        self.n_frames = 0
+
+    def _inside(self, cells: np.ndarray) -> np.ndarray:
+        c = cells - self.first_cell
+        h, w = self.grid.shape
+        return (c[:, 0] >= 0) & (c[:, 0] < w) & (c[:, 1] >= 0) & (c[:, 1] < h)
+
+    def add_frame(self, depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray,
+                  source: Path | None = None) -> None:
+        """Fuse one frame: (H, W) z-depth (m), (H, W) log-odds (NaN unknown), (4, 4) pose."""
+        xy, lg = _project(depth, logit, T_world_camera, self.K, self.params)
+        f = _floor_cells(xy, self.grid.resolution, source)
+        last = self.first_cell + np.asarray(self.grid.shape[::-1]) - 1
+        inside = ((f >= self.first_cell) & (f <= last)).all(axis=1)
+        if inside.any():
+            self.add_cell_means(*_frame_means(f[inside].astype(np.int64), lg[inside],
+                                              self.params))
+
+    def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
+        """One frame's update: (M, 2) int64 cells inside the grid, (M,) mean log-odds."""
+        p = self.params
+        c = cells - self.first_cell
+        j, i = c[:, 1], c[:, 0]
+        self.L[j, i] = np.clip(self.L[j, i] + p.weight * mean, p.clamp_min, p.clamp_max)
+        self.count[j, i] += 1
+        self.n_frames += 1
+
+    def add_walked(self, cells: np.ndarray) -> None:
+        """Mark (M, 2) int64 cells the robot walked on (those inside the grid)."""
+        c = cells[self._inside(cells)] - self.first_cell
+        self.walked[c[:, 1], c[:, 0]] = True
+
+    def to_map(self) -> TraversabilityMap:
+        """The fused map: walked cells at the traversable clamp with one more observation;
+        cells never observed are unknown (NaN, count 0)."""
+        L = np.where(self.walked, self.params.clamp_max, self.L)
+        count = self.count + self.walked
+        prob = (1.0 / (1.0 + np.exp(-L))).astype(np.float32)
+        prob[count == 0] = np.nan
+        info = {"fusion": {"method": "log-odds, one weighted update per frame per cell, "
+                                     "clamped",
+                           **{k: getattr(self.params, k)
+                              for k in self.params.__dataclass_fields__}},
+                "n_frames_fused": self.n_frames}
+        return TraversabilityMap(prob=prob, count=count.astype(np.int32), grid=self.grid,
+                                 meta=info)
 
 
 @dataclass(frozen=True)
