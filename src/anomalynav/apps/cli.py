@@ -22,6 +22,7 @@ from anomalynav.models.methods import METHODS, method_spec, parse_device
 
 if TYPE_CHECKING:
     from anomalynav.models.detector import Detector
+    from anomalynav.pipeline.planning import CostModel
 
 app = typer.Typer(
     add_completion=False,
@@ -358,34 +359,73 @@ def map_(
     typer.echo(f"map written to {save_map(tmap, out)}")
 
 
+#: ``--allow-unknown`` is this ``--unknown-cost``: unknown ground costs 3x sure ground, so a
+#: path crosses it rather than detour more than three times as far over sure ground.
+ALLOW_UNKNOWN_COST = 3.0
+
+
+def _cost_model(lethal_p: float | None, free_p: float | None, k: float,
+                unknown_cost: float | None, allow_unknown: bool, inflate: float,
+                escape: bool) -> CostModel:
+    """The ``plan`` options as a CostModel (checked there); ``--allow-unknown`` is
+    ``--unknown-cost 3``."""
+    from anomalynav.pipeline.planning import CostModel
+
+    if allow_unknown:
+        if unknown_cost is not None:
+            raise InputError("give --unknown-cost or --allow-unknown (--unknown-cost "
+                             f"{ALLOW_UNKNOWN_COST:g}), not both")
+        unknown_cost = ALLOW_UNKNOWN_COST
+    return CostModel(lethal_p=lethal_p, free_p=free_p, k=k, unknown_cost=unknown_cost,
+                     inflate_m=inflate, escape=escape)
+
+
 @app.command()
 def plan(
     map_dir: Annotated[Path, typer.Argument(help="Map folder written by 'map'.")],
     goal: Annotated[str, typer.Option(help="Goal X,Y in the map frame (metres).")],
     out: Annotated[Path, typer.Option("--out", help="Folder for path.csv and plan.png.")],
-    allow_unknown: Annotated[bool, typer.Option(help="Let the path cross unknown cells.")
-                             ] = False,
-    max_anomaly: Annotated[float, typer.Option(
-        help="Cells whose traversable probability is below this are impassable.")] = 0.5,
-    inflate: Annotated[float, typer.Option(help="Grow obstacles by this many metres.")
-                       ] = 0.0,
     start: Annotated[str | None, typer.Option(
         help="Start X,Y in the map frame (metres); default: the robot's first pose, which "
              "'map' records and marks traversable.")] = None,
+    lethal_p: Annotated[float | None, typer.Option(
+        help="Known cells whose P(traversable) is below this are lethal (impassable). "
+             "Default: the map's decision rule (map.json meta decision."
+             "untraversable_below), else 0.5.")] = None,
+    free_p: Annotated[float | None, typer.Option(
+        help="Cells whose P(traversable) is at least this cost the minimum, 1 per metre. "
+             "Default: the map's decision.traversable_from, else 0.8 (raised to --lethal-p "
+             "if below it).")] = None,
+    k: Annotated[float, typer.Option(
+        "--k", help="Between --lethal-p and --free-p the cost per metre rises linearly "
+                    "from 1 (at --free-p) to 1 + K (at --lethal-p).")] = 20.0,
+    unknown_cost: Annotated[float | None, typer.Option(
+        help="Cost per metre of unknown (never observed) cells, at least 1. Default: "
+             "unknown cells are impassable.")] = None,
+    allow_unknown: Annotated[bool, typer.Option(
+        "--allow-unknown", help="Shorthand for --unknown-cost 3.")] = False,
+    inflate: Annotated[float, typer.Option(
+        help="The robot's footprint radius in metres: cells whose centre lies within it of "
+             "a lethal cell are impassable too (at most half the map's larger side).")
+                       ] = 0.0,
+    escape: Annotated[bool, typer.Option(
+        help="Let a start within --inflate of a lethal cell leave: the margin's cells within "
+             "--inflate of the start cost 1 + K instead of being impassable.")] = True,
 ) -> None:
-    """Least-cost path over the map (scikit-image MCP); unknown and anomalous cells blocked."""
+    """Least-cost path over the map (scikit-image MCP, 8-connected): lethal and, by default,
+    unknown cells impassable; uncertain cells cost more. plan.json records the cost model."""
     from anomalynav.data.artifacts import load_map
     from anomalynav.pipeline.planning import plan as plan_path
     from anomalynav.pipeline.planning import save_plan
 
-    tmap = load_map(map_dir)
     with naming(map_dir):  # options, start, goal, "no path": all about this map
+        costs = _cost_model(lethal_p, free_p, k, unknown_cost, allow_unknown, inflate,
+                            escape)
+        tmap = load_map(map_dir)
         if start is None and "start_xy" not in tmap.meta:
             raise InputError("this map records no robot start pose; give --start X,Y")
         start_xy = _xy(start, "--start") if start is not None else tmap.meta["start_xy"]
-        path = plan_path(tmap, start_xy, _xy(goal, "--goal"),
-                         allow_unknown=allow_unknown, max_anomaly=max_anomaly,
-                         inflate_m=inflate)
+        path = plan_path(tmap, start_xy, _xy(goal, "--goal"), costs)
     save_plan(path, tmap, out)
     typer.echo(f"path of {path.length:.2f} m written to {out}")
 

@@ -239,6 +239,7 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     from anomalynav.pipeline.infer import infer_sortie
     from anomalynav.pipeline.mapping import build_map, save_map
     from anomalynav.pipeline.planning import (
+        CostModel,
         hazard_cells_crossed,
         plan,
         save_plan,
@@ -260,7 +261,7 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
         seg: dict[str, Any] = {"frames": [a, b], "start_xy": start.round(2).tolist(),
                                "goal_xy": goal.round(2).tolist(), "truth_m": truth.length}
         try:
-            path = plan(tmap, start, goal, inflate_m=0.1)
+            path = plan(tmap, start, goal, CostModel(inflate_m=0.1))
         except InputError as e:
             seg["failure"] = e.problem
         else:

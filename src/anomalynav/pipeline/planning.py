@@ -1,22 +1,35 @@
 """Least-cost paths over a traversability map (scikit-image's MCP), and checks against truth.
 
-Cost (``cost_grid``): per unit distance, ``1 + k (1 - P)`` for a known cell with
-P(traversable) = P, so a path of length L over certain terrain costs L and uncertain cells
-cost up to ``1 + k`` per metre (k = 4 by default: a detour up to 5x longer is preferred to
-crossing P = 0). Impassable (infinite cost): cells with ``1 - P > max_anomaly`` (default
-0.5, i.e. the detector's decision), unknown cells (unless ``allow_unknown``: then they cost
-as P = ``unknown_p``), and, with ``inflate_m`` > 0, every cell within that distance of an
-impassable *anomalous* cell (a margin for the robot's body). ``MCP_Geometric`` with
-``sampling=(res, res)`` moves 8-connected between cell centres, diagonals weighted sqrt(2),
-half of each step's length in each of the two cells, so cumulative costs are in metres x
-cost units. A path is a ``anomalynav.data.grid.PlannedPath``; ``save_plan`` writes its files,
-``anomalynav.data.artifacts.read_path_csv`` reads the path back.
+Cost model (``CostModel``, ``cost_grid``): the cost per metre of a known cell with
+P(traversable) = P is
+
+- ``inf`` (lethal, impassable) where ``P < lethal_p``;
+- ``1 + k (free_p - P) / (free_p - lethal_p)`` where ``lethal_p <= P < free_p``: rising
+  linearly from 1 at ``free_p`` to ``1 + k`` at ``lethal_p``, so uncertain cells are crossed
+  only when a detour costs more (k = 20: up to 21 m over sure ground are taken rather than
+  1 m just above ``lethal_p``);
+- ``1`` where ``P >= free_p`` (a path over sure terrain costs its length).
+
+``lethal_p`` and ``free_p`` default to the map's own decision rule (``tmap.meta["decision"]``:
+``untraversable_below``, ``traversable_from``), else 0.5 and 0.8; a defaulted ``free_p`` is
+raised to ``lethal_p`` if below it. Unknown (never observed) cells cost ``unknown_cost`` per
+metre, impassable when it is None. With ``inflate_m`` > 0 (the robot's footprint radius)
+every cell whose centre lies within ``inflate_m`` of a lethal cell's centre is impassable
+too; with ``escape`` the cells impassable only by that margin and within ``inflate_m`` of the
+start cost ``1 + k`` (or their own cost, if higher) instead, so a robot standing near an
+anomaly can leave. ``MCP_Geometric`` with ``sampling=(res, res)`` moves 8-connected between
+cell centres, diagonals weighted sqrt(2), half of each step's length in each of the two
+cells, so cumulative costs are in metres x cost units. A path is an
+``anomalynav.data.grid.PlannedPath`` (``params`` records the resolved model); ``save_plan``
+writes its files, ``anomalynav.data.artifacts.read_path_csv`` reads the path back.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+import numbers
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -30,35 +43,142 @@ from anomalynav.data.sortie import WorldTruth
 from anomalynav.errors import InputError
 from anomalynav.viz.maps import map_figure
 
-__all__ = ["check_inflation", "cost_grid", "hazard_cells_crossed", "inflate", "plan",
-           "save_plan", "truth_shortest_path"]
+__all__ = ["CostModel", "check_inflation", "cost_grid", "hazard_cells_crossed", "inflate",
+           "plan", "save_plan", "truth_shortest_path"]
+
+#: Thresholds used when neither the CostModel nor the map's decision rule gives them.
+DEFAULT_LETHAL_P = 0.5
+DEFAULT_FREE_P = 0.8
 
 
 def _polyline_length(xy: np.ndarray) -> float:
     return float(np.linalg.norm(np.diff(xy, axis=0), axis=1).sum()) if len(xy) > 1 else 0.0
 
 
-def cost_grid(tmap: TraversabilityMap, *, k: float = 4.0, max_anomaly: float = 0.5,
-              allow_unknown: bool = False, unknown_p: float = 0.5, inflate_m: float = 0.0
-              ) -> np.ndarray:
-    """(H, W) float64 cost per metre of every cell, ``inf`` = impassable (module docstring)."""
-    if not (math.isfinite(k) and k >= 0):
-        raise InputError(f"k must be a non-negative number, got {k!r}")
-    if not 0 <= max_anomaly <= 1:
-        raise InputError(f"max_anomaly must be in [0, 1], got {max_anomaly!r}")
-    if not 0 <= unknown_p <= 1:
-        raise InputError(f"unknown_p must be in [0, 1], got {unknown_p!r}")
-    check_inflation(tmap, inflate_m)
+def _number(value: Any, name: str, low: float, high: float = math.inf, unit: str = "") -> float:
+    """``value`` as a float in [low, high], or an InputError naming it."""
+    ok = isinstance(value, numbers.Real) and not isinstance(value, bool)
+    v = float(value) if ok else math.nan
+    if not (math.isfinite(v) and low <= v <= high):
+        span = f"in [{low:g}, {high:g}]" if math.isfinite(high) else f">= {low:g}"
+        raise InputError(f"{name} must be a finite number{unit} {span}, got {value!r}")
+    return v
+
+
+@dataclass(frozen=True)
+class CostModel:
+    """How P(traversable) becomes a cost per metre (module docstring); checked when built.
+
+    Attributes:
+        lethal_p: known cells with P < lethal_p are lethal (impassable). None: the map's
+            ``meta["decision"]["untraversable_below"]`` if present, else 0.5.
+        free_p: cells with P >= free_p cost 1 per metre, the minimum. None: the map's
+            ``meta["decision"]["traversable_from"]`` if present, else 0.8 (raised to
+            lethal_p if below it).
+        k: between lethal_p and free_p the cost per metre rises linearly from 1 (at free_p)
+            to 1 + k (at lethal_p).
+        unknown_cost: cost per metre of unknown (never observed) cells, >= 1 (never cheaper
+            than sure terrain); None: impassable.
+        inflate_m: the robot's footprint radius (metres): cells whose centre lies within it
+            of a lethal cell are impassable too.
+        escape: cells impassable only by that margin and within inflate_m of the start cost
+            1 + k instead, so a start near an anomaly can leave it.
+    """
+
+    lethal_p: float | None = None
+    free_p: float | None = None
+    k: float = 20.0
+    unknown_cost: float | None = None
+    inflate_m: float = 0.0
+    escape: bool = True
+
+    def __post_init__(self) -> None:
+        checked = {"k": _number(self.k, "k", 0.0),
+                   "inflate_m": _number(self.inflate_m, "inflate_m", 0.0, unit=" of metres")}
+        for name, low, high in (("lethal_p", 0.0, 1.0), ("free_p", 0.0, 1.0),
+                                ("unknown_cost", 1.0, math.inf)):
+            value = getattr(self, name)
+            checked[name] = None if value is None else _number(value, name, low, high)
+        if not isinstance(self.escape, bool):
+            raise InputError(f"escape must be True or False, got {self.escape!r}")
+        lethal, free = checked["lethal_p"], checked["free_p"]
+        if lethal is not None and free is not None and free < lethal:
+            raise InputError(f"free_p {free:g} must not be below lethal_p {lethal:g}")
+        for name, value in checked.items():
+            object.__setattr__(self, name, value)
+
+    def thresholds(self, tmap: TraversabilityMap) -> dict[str, Any]:
+        """The resolved model for ``tmap``: lethal_p, free_p (each with ``*_from``, where it
+        came from), k, unknown_cost, inflate_m and escape, as ``plan.json`` records it."""
+        lethal, lethal_from = _threshold(self.lethal_p, tmap, "untraversable_below",
+                                         DEFAULT_LETHAL_P)
+        free, free_from = _threshold(self.free_p, tmap, "traversable_from", DEFAULT_FREE_P)
+        if free < lethal:
+            if self.free_p is not None:
+                raise InputError(f"free_p {free:g} must not be below lethal_p {lethal:g} "
+                                 f"({lethal_from})")
+            free, free_from = lethal, f"{free_from}, raised to lethal_p"
+        return {"lethal_p": lethal, "lethal_p_from": lethal_from, "free_p": free,
+                "free_p_from": free_from, "k": self.k, "unknown_cost": self.unknown_cost,
+                "inflate_m": self.inflate_m, "escape": self.escape}
+
+
+def _threshold(given: float | None, tmap: TraversabilityMap, key: str, default: float
+               ) -> tuple[float, str]:
+    """A threshold and its origin: the CostModel's, the map's decision rule, or the default."""
+    if given is not None:
+        return given, "given"
+    rule = tmap.meta.get("decision")
+    if isinstance(rule, dict) and rule.get(key) is not None:
+        where = f'map meta["decision"]["{key}"]'
+        return _number(rule[key], where, 0.0, 1.0), where
+    return default, "default"
+
+
+def cost_grid(tmap: TraversabilityMap, costs: CostModel = CostModel(),
+              start_cell: tuple[int, int] | None = None) -> np.ndarray:
+    """(H, W) float64 cost per metre of every cell, ``inf`` = impassable (module docstring).
+
+    ``start_cell`` (row, column): with ``costs.escape``, the cells impassable only by the
+    inflation margin and within ``inflate_m`` of it cost ``1 + k`` (or their own, if higher).
+    """
+    t = costs.thresholds(tmap)
+    check_inflation(tmap, costs.inflate_m)
     known = tmap.known & np.isfinite(tmap.prob)
-    p = np.where(known, tmap.prob, unknown_p).astype(np.float64)
-    cost = 1.0 + k * (1.0 - p)
-    anomalous = known & (1.0 - p > max_anomaly)
-    if inflate_m > 0:
-        anomalous = inflate(anomalous, inflate_m / tmap.resolution)
-    cost[anomalous] = np.inf
-    if not allow_unknown:
-        cost[~known] = np.inf
+    p = np.where(known, tmap.prob, 1.0).astype(np.float64)
+    lethal_p, free_p = t["lethal_p"], t["free_p"]
+    span = free_p - lethal_p
+    rise = np.clip((free_p - p) / span, 0.0, 1.0) if span > 0 else np.zeros_like(p)
+    own = 1.0 + costs.k * rise
+    unknown = math.inf if costs.unknown_cost is None else costs.unknown_cost
+    own[~known] = unknown
+    lethal = known & (p < lethal_p)
+    own[lethal] = np.inf
+    cost = own.copy()
+    if costs.inflate_m > 0:
+        margin = inflate(lethal, costs.inflate_m / tmap.resolution) & ~lethal
+        cost[margin] = np.inf
+        if costs.escape and start_cell is not None:
+            near = margin & _near(tmap.shape, start_cell, costs.inflate_m / tmap.resolution)
+            cost[near] = np.maximum(own[near], 1.0 + costs.k)
     return cost
+
+
+def _near(shape: tuple[int, int], cell: tuple[int, int], radius_cells: float) -> np.ndarray:
+    """(H, W) bool: cells whose centre lies within ``radius_cells`` of ``cell``'s (to 1e-9,
+    as ``inflate``)."""
+    h, w = shape
+    j, i = cell
+    if not (0 <= j < h and 0 <= i < w):
+        raise InputError(f"start cell {cell!r} is outside the {h} x {w} grid")
+    r = radius_cells + 1e-9
+    n = math.floor(r)
+    rows = slice(max(j - n, 0), min(j + n + 1, h))
+    cols = slice(max(i - n, 0), min(i + n + 1, w))
+    dj, di = np.ogrid[rows.start - j:rows.stop - j, cols.start - i:cols.stop - i]
+    out = np.zeros(shape, dtype=bool)
+    out[rows, cols] = dj * dj + di * di <= r * r + 1e-9
+    return out
 
 
 def check_inflation(tmap: TraversabilityMap, inflate_m: float) -> None:
@@ -105,15 +225,19 @@ def _cell(tmap: TraversabilityMap, xy: Any, what: str) -> tuple[int, int]:
     return int(j[0]), int(i[0])
 
 
-def _describe(tmap: TraversabilityMap, cell: tuple[int, int], max_anomaly: float,
-              inflate_m: float) -> str:
-    """Why an impassable cell is impassable: unknown, anomalous, or only inflated."""
-    if not tmap.known[cell]:
-        return "unknown (never observed; allow_unknown=True to cross unknown cells)"
+def _describe(tmap: TraversabilityMap, cell: tuple[int, int], t: dict[str, Any],
+              what: str) -> str:
+    """Why an impassable cell is impassable: unknown, lethal, or only inflated."""
+    if not (tmap.known[cell] and math.isfinite(float(tmap.prob[cell]))):
+        return ("unknown (never observed; a finite unknown_cost, or plan --unknown-cost / "
+                "--allow-unknown, lets paths cross unknown cells)")
     p = float(tmap.prob[cell])
-    if 1.0 - p > max_anomaly:
-        return f"anomalous, P(traversable) = {p:.2f} < {1.0 - max_anomaly:.2f}"
-    return f"within {inflate_m:g} m of an anomalous cell (its own P(traversable) = {p:.2f})"
+    if p < t["lethal_p"]:
+        return f"anomalous, P(traversable) = {p:.3g} < lethal_p {t['lethal_p']:.3g}"
+    hint = ("; escape=True lets a start within the margin leave it"
+            if what == "start" and not t["escape"] else "")
+    return (f"within {t['inflate_m']:g} m of an anomalous cell (its own P(traversable) = "
+            f"{p:.3g}){hint}")
 
 
 def _mcp_path(cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
@@ -129,39 +253,36 @@ def _mcp_path(cost: np.ndarray, start: tuple[int, int], goal: tuple[int, int],
     return np.asarray(mcp.traceback(goal), dtype=np.int64), total
 
 
-def plan(tmap: TraversabilityMap, start_xy: Any, goal_xy: Any, *, allow_unknown: bool = False,
-         max_anomaly: float = 0.5, k: float = 4.0, unknown_p: float = 0.5,
-         inflate_m: float = 0.0) -> PlannedPath:
+def plan(tmap: TraversabilityMap, start_xy: Any, goal_xy: Any,
+         costs: CostModel = CostModel()) -> PlannedPath:
     """Least-cost path from ``start_xy`` to ``goal_xy`` (world metres) over ``tmap``.
 
     Args:
         tmap: the traversability map.
         start_xy, goal_xy: world (x, y) in metres, inside the map.
-        allow_unknown: let the path cross unknown cells (at the cost of P = ``unknown_p``).
-        max_anomaly: cells with 1 - P above this are impassable (default 0.5).
-        k: weight of the anomaly probability in the cost per metre ``1 + k (1 - P)``.
-        unknown_p: P assumed for unknown cells when ``allow_unknown``.
-        inflate_m: impassable margin (metres) around anomalous cells.
+        costs: the cost model (module docstring); its thresholds default to the map's
+            decision rule.
     Returns:
-        The path (cell centres, start cell first).
+        The path (cell centres, start cell first); ``params`` records the resolved model
+        (``CostModel.thresholds``), start, goal and the cost formula.
     Raises:
-        InputError: start or goal outside the map or on an impassable cell, or no path.
+        InputError: a bad threshold in the map, start or goal outside the map or on an
+        impassable cell, or no path.
     """
-    cost = cost_grid(tmap, k=k, max_anomaly=max_anomaly, allow_unknown=allow_unknown,
-                     unknown_p=unknown_p, inflate_m=inflate_m)
+    t = costs.thresholds(tmap)
     start = _cell(tmap, start_xy, "start")
     goal = _cell(tmap, goal_xy, "goal")
+    cost = cost_grid(tmap, costs, start_cell=start)
     for what, c in (("start", start), ("goal", goal)):
         if not np.isfinite(cost[c]):
-            raise InputError(f"the {what} cell is impassable: "
-                             f"{_describe(tmap, c, max_anomaly, inflate_m)}")
+            raise InputError(f"the {what} cell is impassable: {_describe(tmap, c, t, what)}")
     cells, total = _mcp_path(cost, start, goal, tmap.resolution)
     xy = tmap.grid.centre_of(cells[:, 0], cells[:, 1])
-    params = {"k": k, "max_anomaly": max_anomaly, "allow_unknown": allow_unknown,
-              "unknown_p": unknown_p, "inflate_m": inflate_m,
-              "start_xy": [float(v) for v in np.ravel(start_xy)],
+    params = {**t, "start_xy": [float(v) for v in np.ravel(start_xy)],
               "goal_xy": [float(v) for v in np.ravel(goal_xy)],
-              "cost": "1 + k (1 - P) per metre; MCP_Geometric, 8-connected"}
+              "cost": "per metre: inf where P < lethal_p, 1 + k (free_p - P) / (free_p - "
+                      "lethal_p) below free_p, 1 from free_p, unknown_cost where unknown; "
+                      "MCP_Geometric, 8-connected"}
     return PlannedPath(xy=xy, cells=cells, length=_polyline_length(xy), cost=total,
                        params=params)
 
