@@ -31,7 +31,12 @@ from anomalynav.models.detector import Detector
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.pipeline.infer import PixelEvaluation, infer_frames, score_maps
 from anomalynav.pipeline.mapping import MapSettings, build_map
-from anomalynav.pipeline.planning import hazard_cells_crossed, plan, truth_shortest_path
+from anomalynav.pipeline.planning import (
+    CostModel,
+    hazard_cells_crossed,
+    plan,
+    truth_shortest_path,
+)
 from anomalynav.sim import SimSettings, simulate_sortie
 from anomalynav.viz.maps import map_figure
 
@@ -156,7 +161,7 @@ def main() -> None:
         best = truth_shortest_path(truth, pos[a], pos[b])
         for inflate in (0.0, 0.1, 0.2):
             try:
-                path = plan(tmap, pos[a], pos[b], inflate_m=inflate)
+                path = plan(tmap, pos[a], pos[b], CostModel(inflate_m=inflate))
             except InputError as exc:
                 print(f"  frames {a}->{b} inflate {inflate}: {exc}")
                 continue

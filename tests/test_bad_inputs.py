@@ -102,7 +102,7 @@ def _cli(*argv: object) -> None:
 def _plan_endpoints(map_dir: Path) -> tuple[str, str]:
     """Two traversable cells of the map far apart that ``plan`` connects."""
     from anomalynav.data.artifacts import load_map
-    from anomalynav.pipeline.planning import plan
+    from anomalynav.pipeline.planning import CostModel, plan
 
     tmap = load_map(map_dir)
     rows, cols = np.nonzero((tmap.count > 0) & (np.nan_to_num(tmap.prob) > 0.6))
@@ -111,7 +111,7 @@ def _plan_endpoints(map_dir: Path) -> tuple[str, str]:
     for a, b in [(order[0], order[-1]), (order[len(order) // 4], order[-len(order) // 4]),
                  (order[0], order[len(order) // 2])]:
         try:
-            plan(tmap, xy[a], xy[b], allow_unknown=True)
+            plan(tmap, xy[a], xy[b], CostModel(unknown_cost=3.0))
         except Exception:  # try the next pair
             continue
         return f"{xy[a][0]:.3f},{xy[a][1]:.3f}", f"{xy[b][0]:.3f},{xy[b][1]:.3f}"
@@ -756,8 +756,8 @@ OPTIONS: dict[str, list[tuple[str, Any]]] = {
     "infer": [("--threshold", "float"), ("--every", "int")],
     "map": [("--resolution", "float"), ("--every", "int"), ("--frame-id", [""])],
     "plan": [("--start", ["nan,nan", "inf,0", "1e308,1e308", "1,2,3", "x,y", "-1e308,0"]),
-             ("--goal", ["nan,0", "1e308,-1e308"]), ("--max-anomaly", "float"),
-             ("--inflate", "float")],
+             ("--goal", ["nan,0", "1e308,-1e308"]), ("--lethal-p", "float"),
+             ("--free-p", "float"), ("--k", "float"), ("--inflate", "float")],
     "export": [("--format", ["ros3", "ros1"]), ("--sortie", [_p("nope"), _p("map")]),
                ("--camera-frame", [""])],
     "study": [("--runs", ["0", "-1"]), ("--jobs", ["0", "-1"]), ("--epochs", ["0", "-1"]),
