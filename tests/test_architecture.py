@@ -25,7 +25,7 @@ PACKAGE_DIR = Path(anomalynav.__file__).parent
 #: are independent siblings (neither imports the other).
 LAYERS: tuple[str | set[str], ...] = (
     "apps",
-    "experiments",
+    {"experiments", "navigation"},
     {"ros", "sim"},
     "pipeline",
     {"models", "viz"},

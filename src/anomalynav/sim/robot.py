@@ -172,33 +172,36 @@ def _touchdowns(track: _Track, robot: Robot, duration: float
     return np.array(stamps), feet, np.array(xyz)
 
 
-def _camera_poses(truth: WorldTruth, track: _Track, robot: Robot, frame_stamps: np.ndarray,
-                  phase: float) -> np.ndarray:
-    """(N, 4, 4) float64 true optical-frame camera poses at (N,) frame times (s).
+def camera_pose(truth: WorldTruth, robot: Robot, xy: np.ndarray, yaw: float, t: float,
+                phase: float) -> np.ndarray:
+    """(4, 4) float64 true optical-frame camera pose of the body at world ``xy`` (2,) m,
+    heading ``yaw`` (rad), time ``t`` (s).
 
     The body rests on the ground under its four hips (pitch and roll from their heights) and
     sways with the gait, whose phase (rad) is ``phase``.
     """
-    frames = len(frame_stamps)
-    xy, yaw = _body_at(track, robot, frame_stamps)
-    poses = np.zeros((frames, 4, 4))
     mount = np.eye(4)
     mount[:3, :3] = _rot_y(np.radians(robot.pitch_deg)) @ R_LINK_OPTICAL
     mount[:3, 3] = robot.mount
-    for n in range(frames):
-        c, s = np.cos(yaw[n]), np.sin(yaw[n])
-        feet_xy = xy[n] + HIPS @ np.array([[c, s], [-s, c]])
-        fh = truth.height_at(feet_xy)
-        pitch = np.arctan2((fh[2] + fh[3]) - (fh[0] + fh[1]), 2 * (HIPS[0, 0] - HIPS[2, 0]))
-        roll = np.arctan2((fh[0] + fh[2]) - (fh[1] + fh[3]), 2 * (HIPS[0, 1] - HIPS[1, 1]))
-        gait = 2 * np.pi * frame_stamps[n] / robot.gait_period + phase
-        T_wb = np.eye(4)
-        T_wb[:3, :3] = (_rot_z(yaw[n]) @ _rot_y(pitch + np.radians(0.6) * np.sin(2 * gait))
-                        @ _rot_x(roll + np.radians(1.2) * np.sin(gait)))
-        T_wb[:3, 3] = (xy[n, 0], xy[n, 1],
-                       fh.mean() + robot.body_height + 0.012 * np.cos(2 * gait))
-        poses[n] = T_wb @ mount
-    return poses
+    c, s = np.cos(yaw), np.sin(yaw)
+    feet_xy = np.asarray(xy, dtype=np.float64) + HIPS @ np.array([[c, s], [-s, c]])
+    fh = truth.height_at(feet_xy)
+    pitch = np.arctan2((fh[2] + fh[3]) - (fh[0] + fh[1]), 2 * (HIPS[0, 0] - HIPS[2, 0]))
+    roll = np.arctan2((fh[0] + fh[2]) - (fh[1] + fh[3]), 2 * (HIPS[0, 1] - HIPS[1, 1]))
+    gait = 2 * np.pi * t / robot.gait_period + phase
+    T_wb = np.eye(4)
+    T_wb[:3, :3] = (_rot_z(yaw) @ _rot_y(pitch + np.radians(0.6) * np.sin(2 * gait))
+                    @ _rot_x(roll + np.radians(1.2) * np.sin(gait)))
+    T_wb[:3, 3] = (xy[0], xy[1], fh.mean() + robot.body_height + 0.012 * np.cos(2 * gait))
+    return T_wb @ mount
+
+
+def _camera_poses(truth: WorldTruth, track: _Track, robot: Robot, frame_stamps: np.ndarray,
+                  phase: float) -> np.ndarray:
+    """(N, 4, 4) float64 true camera poses at (N,) frame times (s) along the track."""
+    xy, yaw = _body_at(track, robot, frame_stamps)
+    return np.stack([camera_pose(truth, robot, xy[n], float(yaw[n]), float(frame_stamps[n]),
+                                 phase) for n in range(len(frame_stamps))])
 
 
 class _Drift:

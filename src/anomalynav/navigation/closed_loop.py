@@ -1,0 +1,323 @@
+"""``anomalynav navigate``: the robot walks to a goal in the simulator, learning its map as it goes.
+
+Loop, once per frame interval: render the camera's frame at the body's pose; score it
+(the model's dense anomaly map, or the frame's ground-truth labels for an upper bound);
+fuse it into the map (``FusionGrid``: only this frame's cells change, no recompute) with
+the footholds and body path walked so far as known traversable ground; plan from the body
+to the goal on the map as the robot's footprint sees it (``footprint_map``) with the cost
+model of ``anomalynav.pipeline.planning``; walk the path for one interval
+(``navigation.walker``: the trot places real footholds, ``sim.gait``). It stops at the goal,
+when no path is left or the robot has not moved for ``patience`` frames (stuck), or at the
+time limit. The folder it writes holds the sortie it walked, the final map, the walked
+path and ``navigate.json`` (reached, length, footholds on hazard cells by class, time).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from scipy import ndimage
+
+from anomalynav.data.artifacts import MAX_CELLS, ModelRecord
+from anomalynav.data.grid import GridGeometry, PlannedPath, TraversabilityMap
+from anomalynav.data.sortie import (
+    HAZARD_NAMES,
+    LABEL_TRAVERSABLE,
+    LABEL_UNTRAVERSABLE,
+    WorldTruth,
+)
+from anomalynav.errors import InputError
+from anomalynav.navigation.walker import BodyState, Motion, step_towards
+from anomalynav.pipeline.experience import Experience, walked_cells
+from anomalynav.pipeline.mapping import FusionGrid, FusionParams, ScoreRamp
+from anomalynav.pipeline.planning import CostModel, plan
+from anomalynav.sim.canvas import World
+from anomalynav.sim.conditions import CONDITIONS
+from anomalynav.sim.gait import Gait, Touchdown
+from anomalynav.sim.render import Rendered, render
+from anomalynav.sim.robot import Robot, camera_pose
+from anomalynav.sim.sensor import D435
+
+__all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "footprint_map",
+           "hazard_footholds", "map_grid", "run_loop", "start_is_clear", "walked_path"]
+
+#: Stream ids of the loop's randomness (as in ``sim.simulate``).
+_PHASE, _FRAME = 2, 3
+
+
+@dataclass(frozen=True)
+class NavigateSettings:
+    """One closed-loop run, checked once on construction (``InputError`` names the value).
+
+    Attributes:
+        world_seed: the site world walked. condition: its condition (sun, twilight, ...).
+        start_xy, goal_xy: world metres; default the ends of the world's route.
+        seed: gait phase and sensor noise.
+        frame_interval_s: seconds between frames (the robot walks speed x this per frame).
+        time_limit_s: stop after this much simulated time; default 60 s + 3 x the straight
+            distance at walking speed.
+        goal_tolerance_m: the goal is reached within this distance of the body.
+        footprint_m: radius the feet can land in around the body (its hips are 0.40 m
+            out): the planner sees each cell as the worst cell within this radius.
+        costs: the planner's cost model (unknown ground costs ``unknown_cost`` per metre
+            so the robot explores; it only steps on observed cells).
+        patience: frames without moving before the robot counts as stuck.
+        resolution: map cell side (m).
+        start_clear_m: the ground within this radius of the start is known traversable
+            (the robot was set down there; its camera never sees the ground under and just
+            around it): the start must be that far from every hazard.
+    """
+
+    world_seed: int = 0
+    condition: str = "sun"
+    start_xy: tuple[float, float] | None = None
+    goal_xy: tuple[float, float] | None = None
+    seed: int = 0
+    frame_interval_s: float = 1.0
+    time_limit_s: float | None = None
+    goal_tolerance_m: float = 0.4
+    footprint_m: float = 0.5
+    costs: CostModel = field(default_factory=lambda: CostModel(unknown_cost=3.0))
+    patience: int = 8
+    resolution: float = 0.1
+    start_clear_m: float = 1.2
+
+    def __post_init__(self) -> None:
+        if self.condition not in CONDITIONS:
+            raise InputError(f"unknown condition {self.condition!r}; choose one of "
+                             f"{', '.join(CONDITIONS)}")
+        if not isinstance(self.world_seed, int) or self.world_seed < 0:
+            raise InputError(f"world seed must be a non-negative integer, got "
+                             f"{self.world_seed!r}")
+        for name in ("frame_interval_s", "goal_tolerance_m", "resolution"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= 10):
+                raise InputError(f"{name} must be in (0, 10], got {v!r}")
+        for name in ("footprint_m", "start_clear_m"):
+            v = getattr(self, name)
+            if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 2):
+                raise InputError(f"{name} must be in [0, 2] m, got {v!r}")
+        if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s)
+                                                  and self.time_limit_s > 0):
+            raise InputError(f"time limit must be > 0 s, got {self.time_limit_s!r}")
+        if not isinstance(self.patience, int) or self.patience < 1:
+            raise InputError(f"patience must be a positive integer, got {self.patience!r}")
+
+
+class Observer:
+    """Per-pixel log-odds of traversability of a rendered frame.
+
+    With a detector: the ramp of its record applied to its dense scores (only the image
+    rows that reach the fusion's range are scored). Without one: the frame's ground-truth
+    labels at +-``max_obs_logit`` (the upper bound the benchmark compares with).
+    """
+
+    def __init__(self, detector: Any | None, record: ModelRecord | None,
+                 params: FusionParams) -> None:
+        self.detector, self.params = detector, params
+        self.ramp = None if record is None else ScoreRamp.from_model(record)
+
+    def logit(self, frame: Rendered, K: np.ndarray, R_world_camera: np.ndarray) -> np.ndarray:
+        """(H, W) float32 log-odds of P(traversable), NaN = unknown."""
+        if self.detector is None or self.ramp is None:
+            lg = np.full(frame.label.shape, np.nan, np.float32)
+            lg[frame.label == LABEL_TRAVERSABLE] = self.params.max_obs_logit
+            lg[frame.label == LABEL_UNTRAVERSABLE] = -self.params.max_obs_logit
+            lg[~(frame.depth > 0)] = np.nan
+            return lg
+        stack, _ = self.detector.frame_input(frame.rgb, frame.depth, K, R_world_camera)
+        valid = np.isfinite(frame.depth) & (frame.depth > 0)
+        near = valid & (frame.depth <= self.params.max_range_m)
+        rows = np.nonzero(near.any(axis=1))[0]
+        out = np.full(frame.depth.shape, np.nan, np.float32)
+        if len(rows) == 0:
+            return out
+        top = max(0, (int(rows[0]) - 16) // 4 * 4)  # keep the dense grid's 4 px stride
+        if frame.depth.shape[0] - top >= 32:
+            out[top:] = self.ramp.logit(self.detector.score_image(stack[:, top:], valid[top:]))
+        return out
+
+
+def map_grid(truth: WorldTruth, resolution: float) -> GridGeometry:
+    """The grid covering a simulated world, its origin on a multiple of ``resolution``."""
+    ny, nx = truth.height.shape
+    lo = np.floor((truth.origin - truth.resolution / 2) / resolution)
+    hi = np.ceil((truth.origin + (np.array([nx, ny]) - 0.5) * truth.resolution) / resolution)
+    w, h = (hi - lo).astype(int).tolist()
+    return GridGeometry((float(lo[0] * resolution), float(lo[1] * resolution)), resolution,
+                        (h, w))
+
+
+def footprint_map(tmap: TraversabilityMap, radius_m: float,
+                  keep_xy: np.ndarray | None = None) -> TraversabilityMap:
+    """The map as the body's centre sees it: each cell takes the lowest P(traversable) of
+    the observed cells within ``radius_m`` (where the feet may land) and counts as observed
+    if any of them is. Cells within ``radius_m`` of ``keep_xy`` (where the robot stands)
+    keep their own value, so a false anomaly beside the robot never traps it."""
+    r = radius_m / tmap.resolution
+    k = math.ceil(r)
+    yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
+    disc = xx * xx + yy * yy <= r * r + 1e-9
+    known = tmap.known & np.isfinite(tmap.prob)
+    worst = ndimage.minimum_filter(np.where(known, tmap.prob, 2.0), footprint=disc,
+                                   mode="constant", cval=2.0)
+    seen = ndimage.maximum_filter(known.astype(np.uint8), footprint=disc, mode="constant")
+    prob = np.where(worst <= 1.0, worst, np.nan).astype(np.float32)
+    count = np.where(seen > 0, np.maximum(tmap.count, 1), 0).astype(np.int32)
+    if keep_xy is not None:
+        rows, cols = np.indices(tmap.shape)
+        centres = tmap.grid.centre_of(rows, cols)
+        own = np.hypot(*(centres - np.asarray(keep_xy)).transpose(2, 0, 1)) <= radius_m
+        prob[own], count[own] = tmap.prob[own], tmap.count[own]
+    return TraversabilityMap(prob=prob, count=count, grid=tmap.grid, frame_id=tmap.frame_id,
+                             meta=tmap.meta)
+
+
+@dataclass
+class LoopState:
+    """What the loop has produced so far."""
+
+    body: BodyState
+    trajectory: list[tuple[float, float, float]]
+    touchdowns: list[Touchdown] = field(default_factory=list)
+    frames: int = 0
+    replans: int = 0
+    still: int = 0
+    outcome: str = ""
+    detail: str = ""
+    path: np.ndarray | None = None
+
+
+@dataclass
+class Loop:
+    """The parts of one run: the world, the robot and its gait, the observer, the map being
+    fused, the goal (world m) and the sortie writer that records the frames."""
+
+    world: World
+    truth: WorldTruth
+    robot: Robot
+    gait: Gait
+    settings: NavigateSettings
+    observer: Observer
+    fusion: FusionGrid
+    goal: np.ndarray
+    writer: Any
+    phase: float
+    experience: Experience = field(default_factory=Experience)
+
+
+def _sense(loop: Loop, state: LoopState) -> None:
+    """Render the frame at the body's pose, record it and fuse it with the walk so far."""
+    s, cam = loop.settings, D435
+    cond = CONDITIONS[s.condition]
+    T = camera_pose(loop.truth, loop.robot, state.body.xy, state.body.yaw, state.body.t,
+                    loop.phase)
+    rng = np.random.default_rng([s.seed, _FRAME, list(CONDITIONS).index(s.condition),
+                                 state.frames])
+    frame = render(loop.world, loop.truth, cam, T, cond, rng, time=state.body.t)
+    loop.writer.add_frame(state.body.t, frame.rgb, frame.depth, T, label=frame.label,
+                          hazard=frame.hazard)
+    loop.fusion.add_frame(frame.depth, loop.observer.logit(frame, cam.K, T[:3, :3]), T)
+    state.frames += 1
+
+
+def _mark_walked(loop: Loop, state: LoopState, since: int, feet_since: int) -> None:
+    """Add the footholds and body path since the given indices as walked cells."""
+    path = np.asarray([p[1:] for p in state.trajectory[max(since - 1, 0):]], np.float64)
+    feet = np.asarray([td[2][:2] for td in state.touchdowns[feet_since:]],
+                      np.float64).reshape(-1, 2)
+    loop.fusion.add_walked(walked_cells(feet, path, loop.settings.resolution,
+                                        loop.experience, MAX_CELLS))
+
+
+def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
+    """Plan from the body to the goal; False (and the outcome) when no path is left."""
+    view = footprint_map(tmap, loop.settings.footprint_m, keep_xy=state.body.xy)
+    try:
+        state.path = plan(view, state.body.xy, loop.goal, loop.settings.costs).xy
+    except InputError as e:
+        state.outcome, state.detail = "stuck", f"no path: {e.problem}"
+        return False
+    state.replans += 1
+    return True
+
+
+def _walk_interval(loop: Loop, state: LoopState, known: np.ndarray, motion: Motion) -> None:
+    """Follow the current path for one frame interval, placing footholds."""
+    assert state.path is not None
+    t_end = state.body.t + loop.settings.frame_interval_s
+    moved = False
+    since, feet_since = len(state.trajectory), len(state.touchdowns)
+    while state.body.t < t_end - 1e-9:
+        state.body, step_moved = step_towards(state.body, state.path, known,
+                                              loop.fusion.grid, motion)
+        moved |= step_moved
+        state.trajectory.append((state.body.t, *map(float, state.body.xy)))
+        state.touchdowns.extend(loop.gait.move(state.body.t, state.body.xy,
+                                                     state.body.yaw))
+        if np.hypot(*(state.body.xy - loop.goal)) <= loop.settings.goal_tolerance_m:
+            break
+    state.still = 0 if moved else state.still + 1
+    _mark_walked(loop, state, since, feet_since)
+
+
+def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> LoopState:
+    """Sense, fuse, plan and walk until the goal, stuck, or ``limit_s`` of simulated time."""
+    motion = Motion(speed=loop.robot.speed)
+    while True:
+        _sense(loop, state)
+        tmap = loop.fusion.to_map()
+        if np.hypot(*(state.body.xy - loop.goal)) <= loop.settings.goal_tolerance_m:
+            state.outcome = "reached"
+            return state
+        if state.body.t >= limit_s:
+            state.outcome, state.detail = "time limit", f"{limit_s:.0f} s"
+            return state
+        if state.still >= loop.settings.patience:
+            state.outcome = "stuck"
+            state.detail = f"did not move for {state.still} frames"
+            return state
+        if not _replan(loop, state, tmap):
+            return state
+        _walk_interval(loop, state, tmap.known, motion)
+        if bar is not None:
+            bar.update()
+
+
+def start_is_clear(truth: WorldTruth, xy: np.ndarray, radius_m: float) -> bool:
+    """No ground-truth hazard vertex lies within ``radius_m`` of ``xy`` (world m)."""
+    r = truth.resolution
+    k = math.ceil(radius_m / r) + 1
+    j, i = truth.index(np.asarray(xy, np.float64)[None])
+    rows = np.clip(np.arange(j[0] - k, j[0] + k + 1), 0, truth.hazard.shape[0] - 1)
+    cols = np.clip(np.arange(i[0] - k, i[0] + k + 1), 0, truth.hazard.shape[1] - 1)
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    vx = truth.origin[0] + cc * r
+    vy = truth.origin[1] + rr * r
+    near = np.hypot(vx - xy[0], vy - xy[1]) <= radius_m
+    return bool((truth.hazard[rr[near], cc[near]] == 0).all())
+
+
+def hazard_footholds(touchdowns: list[Touchdown], truth: WorldTruth) -> dict[str, int]:
+    """Footholds on ground-truth hazard cells, by class name (only classes that occur)."""
+    if not touchdowns:
+        return {}
+    xy = np.asarray([td[2][:2] for td in touchdowns], np.float64)
+    classes = truth.hazard_at(xy)
+    out: dict[str, int] = {}
+    for c in classes[classes != 0].tolist():
+        name = HAZARD_NAMES.get(int(c), f"class {c}")
+        out[name] = out.get(name, 0) + 1
+    return out
+
+
+def walked_path(state: LoopState, grid: GridGeometry) -> PlannedPath:
+    """The body's trajectory as a path (for figures and path.csv)."""
+    xy = np.asarray([p[1:] for p in state.trajectory], np.float64)
+    j, i, _ = grid.cell_of(xy)
+    length = float(np.hypot(*np.diff(xy, axis=0).T).sum()) if len(xy) > 1 else 0.0
+    return PlannedPath(xy=xy, cells=np.stack([j, i], axis=1), length=length, cost=math.nan,
+                       params={"walked": True})

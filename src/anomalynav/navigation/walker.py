@@ -1,0 +1,104 @@
+"""How the simulated robot follows a planned path for one frame interval.
+
+The body moves along the path polyline at walking speed and faces where it goes; when the
+path turns away by more than ``max_heading_error`` it first turns in place (a quadruped
+can), so the camera, which looks forward, sees the ground before the body walks onto it.
+It never steps where the map knows nothing: the body's next position must have every cell
+within ``known_radius_m`` observed (the frontier of the map waits for the next frame).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from anomalynav.data.grid import GridGeometry
+
+__all__ = ["BodyState", "Motion", "along", "step_towards"]
+
+
+@dataclass(frozen=True)
+class Motion:
+    """Walking limits.
+
+    Attributes:
+        speed: m/s along the path. turn_rate: rad/s in place or while walking.
+        max_heading_error: rad; beyond it the robot turns in place before walking on.
+        lookahead_m: the heading aims at the path point this far ahead.
+        known_radius_m: the cells within this radius of the body's next position must be
+            observed before it moves there.
+        substep_s: time step of the motion (and of the gait's body poses).
+    """
+
+    speed: float = 0.6
+    turn_rate: float = 1.2
+    max_heading_error: float = math.radians(35)
+    lookahead_m: float = 0.6
+    known_radius_m: float = 0.3
+    substep_s: float = 0.1
+
+
+@dataclass
+class BodyState:
+    """Where the body is: time (s), world (x, y) (m), heading (rad)."""
+
+    t: float
+    xy: np.ndarray
+    yaw: float
+
+
+def along(path: np.ndarray, xy: np.ndarray, dist: float) -> np.ndarray:
+    """The point ``dist`` metres along the (N, 2) polyline from the point of it nearest to
+    ``xy`` (its end if the polyline is shorter)."""
+    if len(path) == 1:
+        return path[0].copy()
+    a, b = path[:-1], path[1:]
+    seg = b - a
+    length = np.hypot(seg[:, 0], seg[:, 1])
+    u = np.clip(((xy - a) * seg).sum(axis=1) / np.maximum(length**2, 1e-12), 0.0, 1.0)
+    foot = a + u[:, None] * seg
+    k = int(np.argmin(np.hypot(*(foot - xy).T)))
+    s = np.concatenate([[0.0], np.cumsum(length)])
+    d = min(s[k] + u[k] * length[k] + dist, float(s[-1]))
+    return np.array([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
+
+
+def _known_disc(known: np.ndarray, grid: GridGeometry, xy: np.ndarray, radius: float) -> bool:
+    """All cells whose centre lies within ``radius`` of ``xy`` are inside and observed."""
+    k = math.ceil(radius / grid.resolution) + 1
+    j, i, inside = grid.cell_of(xy[None])
+    if not inside[0]:
+        return False
+    rows = np.arange(int(j[0]) - k, int(j[0]) + k + 1)
+    cols = np.arange(int(i[0]) - k, int(i[0]) + k + 1)
+    rr, cc = np.meshgrid(rows, cols, indexing="ij")
+    centres = grid.centre_of(rr.ravel(), cc.ravel())
+    near = np.hypot(*(centres - xy).T) <= radius
+    rr, cc = rr.ravel()[near], cc.ravel()[near]
+    h, w = grid.shape
+    if rr.min() < 0 or cc.min() < 0 or rr.max() >= h or cc.max() >= w:
+        return False
+    return bool(known[rr, cc].all())
+
+
+def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: GridGeometry,
+                 motion: Motion) -> tuple[BodyState, bool]:
+    """One substep of following ``path`` (N, 2): the new body state and whether it moved
+    (turning counts); it stays put when the next position is not yet observed."""
+    dt = motion.substep_s
+    target = along(path, body.xy, motion.lookahead_m)
+    gap = target - body.xy
+    if np.hypot(*gap) < 1e-6:
+        return BodyState(body.t + dt, body.xy, body.yaw), False
+    error = math.remainder(math.atan2(gap[1], gap[0]) - body.yaw, math.tau)
+    turn = float(np.clip(error, -motion.turn_rate * dt, motion.turn_rate * dt))
+    if abs(error) > motion.max_heading_error:
+        return BodyState(body.t + dt, body.xy, body.yaw + turn), True
+    nxt = along(path, body.xy, motion.speed * dt)
+    if not _known_disc(known, grid, nxt, motion.known_radius_m):
+        if abs(turn) < 1e-3:
+            return BodyState(body.t + dt, body.xy, body.yaw), False
+        return BodyState(body.t + dt, body.xy, body.yaw + turn), True
+    return BodyState(body.t + dt, nxt, body.yaw + turn), True

@@ -1,0 +1,170 @@
+"""Closed-loop navigation: the gait, the walker, the footprint map and one short walk."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import numpy as np
+import pytest
+
+from anomalynav.data.grid import GridGeometry, TraversabilityMap
+from anomalynav.data.sortie import WorldTruth, read_sortie
+from anomalynav.errors import InputError
+from anomalynav.navigation.closed_loop import (
+    NavigateSettings,
+    footprint_map,
+    map_grid,
+    start_is_clear,
+)
+from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
+from anomalynav.sim.gait import Gait
+from anomalynav.sim.robot import HIPS, Robot
+
+
+def _flat_truth(n: int = 60, res: float = 0.1) -> WorldTruth:
+    z = np.zeros((n, n), np.float32)
+    return WorldTruth(height=z, hazard=np.zeros((n, n), np.uint8),
+                      material=np.zeros((n, n), np.uint8), resolution=res,
+                      origin=np.zeros(2))
+
+
+def test_gait_places_diagonal_pairs_under_the_hips_at_mid_stance() -> None:
+    robot = Robot(gait_period=0.8, duty=0.5)
+    gait = Gait(robot, _flat_truth())
+    feet = []
+    for k in range(41):  # 2 s walking along +x at 0.5 m/s
+        t = 0.05 * k
+        feet += gait.move(t, np.array([1.0 + 0.5 * t, 2.0]), 0.0)
+    # touchdowns every 0.4 s, placed once the mid-stance pose (0.2 s later) is known
+    stamps = sorted({round(f[0], 6) for f in feet})
+    assert stamps == pytest.approx([0.0, 0.4, 0.8, 1.2, 1.6])
+    assert [f[1] for f in feet[:4]] == ["LF", "RH", "RF", "LH"]
+    lf = feet[0][2]
+    assert lf[0] == pytest.approx(1.0 + 0.5 * 0.2 + HIPS[0, 0])
+    assert lf[1] == pytest.approx(2.0 + HIPS[0, 1])
+    with pytest.raises(ValueError, match="increasing time"):
+        gait.move(1.0, np.array([0.0, 0.0]), 0.0)
+
+
+def test_gait_turning_in_place_moves_the_feet_around_the_body() -> None:
+    gait = Gait(Robot(gait_period=0.8, duty=0.5), _flat_truth())
+    feet = []
+    for k in range(21):
+        feet += gait.move(0.05 * k, np.array([3.0, 3.0]), math.pi / 2)
+    lf = next(f for f in feet if f[1] == "LF")[2]
+    assert lf[0] == pytest.approx(3.0 - HIPS[0, 1])
+    assert lf[1] == pytest.approx(3.0 + HIPS[0, 0])
+
+
+def test_along_projects_onto_the_polyline_and_walks_its_length() -> None:
+    path = np.array([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0]])
+    assert along(path, np.array([0.5, 0.2]), 0.3) == pytest.approx([0.8, 0.0])
+    assert along(path, np.array([0.9, 0.0]), 0.5) == pytest.approx([1.0, 0.4])
+    assert along(path, np.array([0.0, 0.0]), 10.0) == pytest.approx([1.0, 1.0])
+
+
+def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
+    grid = GridGeometry((0.0, 0.0), 0.1, (50, 50))
+    known = np.zeros(grid.shape, bool)
+    known[:, :30] = True  # x < 3 m observed
+    path = np.array([[1.0, 1.0], [1.0, 4.0]])  # straight up (+y) ...
+    body = BodyState(0.0, np.array([1.0, 1.0]), 0.0)  # ... while facing +x
+    m = Motion()
+    body, moved = step_towards(body, path, known, grid, m)
+    assert moved and body.xy == pytest.approx([1.0, 1.0])  # turned in place
+    assert body.yaw == pytest.approx(m.turn_rate * m.substep_s)
+    for _ in range(30):
+        body, _ = step_towards(body, path, known, grid, m)
+    assert body.xy[1] > 1.5 and body.xy[0] == pytest.approx(1.0)
+    # towards unobserved ground (x >= 3 m) it stops short of the frontier
+    path = np.array([body.xy, [4.5, body.xy[1]]])
+    body.yaw = 0.0
+    for _ in range(60):
+        body, _ = step_towards(body, path, known, grid, m)
+    assert 2.5 < body.xy[0] <= 3.05 - m.known_radius_m + 1e-9  # first unknown centre 3.05
+
+
+def test_footprint_map_takes_the_worst_cell_within_the_radius() -> None:
+    grid = GridGeometry((0.0, 0.0), 0.1, (21, 21))
+    prob = np.full(grid.shape, 0.9, np.float32)
+    prob[10, 10] = 0.05
+    count = np.ones(grid.shape, np.int32)
+    prob[0, :], count[0, :] = np.nan, 0
+    tmap = TraversabilityMap(prob=prob, count=count, grid=grid)
+    view = footprint_map(tmap, 0.3)
+    rows, cols = np.indices(grid.shape)
+    near = np.hypot(rows - 10, cols - 10) <= 3
+    assert (view.prob[near] == pytest.approx(0.05))
+    assert np.all(view.prob[~near & (rows > 3)] == pytest.approx(0.9))
+    assert (view.count[0, :] > 0).all()  # a known neighbour makes an unknown cell seen
+    kept = footprint_map(tmap, 0.3, keep_xy=np.array([1.05, 1.05]))
+    assert kept.prob[10, 10] == pytest.approx(0.05)
+    assert kept.prob[10, 11] == pytest.approx(0.9)  # where the robot stands: its own P
+
+
+def test_start_clearance_and_the_world_grid() -> None:
+    truth = _flat_truth()
+    truth.hazard[30, 30] = 2  # vertex at (3.0, 3.0)
+    assert not start_is_clear(truth, np.array([3.5, 3.0]), 0.6)
+    assert start_is_clear(truth, np.array([3.7, 3.0]), 0.6)
+    grid = map_grid(truth, 0.1)
+    x0, x1, y0, y1 = grid.extent
+    assert x0 <= -0.05 and x1 >= 5.95 and y0 <= -0.05 and y1 >= 5.95
+    assert grid.origin[0] / 0.1 == pytest.approx(round(grid.origin[0] / 0.1))
+
+
+@pytest.mark.parametrize("kw", [{"condition": "snow"}, {"world_seed": -1},
+                                {"frame_interval_s": 0}, {"footprint_m": 3.0},
+                                {"time_limit_s": float("nan")}, {"patience": 0}])
+def test_bad_settings_are_refused(kw: dict) -> None:
+    with pytest.raises(InputError):
+        NavigateSettings(**kw)
+
+
+def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:
+    """A 3 m walk on the site world: reaches the goal, never on a hazard, writes it all."""
+    from anomalynav.data.artifacts import load_map, read_path_csv
+    from anomalynav.navigation.navigate import navigate
+
+    settings = NavigateSettings(start_xy=(14.84, 7.25), goal_xy=(17.8, 7.3), seed=1)
+    out = tmp_path / "nav"
+    result = navigate(None, out, settings, progress=False)
+    assert result["reached"] and result["outcome"] == "reached"
+    assert result["hazard_footholds"] == 0
+    straight = math.hypot(17.8 - 14.84, 7.3 - 7.25)
+    assert straight - settings.goal_tolerance_m - 0.01 < result["path_length_m"]
+    assert result["path_length_m"] < 1.3 * result["shortest_safe_m"]
+    on_disk = json.loads((out / "navigate.json").read_text())
+    assert on_disk["frames"] == result["frames"] >= 5
+    sortie = read_sortie(out / "sortie")
+    assert len(sortie) == result["frames"]
+    assert len(sortie.footholds) == result["footholds"] > 8
+    walked = read_path_csv(out / "path.csv")
+    assert walked[0] == pytest.approx([14.84, 7.25])
+    assert np.hypot(*(walked[-1] - [17.8, 7.3])) <= settings.goal_tolerance_m
+    tmap = load_map(out / "map")
+    j, i, inside = tmap.grid.cell_of(walked)
+    assert inside.all() and (tmap.prob[j, i] > 0.5).all()
+    assert (out / "navigate.png").stat().st_size > 10_000
+    with pytest.raises(InputError, match="hazard"):
+        navigate(None, tmp_path / "bad", NavigateSettings(start_xy=(21.5, 12.0)),
+                 progress=False)
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--truth-labels", "RUN"], "not both"),
+    ([], "not both"),
+    (["--truth-labels", "--start", "21.5,12"], "is on a hazard"),
+    (["--truth-labels", "--goal", "x,y"], "not X,Y"),
+    (["--truth-labels", "--condition", "snow"], "unknown condition"),
+])
+def test_cli_navigate_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message
+                                                       ) -> None:
+    from anomalynav.apps.cli import main
+
+    args = [str(tmp_path) if a == "RUN" else a for a in args]
+    assert main(["navigate", *args, "--out", str(tmp_path / "nav"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and "\n" not in err and "Traceback" not in err
+    assert not (tmp_path / "nav").exists()
