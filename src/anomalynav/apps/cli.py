@@ -431,6 +431,64 @@ def plan(
 
 
 @app.command()
+def navigate(
+    run_dir: Annotated[Path | None, typer.Argument(
+        help="Run folder written by 'train' (omit with --truth-labels).")] = None,
+    out: Annotated[Path, typer.Option("--out", help="Folder to write (sortie/, map/, "
+                                      "path.csv, navigate.json, navigate.png).")] = Path(
+        "navigate-output"),
+    world_seed: Annotated[int, typer.Option(help="The simulated site world.")] = 0,
+    condition: Annotated[str, typer.Option(
+        help="sun, twilight, rain, wet or fire.")] = "sun",
+    start: Annotated[str | None, typer.Option(
+        help="Start X,Y in metres (default: the world route's start).")] = None,
+    goal: Annotated[str | None, typer.Option(
+        help="Goal X,Y in metres (default: the world route's end).")] = None,
+    truth_labels: Annotated[bool, typer.Option(
+        help="Fuse the frames' ground-truth labels instead of a model's scores (the upper "
+             "bound a perfect detector reaches).")] = False,
+    frame_interval: Annotated[float, typer.Option(
+        help="Seconds between frames; the robot walks 0.6 m/s.")] = 1.0,
+    time_limit: Annotated[float | None, typer.Option(
+        help="Give up after this many simulated seconds (default: 60 + 3 x the straight "
+             "distance at walking speed).")] = None,
+    footprint: Annotated[float, typer.Option(
+        help="Radius (m) around the body where its feet may land: the planner treats each "
+             "cell as the worst cell within it.")] = 0.5,
+    unknown_cost: Annotated[float, typer.Option(
+        help="Cost per metre of ground never observed (sure ground costs 1); the robot "
+             "only steps on observed ground.")] = 3.0,
+    seed: Annotated[int, typer.Option(help="Gait phase and sensor noise.")] = 0,
+    device: ScoringDevice = None,
+    progress: Progress = True,
+) -> None:
+    """Walk to a goal in the simulator, closed loop: see, score, map, plan, step; judged
+    by where the feet land (footholds on ground-truth hazards, by class)."""
+    from anomalynav.navigation.closed_loop import NavigateSettings
+    from anomalynav.navigation.navigate import navigate as run_navigation
+    from anomalynav.pipeline.planning import CostModel
+
+    with naming(out):
+        if (run_dir is None) != truth_labels:
+            raise InputError("give a run folder, or --truth-labels, not both")
+        settings = NavigateSettings(
+            world_seed=world_seed, condition=condition,
+            start_xy=None if start is None else _xy(start, "--start"),
+            goal_xy=None if goal is None else _xy(goal, "--goal"), seed=seed,
+            frame_interval_s=frame_interval, time_limit_s=time_limit, footprint_m=footprint,
+            costs=CostModel(unknown_cost=unknown_cost))
+    if run_dir is not None:
+        _existing_dir(run_dir, "run")
+    result = run_navigation(run_dir, out, settings,
+                            device=None if device is None else str(parse_device(device)),
+                            progress=progress)
+    typer.echo(f"{result['outcome']} ({result['detail'] or 'goal'}): walked "
+               f"{result['path_length_m']:.1f} m in {result['sim_time_s']:.0f} s, "
+               f"{result['hazard_footholds']} of {result['footholds']} footholds on hazards; "
+               f"written to {out}")
+
+
+@app.command()
 def export(
     inputs: Annotated[list[Path], typer.Argument(
         help="An 'infer' output folder and/or a 'map' folder.")],
