@@ -12,7 +12,7 @@ from browser import render
 from synthetic import make_patches
 
 from anomalynav.apps.demo_config import DemoConfig
-from anomalynav.apps.demo_report import map_section, write_demo_report
+from anomalynav.apps.demo_report import map_section, navigate_section, write_demo_report
 from anomalynav.viz.figures import auroc_css
 
 
@@ -40,7 +40,18 @@ def _fake_inputs(tmp: Path) -> dict:
     return {"results": results, "scores": scores,
             "test_sets": dict.fromkeys(conditions, test), "sheets": {"site_sun": sheet},
             "timings": {"simulate": 1.0, "train": 2.0}, "config": DemoConfig(),
-            "extra_sections": [map_section(route_map, models[0])]}
+            "extra_sections": [map_section(route_map, models[0]),
+                               navigate_section(_navigation(tmp), sheet.read_bytes(),
+                                                models[0])]}
+
+
+def _navigation(tmp: Path) -> dict:
+    return {"reached": False, "outcome": "stuck", "detail": "did not move for 8 frames",
+            "path_length_m": 23.44, "shortest_safe_m": 36.1, "length_ratio": None,
+            "footholds": 166, "hazard_footholds": 2,
+            "hazard_footholds_by_class": {"mud": 2}, "frames": 44, "sim_time_s": 43.0,
+            "wall_s": 120.0, "start_xy": [4.2, 6.1], "goal_xy": [34.5, 25.5],
+            "folder": str(tmp / "navigate_site_sun")}
 
 
 def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
@@ -48,7 +59,7 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     html = path.read_text()
     assert "src=\"http" not in html and "href=\"http" not in html, "external resource"
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
-    assert len(images) == 2 + 2 + 1 + 1  # ROC per condition, patch grids, map, one sheet
+    assert len(images) == 2 + 2 + 1 + 1 + 1  # ROCs, patch grids, map, navigate, one sheet
     for data in images:
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0
@@ -60,6 +71,9 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     assert '<table id="planning">' in dom
     assert "frame 15 → 45" in dom and "21.1" in dom and "1.07" in dom
     assert "no path: the goal cannot be reached" in dom
+    assert '<table id="navigate">' in dom
+    assert "stuck (did not move for 8 frames)" in dom and "2 of 166 (mud: 2)" in dom
+    assert "did not reach the goal safely" in dom
     screenshot = cv2.imread(str(shot))
     assert screenshot is not None and screenshot.std() > 5, "blank page"
 

@@ -22,7 +22,7 @@ import numpy as np
 
 from anomalynav import __version__
 from anomalynav.apps.demo_config import CONDITIONS, DemoConfig
-from anomalynav.apps.demo_report import map_section, write_demo_report
+from anomalynav.apps.demo_report import map_section, navigate_section, write_demo_report
 from anomalynav.atomic import atomic_file
 from anomalynav.data.anna import load_anna
 from anomalynav.data.patchset import PatchSet
@@ -55,7 +55,8 @@ def model_name(method: str, modalities: str) -> str:
 #: What the demo writes into its folder (each part atomically): an interrupted demo leaves a
 #: subset of these, which a rerun may replace; a folder holding anything else is refused.
 DEMO_ENTRIES = frozenset({"sorties", "patches", "sheets", "runs", "infer_site_sun",
-                          "map_site_sun", "results.json", "report.html"})
+                          "map_site_sun", "map_site_sun_plan", "navigate_site_sun",
+                          "results.json", "report.html"})
 
 
 def _check_out(out: Path) -> None:
@@ -177,16 +178,22 @@ def _evaluate(d: DemoRun, det: Detector, method: str, modalities: str) -> None:
                   f"TPR@5%FPR {d.results[-1]['tpr_at_5fpr']:.3f}", flush=True)
 
 
-def _report(d: DemoRun, route_map: dict[str, Any], first: str) -> Path:
+def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], first: str
+            ) -> Path:
     """Write ``results.json`` and ``report.html``; returns the report's path."""
     payload = {"version": __version__, "config": asdict(d.config), "results": d.results,
                "stage_seconds": d.timer.seconds, "extraction": d.summaries,
-               "route_map": {k: v for k, v in route_map.items() if k != "figure"}}
+               "route_map": {k: v for k, v in route_map.items() if k != "figure"},
+               "navigate": navigation}
     with atomic_file(d.out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
     return write_demo_report(d.out / "report.html", results=d.results, scores=d.scores,
                              test_sets=d.test_sets, sheets=d.sheets, timings=d.timer.seconds,
-                             config=d.config, extra_sections=[map_section(route_map, first)])
+                             config=d.config, extra_sections=[
+                                 map_section(route_map, first),
+                                 navigate_section(navigation, (Path(navigation["folder"])
+                                                               / "navigate.png").read_bytes(),
+                                                  first)])
 
 
 #: The demo ``make demo`` runs.
@@ -198,7 +205,8 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     """Run the whole demo into ``out``; returns the path of ``report.html``.
 
     Steps: simulate, extract, train and evaluate each model of ``config.models``, map and
-    plan with the first model on the sunny site sortie, report.
+    plan with the first model on the sunny site sortie, navigate the sunny site with it
+    from the route's start to its end (closed loop), report.
     """
     out = Path(out)
     _check_out(out)
@@ -213,10 +221,27 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     with d.timer.stage(f"map and plan ({first}, site sun)"):
         route_map = map_and_plan(d.runs[first], d.sorties / "site_sun", out / "map_site_sun",
                                  progress=progress)
-    report = _report(d, route_map, first)
+    with d.timer.stage(f"navigate ({first}, site sun)"):
+        navigation = navigate_site(d.runs[first], out / "navigate_site_sun",
+                                   progress=progress)
+    report = _report(d, route_map, navigation, first)
     total = sum(d.timer.seconds.values())
     print(f"demo finished in {total / 60:.1f} min; report: {report.resolve()}")
     return report
+
+
+def navigate_site(run: Path, out: Path, progress: bool = True) -> dict[str, Any]:
+    """Walk the sunny site (world 0) closed loop from its route's start to its end with the
+    model in ``run`` (``anomalynav navigate``); returns navigate.json's content and the
+    folder."""
+    from anomalynav.navigation.closed_loop import NavigateSettings
+    from anomalynav.navigation.navigate import navigate
+
+    result = navigate(run, out, NavigateSettings(world_seed=0, condition="sun"),
+                      progress=progress)
+    print(f"  navigate: {result['outcome']}, {result['path_length_m']:.1f} m walked, "
+          f"{result['hazard_footholds']} footholds on hazards", flush=True)
+    return {**result, "folder": str(out)}
 
 
 ROUTE_SEGMENTS = ((0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9))

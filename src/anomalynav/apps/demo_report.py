@@ -122,3 +122,45 @@ def map_section(route_map: Mapping[str, Any], model: str) -> Section:
         table=Table(["route stretch", "shortest safe (m)", "planned (m)", "ratio",
                      "hazard cells crossed"], rows),
         table_id="planning", figures=[Figure(route_map["figure"], caption)])
+
+
+def navigate_section(result: Mapping[str, Any], figure: bytes, model: str) -> Section:
+    """The closed-loop section: where the robot walked, judged by where its feet landed."""
+    ok = result["reached"] and result["hazard_footholds"] == 0
+    ratio = result["length_ratio"]
+    hazards = result["hazard_footholds_by_class"]
+    rows = [[Cell(result["outcome"] + (f" ({result['detail']})" if result["detail"] else ""),
+                  color=auroc_css(1.0 if result["reached"] else 0.0)),
+             Cell(f"{result['path_length_m']:.1f}"),
+             Cell("–" if result["shortest_safe_m"] is None
+                  else f"{result['shortest_safe_m']:.1f}"),
+             Cell("–" if ratio is None else f"{ratio:.2f}"),
+             Cell(f"{result['hazard_footholds']} of {result['footholds']}"
+                  + (" (" + ", ".join(f"{k}: {v}" for k, v in hazards.items()) + ")"
+                     if hazards else ""),
+                  color=auroc_css(1.0 if result["hazard_footholds"] == 0 else 0.0)),
+             Cell(str(result["frames"])), Cell(f"{result['sim_time_s']:.0f}"),
+             Cell(f"{result['wall_s']:.0f}")]]
+    verdict = ("It reached the goal without a single foothold on a hazard." if ok else
+               "It did not reach the goal safely: " + (
+                   f"{result['outcome']} ({result['detail']})" if not result["reached"]
+                   else f"{result['hazard_footholds']} footholds landed on hazards") + ".")
+    start, goal = result["start_xy"], result["goal_xy"]
+    return Section(
+        "Closed loop: navigating the site (sun)",
+        text=[f"anomalynav navigate: the robot starts at ({start[0]:.1f}, {start[1]:.1f}) m "
+              f"with nothing but 1.2 m of ground around it known, and is sent to "
+              f"({goal[0]:.1f}, {goal[1]:.1f}) m. Every second it renders a frame, scores it "
+              f"with {model}, fuses it into its map with the footholds it has placed, plans "
+              "on the map as its footprint sees it (uncertain ground costs more, confident "
+              "anomalies are lethal, unknown ground costs 3 per metre and is only stepped on "
+              "once observed) and walks on. Its footholds are judged against the simulator's "
+              f"ground truth. {verdict} Folder: {Path(result['folder']).name}/ (the sortie "
+              "it walked, its map, path.csv, navigate.json)."],
+        table=Table(["outcome", "walked (m)", "shortest safe (m)", "ratio",
+                     "footholds on hazards", "frames", "sim time (s)", "wall time (s)"],
+                    rows),
+        table_id="navigate",
+        figures=[Figure(figure, "left: ground-truth hazards; right: the robot's final map; "
+                                "solid: the path it walked; dashed: the shortest safe path "
+                                "on the ground truth")])
