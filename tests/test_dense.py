@@ -96,6 +96,27 @@ def test_dense_map_equals_patch_scores_at_cell_centres(head: str, method: str) -
         torch.testing.assert_close(model.score_cells(x), ref, rtol=2e-4, atol=1e-3)
 
 
+@pytest.mark.parametrize("head", ["nvp", "svdd"])
+def test_cell_step_scores_every_nth_cell_exactly_and_interpolates_between(head: str) -> None:
+    model = random_model(head)
+    rng = np.random.default_rng(2)
+    x = torch.from_numpy(rng.uniform(0, 1, (1, 7, 75, 93)).astype(np.float32))
+    full = model.score_cells(x)
+    coarse = model.score_cells(x, 2)
+    assert coarse.shape == full.shape
+    torch.testing.assert_close(coarse[:, ::2, ::2], full[:, ::2, ::2], rtol=2e-4, atol=1e-4)
+    mid = (full[:, 0, 0] + full[:, 0, 2]) / 2  # cell (0, 1) lies midway between two scored
+    torch.testing.assert_close(coarse[:, 0, 1], mid, rtol=2e-4, atol=1e-4)
+    h = full.shape[1]
+    if h % 2 == 0:  # the last row beyond the last scored one holds it
+        torch.testing.assert_close(coarse[:, -1], coarse[:, -2])
+    det = wrap(model, "nvp-fixed" if head == "nvp" else "svdd-soft")
+    stack = x[0].numpy()
+    assert det.score_image(stack, cell_step=2).shape == stack.shape[1:]
+    with pytest.raises(InputError, match="cell_step"):
+        det.score_image(stack, cell_step=0)
+
+
 def test_wall_edge_lies_at_its_true_column() -> None:
     det = wall_detector()
     H, W = 96, 160

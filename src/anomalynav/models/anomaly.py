@@ -25,6 +25,7 @@ from torch import nn
 
 from anomalynav.errors import InputError
 from anomalynav.models.autoencoder import AutoEncoder, Decoder, reconstruction_error
+from anomalynav.models.cells import refine_cells
 from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 from anomalynav.models.flow import HIDDEN, SCALE_CLAMP, FlowHead
 from anomalynav.models.methods import HEADS, Head
@@ -124,11 +125,14 @@ class AnomalyModel(nn.Module):
         """(B, C, 32, 32) patches -> (B,) anomaly scores."""
         return per_sample(self.score_map(x))
 
-    def score_cells(self, x: torch.Tensor) -> torch.Tensor:
+    def score_cells(self, x: torch.Tensor, step: int = 1) -> torch.Tensor:
         """Cell scores (B, h, w) of a (B, C, H, W) float32 frame batch (H, W >= 32).
 
         Cell (i, j) scores the 32x32 patch at rows 4i.., columns 4j.. and equals ``score``
-        of that patch (to float32 rounding). Fast dense paths of the modules; runs under
+        of that patch (to float32 rounding). With ``step`` > 1 the svdd / nvp heads score
+        only every ``step``-th cell along each axis (the rest are interpolated by
+        ``cells.refine_cells``), the head being most of the cost; the autoencoder always
+        scores every cell. Fast dense paths of the modules; runs under
         ``torch.inference_mode``.
         """
         with torch.inference_mode():
@@ -136,8 +140,13 @@ class AnomalyModel(nn.Module):
             b, _, h, w = y.shape
             if self.decoder is not None:
                 return self.decoder.cell_errors(x, y)
+            if step > 1:
+                y = y[:, :, ::step, ::step]
             rows = feature_rows(y)
+            hs, ws = y.shape[2], y.shape[3]
             if self.svdd is not None:
-                return self.svdd.score_rows(rows).reshape(b, h, w)
-            assert self.flow is not None
-            return self.flow.nll_rows(rows).reshape(b, h, w)
+                coarse = self.svdd.score_rows(rows).reshape(b, hs, ws)
+            else:
+                assert self.flow is not None
+                coarse = self.flow.nll_rows(rows).reshape(b, hs, ws)
+            return coarse if step == 1 else refine_cells(coarse, h, w, step)

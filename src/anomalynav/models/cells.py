@@ -16,13 +16,14 @@ up to 3 more where H or W is not a multiple of 4) are NaN: unknown.
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from anomalynav.models.encoder import PATCH, STRIDE, feature_map_size
 
 #: Pixel offset of a cell's centre from the top-left corner of its receptive field.
 CENTRE_OFFSET = PATCH // 2
 
-__all__ = ["CENTRE_OFFSET", "cell_centres", "cells_to_pixels"]
+__all__ = ["CENTRE_OFFSET", "cell_centres", "cells_to_pixels", "refine_cells"]
 
 
 def cell_centres(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -61,3 +62,18 @@ def cells_to_pixels(cells: np.ndarray, height: int, width: int) -> np.ndarray:
     out[rows[0]:rows[-1] + 1, cols[0]:cols[-1] + 1] = (top[:, c0] * (1 - b)[None, :]
                                                       + top[:, c1] * b[None, :])
     return out
+
+
+def refine_cells(coarse: torch.Tensor, h: int, w: int, step: int) -> torch.Tensor:
+    """(B, h, w) cells from (B, ceil(h / step), ceil(w / step)) scores of every ``step``-th
+    cell: exact there, linear in between, the last scored cell held beyond it."""
+    def weights(n: int, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        t = torch.clamp(torch.arange(n, dtype=torch.float32) / step, max=m - 1.0)
+        i0 = torch.clamp(torch.floor(t).long(), max=max(m - 2, 0))
+        return i0, torch.clamp(i0 + 1, max=m - 1), (t - i0).clamp(0.0, 1.0)
+
+    r0, r1, a = weights(h, coarse.shape[1])
+    c0, c1, b = weights(w, coarse.shape[2])
+    a, b = a.to(coarse), b.to(coarse)
+    rows = coarse[:, r0] * (1 - a)[None, :, None] + coarse[:, r1] * a[None, :, None]
+    return rows[:, :, c0] * (1 - b)[None, None, :] + rows[:, :, c1] * b[None, None, :]

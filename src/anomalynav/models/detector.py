@@ -387,7 +387,8 @@ class Detector:
         """(N,) bool: True = anomalous (score above ``threshold_``)."""
         return self.score(x) > self.threshold_
 
-    def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None, *,
+                    cell_step: int = 1) -> np.ndarray:
         """Dense per-pixel anomaly map of one frame, aligned with the input.
 
         The networks are fully convolutional: one pass gives a score per 32x32 receptive
@@ -405,6 +406,9 @@ class Detector:
             stack: (C, H, W) float32 frame stack made by this model's pre-processing
                 (``frame_input``), finite, H and W >= 32.
             valid: optional (H, W) bool mask; False pixels become NaN.
+            cell_step: score every n-th cell along each axis (svdd and nvp heads) and
+                interpolate the rest: about n^2 times faster, for maps whose cells are
+                coarser than 4 n px (at 2 m a D435 cell of stride 8 is 4 cm).
         Returns:
             (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
         """
@@ -424,7 +428,9 @@ class Detector:
         if not np.isfinite(arr).all():
             raise InputError("stack contains NaN or infinite values (invalid pixels must be 0)")
         x = _as_model_input(arr[None], self.device_)
-        cells = self.model_.score_cells(x)[0].float().cpu().numpy()
+        if not isinstance(cell_step, int) or not 1 <= cell_step <= 8:
+            raise InputError(f"cell_step must be an integer from 1 to 8, got {cell_step!r}")
+        cells = self.model_.score_cells(x, cell_step)[0].float().cpu().numpy()
         out = cells_to_pixels(cells, height, width)
         if valid is not None:
             out[~np.asarray(valid, dtype=bool)] = np.nan
