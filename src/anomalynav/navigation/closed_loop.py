@@ -69,6 +69,9 @@ class NavigateSettings:
         start_clear_m: the ground within this radius of the start is known traversable
             (the robot was set down there; its camera never sees the ground under and just
             around it): the start must be that far from every hazard.
+        cell_step: the model scores every n-th cell of its dense map along each axis
+            (``Detector.score_image``): at 2 m a stride-8 cell is 4 cm, finer than the
+            map's cells, and the flow head is most of a frame's cost.
     """
 
     world_seed: int = 0
@@ -84,6 +87,7 @@ class NavigateSettings:
     patience: int = 8
     resolution: float = 0.1
     start_clear_m: float = 1.2
+    cell_step: int = 2
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -103,6 +107,9 @@ class NavigateSettings:
         if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s)
                                                   and self.time_limit_s > 0):
             raise InputError(f"time limit must be > 0 s, got {self.time_limit_s!r}")
+        if not isinstance(self.cell_step, int) or not 1 <= self.cell_step <= 8:
+            raise InputError(f"cell_step must be an integer from 1 to 8, got "
+                             f"{self.cell_step!r}")
         if not isinstance(self.patience, int) or self.patience < 1:
             raise InputError(f"patience must be a positive integer, got {self.patience!r}")
 
@@ -116,8 +123,8 @@ class Observer:
     """
 
     def __init__(self, detector: Any | None, record: ModelRecord | None,
-                 params: FusionParams) -> None:
-        self.detector, self.params = detector, params
+                 params: FusionParams, cell_step: int = 1) -> None:
+        self.detector, self.params, self.cell_step = detector, params, cell_step
         self.ramp = None if record is None else ScoreRamp.from_model(record)
 
     def logit(self, frame: Rendered, K: np.ndarray, R_world_camera: np.ndarray) -> np.ndarray:
@@ -137,7 +144,8 @@ class Observer:
             return out
         top = max(0, (int(rows[0]) - 16) // 4 * 4)  # keep the dense grid's 4 px stride
         if frame.depth.shape[0] - top >= 32:
-            out[top:] = self.ramp.logit(self.detector.score_image(stack[:, top:], valid[top:]))
+            out[top:] = self.ramp.logit(self.detector.score_image(
+                stack[:, top:], valid[top:], cell_step=self.cell_step))
         return out
 
 

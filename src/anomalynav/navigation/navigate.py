@@ -124,7 +124,7 @@ def _open_loop(run: Any, settings: NavigateSettings, writer: Any) -> tuple[Loop,
     rng = np.random.default_rng([settings.seed, 2])
     loop = Loop(world=world, truth=truth, robot=robot, gait=Gait(robot, truth),
                 settings=settings, observer=Observer(None if run is None else run[0],
-                                                     record, params),
+                                                     record, params, settings.cell_step),
                 fusion=FusionGrid(map_grid(truth, settings.resolution), D435.K, params),
                 goal=goal, writer=writer, phase=float(rng.uniform(0, 2 * np.pi)))
     return loop, start
