@@ -7,9 +7,10 @@ the footholds and body path walked so far as known traversable ground; plan from
 to the goal on the map as the robot's footprint sees it (``footprint_map``) with the cost
 model of ``anomalynav.pipeline.planning``; walk the path for one interval
 (``navigation.walker``: the trot places real footholds, ``sim.gait``). It stops at the goal,
-when no path is left or the robot has not moved for ``patience`` frames (stuck), or at the
-time limit. The folder it writes holds the sortie it walked, the final map, the walked
-path and ``navigate.json`` (reached, length, footholds on hazard cells by class, time).
+when it has not moved for ``patience`` frames (stuck; while it finds no path it turns in
+place to look around), or at the time limit. The folder it writes holds the sortie it
+walked, the final map, the walked path and ``navigate.json`` (reached, length, footholds on
+hazard cells by class, time).
 """
 
 from __future__ import annotations
@@ -163,8 +164,9 @@ def footprint_map(tmap: TraversabilityMap, radius_m: float,
                   keep_xy: np.ndarray | None = None) -> TraversabilityMap:
     """The map as the body's centre sees it: each cell takes the lowest P(traversable) of
     the observed cells within ``radius_m`` (where the feet may land) and counts as observed
-    if any of them is. Cells within ``radius_m`` of ``keep_xy`` (where the robot stands)
-    keep their own value, so a false anomaly beside the robot never traps it."""
+    if any of them is. Cells within ``radius_m`` of the (K, 2) points ``keep_xy`` (where
+    the robot stands, its goal) keep their own value, so a false anomaly beside the robot
+    never traps it and one beside the goal never makes it unreachable."""
     r = radius_m / tmap.resolution
     k = math.ceil(r)
     yy, xx = np.mgrid[-k:k + 1, -k:k + 1]
@@ -178,7 +180,9 @@ def footprint_map(tmap: TraversabilityMap, radius_m: float,
     if keep_xy is not None:
         rows, cols = np.indices(tmap.shape)
         centres = tmap.grid.centre_of(rows, cols)
-        own = np.hypot(*(centres - np.asarray(keep_xy)).transpose(2, 0, 1)) <= radius_m
+        own = np.zeros(tmap.shape, bool)
+        for xy in np.asarray(keep_xy, np.float64).reshape(-1, 2):
+            own |= np.hypot(*(centres - xy).transpose(2, 0, 1)) <= radius_m
         prob[own], count[own] = tmap.prob[own], tmap.count[own]
     return TraversabilityMap(prob=prob, count=count, grid=tmap.grid, frame_id=tmap.frame_id,
                              meta=tmap.meta)
@@ -242,15 +246,33 @@ def _mark_walked(loop: Loop, state: LoopState, since: int, feet_since: int) -> N
 
 
 def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
-    """Plan from the body to the goal; False (and the outcome) when no path is left."""
-    view = footprint_map(tmap, loop.settings.footprint_m, keep_xy=state.body.xy)
+    """Plan from the body to the goal; False (the reason in ``detail``) when there is no
+    path on the map as it is now."""
+    view = footprint_map(tmap, loop.settings.footprint_m,
+                         keep_xy=np.stack([state.body.xy, loop.goal]))
     try:
         state.path = plan(view, state.body.xy, loop.goal, loop.settings.costs).xy
     except InputError as e:
-        state.outcome, state.detail = "stuck", f"no path: {e.problem}"
+        state.path, state.detail = None, f"no path: {e.problem}"
         return False
     state.replans += 1
+    state.detail = ""
     return True
+
+
+def _look_around(loop: Loop, state: LoopState) -> None:
+    """No path: turn in place by 45 degrees over one interval (stepping on the spot), so the
+    next frames see new ground and the evidence can change; it counts as not moving."""
+    t_end = state.body.t + loop.settings.frame_interval_s
+    steps = max(round(loop.settings.frame_interval_s / Motion.substep_s), 1)
+    since, feet_since = len(state.trajectory), len(state.touchdowns)
+    for _ in range(steps):
+        state.body = BodyState(min(state.body.t + Motion.substep_s, t_end), state.body.xy,
+                               state.body.yaw + math.radians(45) / steps)
+        state.trajectory.append((state.body.t, *map(float, state.body.xy)))
+        state.touchdowns.extend(loop.gait.move(state.body.t, state.body.xy, state.body.yaw))
+    state.still += 1
+    _mark_walked(loop, state, since, feet_since)
 
 
 def _walk_interval(loop: Loop, state: LoopState, known: np.ndarray, motion: Motion) -> None:
@@ -286,11 +308,12 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             return state
         if state.still >= loop.settings.patience:
             state.outcome = "stuck"
-            state.detail = f"did not move for {state.still} frames"
+            state.detail = state.detail or f"did not move for {state.still} frames"
             return state
-        if not _replan(loop, state, tmap):
-            return state
-        _walk_interval(loop, state, tmap.known, motion)
+        if _replan(loop, state, tmap):
+            _walk_interval(loop, state, tmap.known, motion)
+        else:
+            _look_around(loop, state)
         if bar is not None:
             bar.update()
 
