@@ -195,5 +195,6 @@ def _write(loop: Loop, state: LoopState, tmp: Path, out: Path, result: dict[str,
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
              f"{result['hazard_footholds']} footholds on hazards")
     (tmp / "navigate.png").write_bytes(map_figure(tmap, hazard_truth=loop.truth, path=walked,
-                                                  truth_path=shortest, title=title))
+                                                  truth_path=shortest, title=title,
+                                                  path_label="walked"))
     (tmp / "navigate.json").write_text(json.dumps(result, indent=1) + "\n", encoding="utf-8")

@@ -75,10 +75,11 @@ def _map_panel(fig: Any, ax: Any, tmap: TraversabilityMap, truth: WorldTruth | N
     ax.set_title(title or f"fused traversability ({tmap.resolution:g} m cells)")
 
 
-def _paths(ax: Any, path: PlannedPath | None, truth_path: PlannedPath | None) -> None:
-    """The planned path (solid) and the truth's shortest safe path (dashed), metre axes."""
+def _paths(ax: Any, path: PlannedPath | None, truth_path: PlannedPath | None,
+           path_label: str = "planned") -> None:
+    """The path (solid) and the truth's shortest safe path (dashed), metre axes."""
     for p, style, label in ((truth_path, "--", "shortest safe (truth)"),
-                            (path, "-", "planned")):
+                            (path, "-", path_label)):
         if p is None:
             continue
         ax.plot(p.xy[:, 0], p.xy[:, 1], style, color="tab:blue" if style == "-" else "k",
@@ -94,14 +95,14 @@ def _paths(ax: Any, path: PlannedPath | None, truth_path: PlannedPath | None) ->
 
 def map_figure(tmap: TraversabilityMap, *, hazard_truth: WorldTruth | None = None,
                path: PlannedPath | None = None, truth_path: PlannedPath | None = None,
-               title: str | None = None) -> bytes:
+               title: str | None = None, path_label: str = "planned") -> bytes:
     """PNG bytes of the fused map (and the planned path), beside the ground-truth hazards.
 
     With ``hazard_truth``: two panels, the ground-truth hazard map (classes coloured,
     traversable light) and the fused P(traversable) map (unknown grey) with the
     ground-truth hazard outlines; the path (and ``truth_path``, the shortest safe path on
     the ground truth, dashed) on both. Without it: the fused map alone. Axes in metres,
-    world frame (x right, y up).
+    world frame (x right, y up). ``path_label`` names the solid path in the legend.
     """
     import matplotlib
 
@@ -118,7 +119,7 @@ def map_figure(tmap: TraversabilityMap, *, hazard_truth: WorldTruth | None = Non
         _truth_panel(axes[0], hazard_truth, tmap.grid.extent)
     _map_panel(fig, axes[-1], tmap, hazard_truth, title)
     for a in axes:
-        _paths(a, path, truth_path)
+        _paths(a, path, truth_path, path_label)
     fig.tight_layout()
     buf = io.BytesIO()
     fig.savefig(buf, format="png")
