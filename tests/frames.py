@@ -10,7 +10,7 @@ import torch
 
 from anomalynav.camera import R_LINK_OPTICAL, intrinsics, pixel_rays
 from anomalynav.data.modalities import Preprocessing
-from anomalynav.data.sortie import Hazard, SortieWriter
+from anomalynav.data.sortie import Hazard, SortieWriter, WorldTruth
 from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.detector import Detector, FittedState
 from anomalynav.models.methods import METHODS
@@ -42,11 +42,11 @@ def random_model(head: str, channels: int = 7, seed: int = 0) -> AnomalyModel:
 
 
 def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 64,
-                 footholds: np.ndarray | None = None) -> Path:
+                 footholds: np.ndarray | None = None, world: WorldTruth | None = None) -> Path:
     """A small sortie of a camera 0.6 m above level ground, pitched 25 deg down.
 
     Pixels above the horizon (and a hole) have no depth; the right third is labelled as a
-    wall, the rest traversable.
+    wall, the rest traversable. ``world``: ground truth stored under world/.
     """
     K = intrinsics(60.0, 60.0, (width - 1) / 2, (height - 1) / 2)
     pitch = np.radians(25.0)
@@ -73,4 +73,6 @@ def write_sortie(root: Path, n_frames: int = 2, width: int = 96, height: int = 6
         if footholds is not None:  # (M, 3) world points, touched down during the walk
             w.set_footholds(np.linspace(0.0, n_frames - 1, len(footholds)),
                             ["LF"] * len(footholds), footholds)
+        if world is not None:
+            w.set_world(world)
     return root

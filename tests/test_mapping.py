@@ -14,8 +14,10 @@ from anomalynav.camera import intrinsics
 from anomalynav.data.artifacts import ModelRecord, load_map
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
+from anomalynav.data.sortie import Hazard, WorldTruth
 from anomalynav.errors import InputError
 from anomalynav.pipeline.mapping import (
+    FusionGrid,
     FusionParams,
     MapSettings,
     ScoreRamp,
@@ -26,6 +28,9 @@ from anomalynav.viz.maps import map_figure
 
 K = intrinsics(50.0, 50.0, 31.5, 23.5)
 H, W = 48, 64
+#: Fusion without the border margin and with every pixel at full confidence: each pixel's
+#: log-odds count as they are (the projection and clamping tests).
+EXACT = {"border_px": 0, "full_confidence_m": 100.0, "full_confidence_cos": 0.0}
 
 
 def looking_down(x: float, y: float, z: float) -> np.ndarray:
@@ -48,7 +53,8 @@ def test_projection_puts_cells_where_they_belong() -> None:
     for u, v, lg in pix:
         depth[v, u] = 3.0
         logit[v, u] = lg
-    params = FusionParams(min_pixels=1, weight=1.0, max_range_m=10)
+    # Isolated pixels: no border margin, full confidence (tested separately below).
+    params = FusionParams(min_pixels=1, weight=1.0, max_range_m=10, **EXACT)
     tmap = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params)
     assert tmap.known.sum() == 3
     for u, v, lg in pix:
@@ -73,7 +79,7 @@ def test_unknown_stays_unknown_and_fusion_is_clamped() -> None:
     logit[:, W // 2:] = -4.0
     logit[:20, 20:30] = np.nan                   # unknown score: never projected
     bounds = (-3.0, -3.0, 3.0, 3.0)
-    params = FusionParams(weight=0.5, min_pixels=1)
+    params = FusionParams(weight=0.5, min_pixels=1, **EXACT)
     one = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params,
                             bounds=bounds)
     many = fuse_observations([(depth, logit, T)] * 10, K, resolution=0.1, params=params,
@@ -558,3 +564,238 @@ def test_map_from_an_infer_folder_runs_no_network(tmp_path: Path, depth_run: Pat
     for name in ("prob.npy", "count.npy", "nav2.pgm", "nav2_cost.pgm"):
         assert (tmp_path / "map" / name).read_bytes() == \
             (tmp_path / "map_direct" / name).read_bytes(), name
+
+
+# --------------------------------------------------------------------------------------------
+# Confidence, border margin, decision levels, truth comparison (issue 13)
+# --------------------------------------------------------------------------------------------
+
+def ground_frame(T: np.ndarray, logit: float, shape: tuple[int, int] = (H, W)
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """Z-depth of level ground (z = 0) seen from pose ``T`` (0 above the horizon), and a
+    constant log-odds image (NaN where there is no depth)."""
+    from anomalynav.camera import pixel_rays
+
+    rays = pixel_rays(K, *shape) @ T[:3, :3].T
+    with np.errstate(divide="ignore"):
+        depth = np.where(rays[..., 2] < -1e-6, -T[2, 3] / rays[..., 2], 0.0)
+    lg = np.where(depth > 0, logit, np.nan).astype(np.float32)
+    return depth.astype(np.float32), lg
+
+
+def pitched(x: float, z: float, pitch_deg: float) -> np.ndarray:
+    """T_world_camera of a camera at (x, 0, z) looking along +x, pitched down by pitch_deg."""
+    from anomalynav.camera import R_LINK_OPTICAL
+
+    a = np.radians(pitch_deg)
+    T = np.eye(4)
+    T[:3, :3] = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0],
+                          [-np.sin(a), 0, np.cos(a)]]) @ R_LINK_OPTICAL
+    T[:3, 3] = [x, 0.0, z]
+    return T
+
+
+def fused_L(frame: tuple[np.ndarray, np.ndarray, np.ndarray], xy: tuple[float, float],
+            params: FusionParams) -> float:
+    """Log-odds of the cell holding ``xy`` after fusing one (depth, logit, T) frame."""
+    grid = GridGeometry((-5.0, -5.0), 0.1, (100, 100))
+    fusion = FusionGrid(grid, K, params)
+    fusion.add_frame(*frame)
+    j, i, inside = grid.cell_of(np.array([xy]))
+    assert inside[0] and fusion.count[j[0], i[0]] == 1
+    return float(fusion.L[j[0], i[0]])
+
+
+def test_far_and_grazing_pixels_move_a_cell_less() -> None:
+    """The same anomalous score seen from 3 m instead of 1 m, or at a grazing angle
+    instead of head on, moves the cell less: confidence min(1, 1.25 m / depth) x
+    min(1, cos(incidence) / 0.25)."""
+    from anomalynav.pipeline.mapping import pixel_confidence
+
+    params = FusionParams(max_range_m=10.0, border_px=0, min_pixels=1)
+    near = fused_L((*ground_frame(looking_down(0.0, 0.0, 1.0), -4.0),
+                    looking_down(0.0, 0.0, 1.0)), (0.0, 0.0), params)
+    far = fused_L((*ground_frame(looking_down(0.0, 0.0, 3.0), -4.0),
+                   looking_down(0.0, 0.0, 3.0)), (0.0, 0.0), params)
+    assert near == pytest.approx(-2.0, abs=1e-6)                 # 0.5 x -4, full confidence
+    assert far == pytest.approx(-2.0 * 1.25 / 3.0, rel=0.02)     # straight down: cos = 1
+    # Grazing: 0.2 m up, the optical axis meets the ground 1.2 m ahead (cos = 0.16).
+    T = pitched(0.0, 0.2, np.degrees(np.arctan2(0.2, 1.2)))
+    graze = fused_L((*ground_frame(T, -4.0), T), (1.25, 0.0), params)
+    head_on = fused_L((*ground_frame(looking_down(1.25, 0.0, 1.2), -4.0),
+                       looking_down(1.25, 0.0, 1.2)), (1.25, 0.0), params)
+    assert head_on == pytest.approx(-2.0, abs=1e-6)               # 1.2 m: within 1.25 m
+    assert graze == pytest.approx(-2.0 * 0.2 / np.hypot(0.2, 1.25) / 0.25, rel=0.1)
+    # The rule itself, pixel by pixel: monotone in range and in incidence, never zero.
+    c = pixel_confidence(np.array([1.0, 1.25, 2.5, 5.0, 2.0, 2.0, 2.0]),
+                         np.array([1.0, 1.0, 1.0, 1.0, 0.25, 0.125, -1.0]), params)
+    np.testing.assert_allclose(c[:6], [1.0, 1.0, 0.5, 0.25, 0.625, 0.3125])
+    assert 0 < c[6] <= 1e-3
+    # Positive evidence is weighed the same way: a far traversable reading counts less.
+    far_up = fused_L((*ground_frame(looking_down(0.0, 0.0, 3.0), 4.0),
+                      looking_down(0.0, 0.0, 3.0)), (0.0, 0.0), params)
+    assert far_up == pytest.approx(-far, rel=1e-6)
+
+
+def test_border_pixels_are_not_projected() -> None:
+    """Pixels within border_px of the finite-score region's edge (image border, NaN holes)
+    never reach the map: an anomalous rim around them leaves every cell traversable."""
+    from anomalynav.pipeline.mapping import usable_pixels
+
+    lg = np.ones((20, 30), np.float32)
+    lg[10, 15] = np.nan
+    ok = usable_pixels(lg, 2)
+    expect = np.zeros((20, 30), bool)
+    expect[2:-2, 2:-2] = True
+    expect[8:13, 13:18] = False                       # chessboard distance <= 2 of the hole
+    np.testing.assert_array_equal(ok, expect)
+    np.testing.assert_array_equal(usable_pixels(lg, 0), np.isfinite(lg))
+
+    T = looking_down(0.0, 0.0, 1.0)
+    depth, logit = ground_frame(T, 4.0)
+    logit[20:26, 30:36] = np.nan                      # a hole in the scores
+    rim = ~usable_pixels(logit, 3) & np.isfinite(logit)
+    logit[rim] = -4.0                                 # edge artefacts: anomalous
+    params = dict(max_range_m=10.0, min_pixels=1)
+    kept = fuse_observations([(depth, logit, T)], K, params=FusionParams(border_px=3, **params))
+    raw = fuse_observations([(depth, logit, T)], K, params=FusionParams(border_px=0, **params))
+    assert np.nanmin(kept.prob) > 0.5
+    assert np.nanmin(raw.prob) < 0.5 and raw.known.sum() > kept.known.sum()
+
+
+def walked_grid(foothold_logits: np.ndarray, params: FusionParams | None = None
+                ) -> FusionGrid:
+    """A FusionGrid whose row 0 holds walked (foothold) cells with the given one-frame
+    log-odds, from frames alone."""
+    params = params or FusionParams()
+    n = len(foothold_logits)
+    grid = FusionGrid(GridGeometry((0.0, 0.0), 0.1, (2, n)), K, params)
+    cells = np.stack([np.arange(n), np.zeros(n, np.int64)], axis=1)
+    grid.add_cell_means(cells, np.asarray(foothold_logits, np.float64) / params.weight)
+    grid.add_walked(cells)
+    return grid
+
+
+def test_decision_level_keeps_target_rate_of_footholds_above_it() -> None:
+    rng = np.random.default_rng(3)
+    evidence = rng.normal(0.0, 1.2, 200)               # footholds from P ~ 0.05 to 0.95
+    params = FusionParams(target_rate=0.05, untraversable_limits=(0.01, 0.99))
+    grid = walked_grid(evidence, params)
+    rule = grid.decision()
+    p = (1 / (1 + np.exp(-np.clip(evidence, params.clamp_min, params.clamp_max)))
+         ).astype(np.float32)
+    below = rule["untraversable_below"]
+    assert np.mean(p < below) <= 0.05 < np.mean(p <= below)       # the highest such level
+    assert rule["calibration_cells"] == 200 and rule["target_rate"] == 0.05
+    assert rule["traversable_from"] == pytest.approx(1 / (1 + np.exp(-1.4)))
+    # to_map records the same rule; the walked override does not enter the calibration.
+    tmap = grid.to_map()
+    assert tmap.meta["decision"] == rule
+    assert np.nanmin(tmap.prob[0]) == pytest.approx(1 / (1 + np.exp(-2.0)))
+    assert sum(tmap.meta["calibration"]["histogram"]["counts"]) == 200
+    # Given foothold cells: only those calibrate.
+    assert grid.decision(np.array([[0, 0], [1, 0], [500, 500]]))["calibration_cells"] == 2
+    # Clamped to the sane range: footholds all scored traversable, or all anomalous.
+    high = FusionParams().untraversable_limits[1]
+    assert walked_grid(np.full(50, 2.0)).decision()["untraversable_below"] == high
+    low = walked_grid(np.full(50, -3.5)).decision()
+    assert low["untraversable_below"] == 0.05 and low["calibration_below"] == 1.0
+    # No foothold observed: the upper limit, the most cautious level.
+    none = FusionGrid(GridGeometry((0.0, 0.0), 0.1, (2, 2)), K).decision()
+    assert none["untraversable_below"] == high and none["calibration_cells"] == 0
+    with pytest.raises(InputError, match="target_rate"):
+        FusionParams(target_rate=0.7)
+    with pytest.raises(InputError, match="untraversable_limits"):
+        FusionParams(untraversable_limits=(0.6, 0.3))
+    with pytest.raises(InputError, match="border_px"):
+        FusionParams(border_px=-1)
+    with pytest.raises(InputError, match="full_confidence_m"):
+        MapSettings(full_confidence_m=0.0)
+
+
+def test_nav2_trinary_map_uses_the_decision_levels(tmp_path: Path) -> None:
+    tmap = example_map()
+    tmap.meta["decision"] = {"untraversable_below": 0.3, "traversable_from": 0.7}
+    out = save_map(tmap, tmp_path / "map")
+    nav = read_nav2_map(out / "nav2.yaml")
+    p = np.nan_to_num(tmap.prob, nan=-1.0)
+    np.testing.assert_array_equal(nav.free, tmap.known & (p >= 0.7))
+    np.testing.assert_array_equal(nav.occupied, tmap.known & (p < 0.3))
+    np.testing.assert_array_equal(nav.unknown, ~(nav.free | nav.occupied))
+    import json
+
+    trinary = json.loads((out / "map.json").read_text())["nav2"]["trinary"]
+    assert (trinary["free_p"], trinary["occupied_p"]) == (0.7, 0.3)
+    # Explicit levels win over the map's own.
+    nav = read_nav2_map(save_map(tmap, tmp_path / "m2", free_p=0.5, occupied_p=0.5)
+                        / "nav2.yaml")
+    np.testing.assert_array_equal(nav.free, tmap.known & (p >= 0.5))
+
+
+def tiny_truth() -> WorldTruth:
+    """A 2 x 3 world at 0.1 m: row 0 free, free, mud; row 1 wall, free, no return."""
+    hazard = np.array([[0, 0, Hazard.MUD], [Hazard.WALL, 0, Hazard.NO_RETURN]], np.uint8)
+    return WorldTruth(height=np.zeros((2, 3), np.float32), hazard=hazard,
+                      material=np.zeros((2, 3), np.uint8), resolution=0.1,
+                      origin=np.array([0.05, 0.05]))
+
+
+def test_map_errors_counts_each_observed_cell() -> None:
+    from anomalynav.pipeline.mapping import map_errors
+
+    # Cells (row, column) centred on the truth's vertices: (0.05 + 0.1 i, 0.05 + 0.1 j).
+    prob = np.array([[0.2, 0.95, 0.85], [0.1, 0.6, 0.3]], np.float32)
+    count = np.ones((2, 3), np.int32)
+    tmap = TraversabilityMap(prob=prob, count=count, grid=GridGeometry((0.0, 0.0), 0.1, (2, 3)),
+                             meta={"decision": {"untraversable_below": 0.4,
+                                                "traversable_from": 0.8}})
+    e = map_errors(tmap, tiny_truth())
+    # Free cells: 0.2 (untraversable), 0.95 (traversable), 0.6 (uncertain).
+    assert e["free"] == {"cells": 3, "untraversable": 1 / 3, "uncertain": pytest.approx(1 / 3),
+                         "traversable": 1 / 3}
+    # Hazards: mud 0.85 (traversable: a miss), wall 0.1 (untraversable); no return left out.
+    assert e["hazard"]["cells"] == 2 and e["hazard_traversable"] == 0.5
+    assert e["free_untraversable"] == pytest.approx(1 / 3) and e["observed_cells"] == 5
+    assert e["classes"]["mud"]["traversable"] == 1.0
+    assert e["classes"]["wall/building"]["untraversable"] == 1.0
+    assert e["reliability"]["cells"] == [0, 1, 1, 0, 0, 0, 1, 0, 1, 1]
+    assert e["reliability"]["traversable_fraction"][8] == 0.0       # the mud cell at 0.85
+    # Unobserved cells do not count; levels may be given.
+    tmap.count[0, 0] = 0
+    e = map_errors(tmap, tiny_truth(), untraversable_below=0.5, traversable_from=0.5)
+    assert e["free"]["cells"] == 2 and e["free_untraversable"] == 0.0
+    assert e["hazard_traversable"] == 0.5
+
+
+def test_map_folder_records_calibration_and_errors(tmp_path: Path) -> None:
+    """build_map on a sortie with ground truth: map.json records the decision, the foothold
+    calibration and the error rates (map_errors), and calibration.png is written."""
+    import json
+
+    from anomalynav.pipeline.infer import score_maps
+    from anomalynav.pipeline.mapping import build_map, map_errors
+
+    hazard = np.zeros((40, 60), np.uint8)
+    hazard[:, 45:] = Hazard.WALL                                 # x >= 2.25 m
+    truth = WorldTruth(height=np.zeros((40, 60), np.float32), hazard=hazard,
+                       material=np.zeros((40, 60), np.uint8), resolution=0.05,
+                       origin=np.array([0.0, -1.0]))
+    feet = np.array([[0.8, 0.1, 0.0], [1.0, -0.1, 0.0], [1.2, 0.1, 0.0]])
+    det = wrap(random_model("svdd"), "svdd-hard", threshold=1e9)     # all traversable
+    sortie = write_sortie(tmp_path / "s", n_frames=3, footholds=feet, world=truth)
+    tmap = build_map(score_maps(det, sortie), MapSettings(resolution=0.1, border_px=2))
+    assert tmap.meta["fusion"]["border_px"] == 2
+    rule = tmap.meta["decision"]
+    assert rule["calibration_cells"] == 3 and "foothold cells" in rule["source"]
+    assert tmap.meta["errors"] == map_errors(tmap, truth)
+    assert tmap.meta["errors"]["free_untraversable"] == 0.0
+    out = save_map(tmap, tmp_path / "map")
+    info = json.loads((out / "map.json").read_text())["meta"]
+    assert info["decision"]["untraversable_below"] == rule["untraversable_below"]
+    assert info["errors"]["free"]["cells"] == tmap.meta["errors"]["free"]["cells"] > 0
+    assert sum(info["calibration"]["histogram"]["counts"]) == 3
+    png = (out / "calibration.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 5000
+    assert load_map(out).meta["decision"] == info["decision"]
+    # A map without truth or calibration still gets its (empty) figure.
+    assert (save_map(example_map(), tmp_path / "plain") / "calibration.png").stat().st_size

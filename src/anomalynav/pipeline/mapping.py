@@ -1,15 +1,20 @@
-"""From dense score maps to a 2D traversability grid: projection and fusion.
+"""From dense score maps to a 2D traversability grid: projection, fusion, the decision rule.
 
 Pipeline (``build_map``): the score maps of a sortie's frames (an infer folder, or computed
 in memory by ``anomalynav.pipeline.infer.score_maps``) are read; each pixel with a finite
-score and a depth in ``[min_range_m, max_range_m]`` is back-projected with the sortie's K
-and the frame's ``T_world_camera`` into the world frame (z up); its (x, y) falls into a
-square cell of side ``resolution``; the score becomes a probability of being traversable
-(``ScoreRamp``, from the model's record: no network is run here); the pixels of one frame
-in one cell are averaged in log-odds, and the cell's log-odds are updated once per frame
-with a weight < 1 and clamped (``FusionParams``). Cells no frame saw stay unknown (NaN
-probability, count 0). The grid is a ``anomalynav.data.grid.TraversabilityMap``; its folder
-is written by ``save_map`` and read by ``anomalynav.data.artifacts.load_map``.
+score, more than ``border_px`` inside the frame's finite-score region and with a depth in
+``[min_range_m, max_range_m]`` is back-projected with the sortie's K and the frame's
+``T_world_camera`` into the world frame (z up); its (x, y) falls into a square cell of side
+``resolution``; the score becomes a probability of being traversable (``ScoreRamp``, from
+the model's record: no network is run here); the pixels of one frame in one cell are
+averaged in log-odds, each weighted by its confidence (lower far away and at grazing
+incidence), and the cell's log-odds are updated once per frame with a weight < 1 and
+clamped (``FusionParams``). Cells no frame saw stay unknown (NaN probability, count 0).
+The decision rule (``decision_rule``, in ``meta["decision"]``) makes each cell
+untraversable, uncertain or traversable, its lower level calibrated on the frames' verdict
+on the robot's own footholds; ``map_errors`` compares a map with a simulated world's truth.
+The grid is a ``anomalynav.data.grid.TraversabilityMap``; its folder is written by
+``save_map`` and read by ``anomalynav.data.artifacts.load_map``.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 
 from anomalynav.atomic import atomic_dir
@@ -34,14 +40,17 @@ from anomalynav.data.artifacts import (
     read_score_maps,
 )
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
+from anomalynav.data.modalities import fals_normals
 from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
-from anomalynav.data.sortie import Frame
+from anomalynav.data.sortie import HAZARD_NAMES, Frame, Hazard, Sortie, WorldTruth
 from anomalynav.errors import InputError, naming
 from anomalynav.pipeline.experience import Experience, experience_cells, start_xy
+from anomalynav.viz.calibration import calibration_figure
 from anomalynav.viz.maps import map_figure
 
 __all__ = ["FusionGrid", "FusionParams", "MapSettings", "ScoreRamp", "build_map",
-           "fuse_observations", "model_range", "save_map"]
+           "decision_rule", "fuse_observations", "map_errors", "map_levels", "model_range",
+           "pixel_confidence", "save_map", "usable_pixels"]
 
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
@@ -125,10 +134,12 @@ class ScoreRamp:
 
 @dataclass(frozen=True)
 class FusionParams:
-    """Log-odds fusion of per-frame observations into cells (FACTS.md §6).
+    """Log-odds fusion of per-frame observations into cells (FACTS.md §6), with per-pixel
+    confidence, and the rule that turns a cell's P(traversable) into a decision.
 
-    Per frame and cell: ``l_obs`` = mean log-odds of the frame's pixels in the cell (only
-    if there are at least ``min_pixels``), clipped to +-``max_obs_logit``; then
+    Per frame and cell: ``l_obs`` = the mean over the frame's usable pixels in the cell
+    (only if there are at least ``min_pixels``) of ``c * clip(l, +-max_obs_logit)``, with
+    ``c`` in (0, 1] the pixel's confidence; then
     ``L = clamp(L + weight * l_obs, clamp_min, clamp_max)`` from a prior L = 0 (P = 0.5).
 
     - ``weight`` < 1: consecutive frames see the same terrain with correlated errors (the
@@ -145,6 +156,47 @@ class FusionParams:
       more ground per pixel than any training patch and score as anomalies (measured on
       the sun site sortie, pixel AUROC 0.99 at 1.5-2.5 m, 0.97 at 2.5-3.5 m, 0.89 at
       3.5-4.5 m, 0.71 at 4.5-6 m). ``min_range_m`` drops the robot's own legs.
+    - ``border_px``: pixels within this many pixels (chessboard distance) of the edge of
+      the frame's finite-score region (the image's patch margin, depth holes, the edge of
+      the scored rows) are dropped: their 32 x 32 patch reaches into invalid depth. On the
+      validation sortie (site world 7, within 3 m) traversable pixels 1 px from the edge
+      were flagged anomalous 14 % of the time, 3-4 px 7.5 %, 5-7 px 4.1 %, 8-11 px 2.2 %,
+      12 px or more 1.5 %. 8 px keeps 83 % of the observed cells; 12 px would drop
+      another 19 % for a third fewer false anomalies.
+    - Confidence ``c = c_range * c_incidence``: ``c_range = min(1, full_confidence_m /
+      depth)`` and ``c_incidence = min(1, cos_incidence / full_confidence_cos)``, where
+      ``cos_incidence`` is the cosine between the reversed camera ray and the surface
+      normal (FALS normals of the depth frame; world up where no normal is valid, the
+      ground being roughly level): 1 head on, 0 grazing. Far and grazing pixels cover more
+      ground per pixel than the foothold patches the detector was trained on. Measured on
+      the validation sortie (pixels more than 8 px inside): the log likelihood ratio of a
+      flagged pixel, ln(P(flag | hazard) / P(flag | traversable)), falls to 0.73 / 0.55 /
+      0.47 of its value within 1.5 m at 1.75 / 2.25 / 2.75 m, as 1.25 m / depth does
+      (0.71 / 0.56 / 0.45); at 2.5-3 m traversable pixels at cos < 0.15 were flagged 28 %
+      of the time, 0.2-0.25 4.4 %, above 0.25 3 %. The surface normal, not world up:
+      walls, boxes and vegetation are seen head on (median cos 0.81 against their normal,
+      0.09 against world up), so against world up their evidence would vanish.
+
+    Decision (``decision_rule``): a cell is untraversable below ``untraversable_below`` =
+    the P below which only ``target_rate`` of the observed foothold cells' frames-only P
+    falls, clamped to ``untraversable_limits``; traversable from ``traversable_from`` =
+    sigmoid(min(``traversable_logit``, ``clamp_max``)); uncertain in between.
+
+    - ``untraversable_limits`` (0.05, 0.35): one frame at the 3 m range limit whose pixels
+      all flag a cell gives it P = sigmoid(-0.5 x 4 x 1.25 / 3) = 0.30, so 0.35 marks that
+      and anything stronger, while a cell with weaker or mixed evidence stays uncertain.
+      On the validation sorties (site worlds 7 and 11) the level 0.35 marks 3.2 % / 4.9 %
+      of the observed free cells untraversable and 76 % / 79 % of the hazard cells (0.40:
+      4.4 % / 6.3 %, 0.5: 7.3 % / 9.2 %); the other hazard cells are uncertain. The
+      footholds' 2 % quantile was 0.69 / 0.52 there, so the limit applied: the
+      calibration lowers the level only where the detector scores its own footholds
+      worse. The lower limit keeps a saturated anomaly
+      (P = 0.03) untraversable whatever the footholds say.
+    - ``traversable_logit`` 1.4 (P = 0.80): one full-confidence frame in which the cell
+      scores like the median held-out foothold patch reaches weight x ln 19 = 1.47; a cell
+      seen only from afar needs several agreeing frames. On both validation sorties no
+      observed hazard cell reached 0.8 (mud, the hardest, stays below 0.7); free cells
+      saturate at 0.88.
     """
 
     weight: float = 0.5
@@ -155,6 +207,12 @@ class FusionParams:
     min_range_m: float = 0.3
     max_range_m: float = 4.0
     pixel_step: int = 1
+    border_px: int = 8
+    full_confidence_m: float = 1.25
+    full_confidence_cos: float = 0.25
+    target_rate: float = 0.02
+    untraversable_limits: tuple[float, float] = (0.05, 0.35)
+    traversable_logit: float = 1.4
 
     def __post_init__(self) -> None:
         if not 0 < self.weight <= 1:
@@ -165,23 +223,98 @@ class FusionParams:
             raise InputError("need 0 <= min_range_m < max_range_m")
         if self.min_pixels < 1 or self.pixel_step < 1 or not self.max_obs_logit > 0:
             raise InputError("min_pixels and pixel_step must be >= 1, max_obs_logit > 0")
+        self._check_confidence()
+        self._check_decision()
+
+    def _check_confidence(self) -> None:
+        if not (isinstance(self.border_px, int) and not isinstance(self.border_px, bool)
+                and 0 <= self.border_px <= 64):
+            raise InputError(f"border_px must be an integer in [0, 64], got {self.border_px!r}")
+        if not (_finite(self.full_confidence_m) and self.full_confidence_m > 0):
+            raise InputError("full_confidence_m must be a finite number of metres > 0, got "
+                             f"{self.full_confidence_m!r}")
+        if not (_finite(self.full_confidence_cos) and 0 <= self.full_confidence_cos <= 1):
+            raise InputError("full_confidence_cos must be in [0, 1], got "
+                             f"{self.full_confidence_cos!r}")
+
+    def _check_decision(self) -> None:
+        if not (_finite(self.target_rate) and 0 <= self.target_rate < 0.5):
+            raise InputError(f"target_rate must be in [0, 0.5), got {self.target_rate!r}")
+        lim = self.untraversable_limits
+        if not (isinstance(lim, tuple) and len(lim) == 2 and all(_finite(v) for v in lim)
+                and 0 < lim[0] <= lim[1] <= 1):
+            raise InputError("untraversable_limits must be (low, high) with 0 < low <= high "
+                             f"<= 1, got {lim!r}")
+        if not _finite(self.traversable_logit):
+            raise InputError(f"traversable_logit must be finite, got "
+                             f"{self.traversable_logit!r}")
+
+
+def _finite(value: Any) -> bool:
+    """A real number (not a bool) that is finite."""
+    return (isinstance(value, int | float) and not isinstance(value, bool)
+            and math.isfinite(value))
+
+
+def usable_pixels(logit: np.ndarray, border_px: int) -> np.ndarray:
+    """(H, W) bool: finite pixels more than ``border_px`` pixels (chessboard distance) from
+    any non-finite pixel or the image border, i.e. inside the frame's finite-score region
+    (``FusionParams.border_px``: patches near its edge reach into invalid depth)."""
+    finite = np.isfinite(np.asarray(logit))
+    if border_px == 0:
+        return finite
+    padded = np.pad(finite, 1).astype(np.uint8)  # the image border counts as an edge
+    inside = cv2.distanceTransform(padded, cv2.DIST_C, 3)[1:-1, 1:-1]
+    return inside > border_px
+
+
+def pixel_confidence(depth: np.ndarray, cos_incidence: np.ndarray, params: FusionParams
+                     ) -> np.ndarray:
+    """Confidence in (0, 1] of pixels at z-depth ``depth`` (m) seen at ``cos_incidence``
+    (cosine between the reversed camera ray and the surface normal, 1 head on, 0 grazing):
+    ``min(1, full_confidence_m / depth) * min(1, cos_incidence / full_confidence_cos)``
+    (``FusionParams``; the second factor is 1 when full_confidence_cos is 0), floored at
+    1e-3 so that a grazing view still counts a little."""
+    d = np.maximum(np.asarray(depth, dtype=np.float64), 1e-9)
+    c = np.minimum(1.0, params.full_confidence_m / d)
+    if params.full_confidence_cos > 0:
+        c = c * np.clip(np.asarray(cos_incidence) / params.full_confidence_cos, 0.0, 1.0)
+    return np.maximum(c, 1e-3)
 
 
 def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
-             params: FusionParams) -> tuple[np.ndarray, np.ndarray]:
-    """World (x, y) (N, 2) float64 and log-odds (N,) of a frame's usable pixels."""
+             params: FusionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World (x, y) (N, 2) float64, log-odds (N,) and confidence (N,) of a frame's usable
+    pixels: finite, inside the finite-score region by ``border_px``, depth in range."""
     s = params.pixel_step
     d = np.asarray(depth, dtype=np.float64)[::s, ::s]
     lg = np.asarray(logit)[::s, ::s]
-    ok = (np.isfinite(lg) & np.isfinite(d) & (d >= params.min_range_m)
-          & (d <= params.max_range_m))
+    ok = (usable_pixels(logit, params.border_px)[::s, ::s] & np.isfinite(d)
+          & (d >= params.min_range_m) & (d <= params.max_range_m))
     rows, cols = np.nonzero(ok)
     x_ax, y_ax = ray_axes(K, *np.shape(depth))
-    z = d[rows, cols]
-    p_cam = np.stack([x_ax[cols * s] * z, y_ax[rows * s] * z, z], axis=1)
+    x, y, z = x_ax[cols * s], y_ax[rows * s], d[rows, cols]
     T = np.asarray(T_world_camera, dtype=np.float64)
+    p_cam = np.stack([x * z, y * z, z], axis=1)
     xy = p_cam @ T[:2, :3].T + T[:2, 3]
-    return xy, lg[rows, cols].astype(np.float64)
+    cos = _cos_incidence(depth, K, T[:3, :3], rows * s, cols * s, p_cam / z[:, None], params)
+    return xy, lg[rows, cols].astype(np.float64), pixel_confidence(z, cos, params)
+
+
+def _cos_incidence(depth: np.ndarray, K: np.ndarray, R: np.ndarray, rows: np.ndarray,
+                   cols: np.ndarray, rays: np.ndarray, params: FusionParams) -> np.ndarray:
+    """(N,) cosine between the reversed camera ray of pixels (rows, cols) ((N, 3) optical
+    rays, any length) and the surface normal there (FALS normals of the depth frame, in the
+    gravity-aligned world frame; ``R`` = rotation optical -> world), world up where the
+    normal is invalid (holes, depth jumps: the ground is roughly level)."""
+    if params.full_confidence_cos == 0 or len(rows) == 0:
+        return np.ones(len(rows))
+    ray = rays @ R.T
+    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
+    normals, valid = fals_normals(np.asarray(depth, dtype=np.float32), K, R)
+    n = np.where(valid[rows, cols, None], normals[rows, cols].astype(np.float64),
+                 np.array([0.0, 0.0, 1.0]))
+    return -(ray * n).sum(axis=1)
 
 
 def _check_cells(lo: np.ndarray, hi: np.ndarray, res: float, source: Path | None) -> None:
@@ -212,15 +345,16 @@ def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
     return f.astype(np.int64)
 
 
-def _frame_means(cell: np.ndarray, lg: np.ndarray, params: FusionParams
+def _frame_means(cell: np.ndarray, lg: np.ndarray, conf: np.ndarray, params: FusionParams
                  ) -> tuple[np.ndarray, np.ndarray]:
-    """Cells (M, 2) seen by at least ``min_pixels`` of a frame's pixels, and their clipped
-    mean log-odds (M,)."""
+    """Cells (M, 2) seen by at least ``min_pixels`` of a frame's pixels, and their evidence
+    (M,): the mean over the cell's pixels of confidence x clipped log-odds."""
     c0 = cell.min(axis=0)
     span = cell.max(axis=0) - c0 + 1
     key = (cell[:, 1] - c0[1]) * span[0] + (cell[:, 0] - c0[0])
     uniq, inv, n = np.unique(key, return_inverse=True, return_counts=True)
-    total = np.bincount(inv, weights=np.clip(lg, -params.max_obs_logit, params.max_obs_logit))
+    clipped = np.clip(lg, -params.max_obs_logit, params.max_obs_logit)
+    total = np.bincount(inv, weights=conf * clipped)
     keep = n >= params.min_pixels
     uniq, mean = uniq[keep], total[keep] / n[keep]
     return np.stack([uniq % span[0] + c0[0], uniq // span[0] + c0[1]], axis=1), mean
@@ -248,14 +382,14 @@ def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
     for depth, logit, T in observations:
-        xy, lg = _project(depth, logit, T, K, params)
+        xy, lg, conf = _project(depth, logit, T, K, params)
         f = _floor_cells(xy, res, src)
         if window is not None:
             inside = ((f >= window[0]) & (f <= window[1])).all(axis=1)
-            f, lg = f[inside], lg[inside]
+            f, lg, conf = f[inside], lg[inside], conf[inside]
         if len(f) == 0:
             continue
-        cells, mean = _frame_means(_int_cells(f, res, src), lg, params)
+        cells, mean = _frame_means(_int_cells(f, res, src), lg, conf, params)
         per_frame.append((cells, mean))
         if len(cells):
             lo = np.minimum(lo, cells.min(axis=0))
@@ -269,7 +403,8 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
                       params: FusionParams = FusionParams(),
                       bounds: tuple[float, float, float, float] | None = None,
                       source: str | Path | None = None,
-                      walked: np.ndarray | None = None) -> TraversabilityMap:
+                      walked: np.ndarray | None = None,
+                      footholds: np.ndarray | None = None) -> TraversabilityMap:
     """Fuse per-pixel log-odds of traversability of many frames into a grid.
 
     Args:
@@ -286,8 +421,10 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
         walked: (M, 2) int64 cells (column, row; floor(xy / resolution)) the robot walked on
             (``pipeline.experience``): inside the map (unless ``bounds`` cut them), set to
             the traversable clamp after fusion and counted as one more observation.
+        footholds: (F, 2) int64 cells holding the robot's footholds, on which the decision
+            levels are calibrated (``FusionGrid.decision``); default: the walked cells.
     Returns:
-        The fused map (frame id "odom"; ``meta`` records the fusion).
+        The fused map (frame id "odom"; ``meta`` records the fusion and the decision).
     Raises:
         InputError: bad resolution or bounds, no pixel projected, non-finite world points,
             or a grid of more than ``MAX_CELLS`` cells.
@@ -317,7 +454,7 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
     for cells, mean in per_frame:
         fusion.add_cell_means(cells, mean)
     fusion.add_walked(walked)
-    return fusion.to_map()
+    return fusion.to_map(footholds)
 
 
 class FusionGrid:
@@ -346,16 +483,17 @@ class FusionGrid:
     def add_frame(self, depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray,
                   source: Path | None = None) -> None:
         """Fuse one frame: (H, W) z-depth (m), (H, W) log-odds (NaN unknown), (4, 4) pose."""
-        xy, lg = _project(depth, logit, T_world_camera, self.K, self.params)
+        xy, lg, conf = _project(depth, logit, T_world_camera, self.K, self.params)
         f = _floor_cells(xy, self.grid.resolution, source)
         last = self.first_cell + np.asarray(self.grid.shape[::-1]) - 1
         inside = ((f >= self.first_cell) & (f <= last)).all(axis=1)
         if inside.any():
             self.add_cell_means(*_frame_means(f[inside].astype(np.int64), lg[inside],
-                                              self.params))
+                                              conf[inside], self.params))
 
     def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
-        """One frame's update: (M, 2) int64 cells inside the grid, (M,) mean log-odds."""
+        """One frame's update: (M, 2) int64 cells inside the grid, (M,) evidence (the mean
+        of confidence x clipped log-odds over the frame's pixels in each cell)."""
         p = self.params
         c = cells - self.first_cell
         j, i = c[:, 1], c[:, 0]
@@ -368,20 +506,85 @@ class FusionGrid:
         c = cells[self._inside(cells)] - self.first_cell
         self.walked[c[:, 1], c[:, 0]] = True
 
-    def to_map(self) -> TraversabilityMap:
+    def calibration_p(self, foothold_cells: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, str]:
+        """(N,) float32 frames-only P(traversable) of the observed calibration cells, and
+        what they are: ``foothold_cells`` ((M, 2) int64 cells, column and row; those inside
+        the grid), or all walked cells when None. ``L`` holds the frames' evidence alone
+        (the walked override is applied only in ``to_map``), so the robot's own ground
+        says how the frames score terrain known to be traversable."""
+        if foothold_cells is None:
+            mask, what = self.walked, "walked cells"
+        else:
+            cells = np.asarray(foothold_cells, dtype=np.int64).reshape(-1, 2)
+            c = cells[self._inside(cells)] - self.first_cell
+            mask = np.zeros(self.grid.shape, dtype=bool)
+            mask[c[:, 1], c[:, 0]] = True
+            what = "foothold cells"
+        sel = mask & (self.count > 0)
+        return (1.0 / (1.0 + np.exp(-self.L[sel]))).astype(np.float32), what
+
+    def decision(self, foothold_cells: np.ndarray | None = None) -> dict[str, Any]:
+        """The decision levels from this grid's own state (``decision_rule`` on
+        ``calibration_p(foothold_cells)``): call it again as the robot walks to recalibrate
+        on the footholds so far."""
+        return decision_rule(*self.calibration_p(foothold_cells), self.params)
+
+    def to_map(self, foothold_cells: np.ndarray | None = None) -> TraversabilityMap:
         """The fused map: walked cells at the traversable clamp with one more observation;
-        cells never observed are unknown (NaN, count 0)."""
+        cells never observed are unknown (NaN, count 0). ``meta["decision"]`` holds the
+        decision levels calibrated on ``foothold_cells`` (default: the walked cells) and
+        ``meta["calibration"]`` the histogram of their frames-only P."""
         L = np.where(self.walked, self.params.clamp_max, self.L)
         count = self.count + self.walked
         prob = (1.0 / (1.0 + np.exp(-L))).astype(np.float32)
         prob[count == 0] = np.nan
-        info = {"fusion": {"method": "log-odds, one weighted update per frame per cell, "
-                                     "clamped",
+        calib_p, what = self.calibration_p(foothold_cells)
+        edges = np.linspace(0.0, 1.0, 51)
+        info = {"fusion": {"method": "log-odds, one confidence-weighted update per frame per "
+                                     "cell, clamped",
                            **{k: getattr(self.params, k)
                               for k in self.params.__dataclass_fields__}},
-                "n_frames_fused": self.n_frames}
+                "n_frames_fused": self.n_frames,
+                "decision": decision_rule(calib_p, what, self.params),
+                "calibration": {
+                    "cells": len(calib_p), "what": f"frames-only P of observed {what}",
+                    "histogram": {"edges": edges.round(4).tolist(),
+                                  "counts": np.histogram(calib_p, edges)[0].tolist()}}}
         return TraversabilityMap(prob=prob, count=count.astype(np.int32), grid=self.grid,
                                  meta=info)
+
+
+def decision_rule(foothold_p: np.ndarray, what: str = "calibration cells",
+                  params: FusionParams = FusionParams()) -> dict[str, Any]:
+    """The map's three states from the frames-only P(traversable) of cells known to be
+    traversable (the robot's footholds): ``meta["decision"]``.
+
+    ``untraversable_below``: the highest level with at most ``target_rate`` of the (N,)
+    ``foothold_p`` strictly below it (the k-th smallest, k = floor(target_rate N)), clamped
+    to ``untraversable_limits``; their upper limit (the most cautious level) when N = 0.
+    ``traversable_from``: sigmoid(min(traversable_logit, clamp_max)), at least
+    ``untraversable_below``: the evidence of one near frame that scores like the median
+    held-out foothold patch (weight x ln 19 = 1.47 in log-odds), or of several farther or
+    weaker views that agree; one frame of far or grazing pixels does not reach it.
+    """
+    p = np.sort(np.asarray(foothold_p, dtype=np.float32).ravel())
+    lo, hi = params.untraversable_limits
+    n = len(p)
+    if n == 0:
+        quantile, below = None, float(hi)
+        source = f"no observed {what}: the upper limit (the most cautious level)"
+    else:
+        quantile = float(p[min(math.floor(params.target_rate * n), n - 1)])
+        below = float(min(max(quantile, lo), hi))
+        source = (f"frames-only P of {n} observed {what}: at most target_rate of them below, "
+                  f"clamped to [{lo:g}, {hi:g}]")
+    free = 1.0 / (1.0 + math.exp(-min(params.traversable_logit, params.clamp_max)))
+    return {"untraversable_below": below, "traversable_from": float(max(free, below)),
+            "target_rate": params.target_rate, "calibration_cells": n, "source": source,
+            "calibration_quantile": quantile,
+            "calibration_below": float(np.mean(p < below)) if n else None,
+            "traversable_logit": params.traversable_logit}
 
 
 @dataclass(frozen=True)
@@ -400,6 +603,9 @@ class MapSettings:
             default the sortie's odometry frame (ingested logs record it), else "odom".
         experience: the robot's own footholds and swept path as known traversable cells
             (``pipeline.experience.Experience``); None leaves the map to the frames alone.
+        target_rate, traversable_logit, border_px, full_confidence_m,
+            full_confidence_cos: override these ``FusionParams`` fields of ``params`` (or of
+            the model's default), keeping the rest; None keeps them.
     """
 
     resolution: float = 0.1
@@ -410,6 +616,11 @@ class MapSettings:
     bounds: tuple[float, float, float, float] | None = None
     frame_id: str | None = None
     experience: Experience | None = field(default_factory=Experience)
+    target_rate: float | None = None
+    traversable_logit: float | None = None
+    border_px: int | None = None
+    full_confidence_m: float | None = None
+    full_confidence_cos: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution)
@@ -420,6 +631,14 @@ class MapSettings:
             raise InputError(f"every must be a positive integer, got {self.every!r}")
         if self.bounds is not None:
             _bounds_cells(self.bounds, float(self.resolution), None)
+        self.fusion_params(self.params or FusionParams())  # the overrides are checked here
+
+    def fusion_params(self, base: FusionParams) -> FusionParams:
+        """``base`` with this settings' fusion overrides (those that are not None)."""
+        names = ("target_rate", "traversable_logit", "border_px", "full_confidence_m",
+                 "full_confidence_cos")
+        given = {k: getattr(self, k) for k in names if getattr(self, k) is not None}
+        return replace(base, **given) if given else base
 
 
 def _about(path: str | None) -> contextlib.AbstractContextManager[None]:
@@ -459,7 +678,10 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
         settings: resolution, frames, ramp overrides, fusion, bounds, frame id.
         progress: tqdm bar over the fused frames.
     Returns:
-        The fused ``TraversabilityMap``; ``meta`` records the model, ramp and fusion.
+        The fused ``TraversabilityMap``; ``meta`` records the model, ramp and fusion, the
+        decision levels calibrated on the sortie's foothold cells (``decision``,
+        ``calibration``) and, when the sortie has a world's ground truth, ``errors``
+        (``map_errors``).
     """
     from tqdm import tqdm
 
@@ -470,6 +692,7 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
     if params is None:
         with _about(model.run):
             params, range_source = model_range(model)
+    params = settings.fusion_params(params)
     ramps: list[ScoreRamp] = []
     if settings.scale is not None or "q95" in model.score_quantiles:
         with _about(model.run):
@@ -490,35 +713,130 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
         "model": {"method": model.method, "modalities": model.modalities, "run": model.run},
         "sortie": str(sortie.root), "every": settings.every,
         "max_range_source": range_source, "start_xy": list(start_xy(sortie))}
-    walked = None
-    if settings.experience is not None:
-        walked = experience_cells(sortie, float(settings.resolution), settings.experience,
-                                  MAX_CELLS)
-        meta["experience"] = {
-            "foot_radius_m": settings.experience.foot_radius_m,
-            "body_radius_m": settings.experience.body_radius_m,
-            "cells": len(walked), "footholds": len(sortie.footholds),
-            "rule": "cells within foot_radius_m of a foothold or body_radius_m of the camera's "
-                    "swept ground track: traversable clamp, one more observation"}
+    walked, feet = _walk(sortie, settings, meta)
     tmap = fuse_observations(observations(), sortie.K, resolution=settings.resolution,
                              params=params, bounds=settings.bounds, source=sortie.root,
-                             walked=walked)
+                             walked=walked, footholds=feet)
     tmap = replace(tmap, frame_id=frame_id, meta={**tmap.meta, **meta})
     ramp = ramps[0]
     tmap.meta["ramp"] = {"threshold": ramp.threshold, "scale": ramp.scale,
                          "source": ramp.source,
                          "formula": "P = 1 / (1 + exp((score - threshold) / scale))"}
+    truth = sortie.world
+    if truth is not None:
+        tmap.meta["errors"] = map_errors(tmap, truth)
     return tmap
+
+
+def _walk(sortie: Sortie, settings: MapSettings, meta: dict[str, Any]
+          ) -> tuple[np.ndarray | None, np.ndarray]:
+    """The walked cells (None without ``settings.experience``; recorded in ``meta``) and
+    the (F, 2) int64 cells holding the sortie's footholds, which calibrate the decision."""
+    res = float(settings.resolution)
+    xy = np.asarray(sortie.footholds.xyz, dtype=np.float64).reshape(-1, 3)[:, :2]
+    with np.errstate(over="ignore", invalid="ignore"):
+        f = np.floor(xy / res)
+    f = f[(np.abs(f) <= 2.0**52).all(axis=1)]  # NaN too; a grid that far is refused anyway
+    feet = np.unique(f.astype(np.int64), axis=0).reshape(-1, 2)
+    if settings.experience is None:
+        return None, feet
+    walked = experience_cells(sortie, res, settings.experience, MAX_CELLS)
+    meta["experience"] = {
+        "foot_radius_m": settings.experience.foot_radius_m,
+        "body_radius_m": settings.experience.body_radius_m,
+        "cells": len(walked), "footholds": len(sortie.footholds),
+        "rule": "cells within foot_radius_m of a foothold or body_radius_m of the camera's "
+                "swept ground track: traversable clamp, one more observation"}
+    return walked, feet
+
+
+# --------------------------------------------------------------------------------------------
+# The map against ground truth
+# --------------------------------------------------------------------------------------------
+
+def map_levels(tmap: TraversabilityMap, untraversable_below: float | None = None,
+               traversable_from: float | None = None) -> tuple[float, float]:
+    """The decision levels (untraversable below, traversable from): those given, else the
+    map's ``meta["decision"]``, else the detector's own decision 0.5 for both."""
+    rule = tmap.meta.get("decision")
+    rule = rule if isinstance(rule, dict) else {}
+    below = untraversable_below if untraversable_below is not None else \
+        float(rule.get("untraversable_below", 0.5))
+    free = traversable_from if traversable_from is not None else \
+        float(rule.get("traversable_from", max(below, 0.5)))
+    if not 0 < below <= free <= 1:
+        raise InputError(f"need 0 < untraversable_below ({below:g}) <= traversable_from "
+                         f"({free:g}) <= 1")
+    return below, free
+
+
+def _states(p: np.ndarray, below: float, free: float) -> dict[str, Any]:
+    """Cell count and the shares marked untraversable / uncertain / traversable (None when
+    there are no cells)."""
+    n = int(p.size)
+    if n == 0:
+        return {"cells": 0, "untraversable": None, "uncertain": None, "traversable": None}
+    bad, good = float(np.mean(p < below)), float(np.mean(p >= free))
+    return {"cells": n, "untraversable": bad, "uncertain": 1.0 - bad - good,
+            "traversable": good}
+
+
+def _reliability(p: np.ndarray, free: np.ndarray, bins: int = 10) -> dict[str, Any]:
+    """Per P bin (``bins`` equal bins of [0, 1]): cells and the fraction truly traversable."""
+    edges = np.linspace(0.0, 1.0, bins + 1)
+    idx = np.clip(np.floor(p * bins).astype(np.int64), 0, bins - 1)
+    n = np.bincount(idx, minlength=bins)
+    k = np.bincount(idx, weights=free.astype(np.float64), minlength=bins)
+    frac = [None if c == 0 else float(v / c) for v, c in zip(k, n, strict=True)]
+    return {"edges": edges.round(6).tolist(), "cells": n.tolist(),
+            "traversable_fraction": frac}
+
+
+def map_errors(tmap: TraversabilityMap, truth: WorldTruth, *,
+               untraversable_below: float | None = None,
+               traversable_from: float | None = None) -> dict[str, Any]:
+    """The map's decisions over its observed cells against a simulated world's truth.
+
+    Each observed cell (count > 0, finite P) takes the hazard class at its centre
+    (``truth.hazard_at``; "no return" cells are left out) and the state of the decision
+    levels (``map_levels``: given, else ``tmap.meta["decision"]``, else 0.5): untraversable
+    if P < untraversable_below, traversable if P >= traversable_from, uncertain between.
+
+    Returns:
+        ``untraversable_below``, ``traversable_from``; ``free_untraversable`` (the share of
+        truly free observed cells marked untraversable: false anomalies) and
+        ``hazard_traversable`` (the share of hazard cells marked traversable: misses);
+        ``free`` and ``hazard`` (``cells`` and the shares ``untraversable``, ``uncertain``,
+        ``traversable``), the same per hazard class name in ``classes``; ``reliability``
+        (``edges`` of ten P bins, ``cells`` and ``traversable_fraction`` per bin). Shares are
+        None where there are no cells.
+    """
+    below, free_p = map_levels(tmap, untraversable_below, traversable_from)
+    rows, cols = np.nonzero(tmap.known & np.isfinite(tmap.prob))
+    hz = truth.hazard_at(tmap.grid.centre_of(rows, cols)).astype(np.int64)
+    p = tmap.prob[rows, cols].astype(np.float64)
+    scored = hz != Hazard.NO_RETURN
+    free, hazard = scored & (hz == Hazard.NONE), scored & (hz != Hazard.NONE)
+    out: dict[str, Any] = {"untraversable_below": below, "traversable_from": free_p,
+                           "observed_cells": int(scored.sum()),
+                           "free": _states(p[free], below, free_p),
+                           "hazard": _states(p[hazard], below, free_p)}
+    out["free_untraversable"] = out["free"]["untraversable"]
+    out["hazard_traversable"] = out["hazard"]["traversable"]
+    out["classes"] = {HAZARD_NAMES.get(int(c), str(int(c))): _states(p[hz == c], below, free_p)
+                      for c in np.unique(hz[scored])}
+    out["reliability"] = _reliability(p[scored], free[scored])
+    return out
 
 
 # --------------------------------------------------------------------------------------------
 # The map folder
 # --------------------------------------------------------------------------------------------
 
-def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.5,
-             occupied_p: float = 0.5) -> Path:
-    """Write a map folder (``anomalynav.data.artifacts``: arrays, map.json, nav2 maps, a
-    figure; read back by ``load_map``); returns ``out_dir``.
+def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float | None = None,
+             occupied_p: float | None = None) -> Path:
+    """Write a map folder (``anomalynav.data.artifacts``: arrays, map.json, nav2 maps,
+    figures; read back by ``load_map``); returns ``out_dir``.
 
     Written atomically: the folder appears complete or not at all; an existing folder is
     replaced only if it is an earlier map folder, and never the sortie of ``tmap.meta``.
@@ -527,12 +845,19 @@ def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.
         tmap: the map.
         out_dir: the folder.
         free_p, occupied_p: P(traversable) thresholds of the trinary nav2 map: free if
-            P >= free_p, occupied (lethal) if P < occupied_p, unknown in between.
+            P >= free_p, occupied (lethal) if P < occupied_p, unknown in between. None: the
+            map's decision levels (``meta["decision"]``: ``traversable_from``,
+            ``untraversable_below``), else 0.5.
     """
     out = Path(out_dir)
     sortie = tmap.meta.get("sortie")
     check_map_out(out, sortie if isinstance(sortie, str) else None)
+    occupied_p, free_p = map_levels(tmap, occupied_p, free_p)
     trinary = tmap.occupancy(free_p, occupied_p)
+    errors = tmap.meta.get("errors")
+    calibration_png = calibration_figure(
+        tmap.meta.get("decision"), tmap.meta.get("calibration"),
+        errors.get("reliability") if isinstance(errors, dict) else None)
     with atomic_dir(out) as tmp:
         np.save(tmp / "prob.npy", np.ascontiguousarray(tmap.prob, dtype=np.float32),
                 allow_pickle=False)
@@ -542,6 +867,7 @@ def save_map(tmap: TraversabilityMap, out_dir: str | Path, *, free_p: float = 0.
         write_nav2_map(tmp / "nav2_cost.yaml", OccupancyGrid(tmap.cost_percent(), tmap.grid),
                        mode="raw")
         (tmp / "map.png").write_bytes(map_figure(tmap))
+        (tmp / "calibration.png").write_bytes(calibration_png)
         (tmp / "map.json").write_text(map_description(tmap, free_p, occupied_p),
                                       encoding="utf-8")
     return out
