@@ -331,9 +331,26 @@ def map_(
     device: Annotated[str | None, typer.Option(
         help="With a run folder: device to score on (auto, cpu, cuda, cuda:N, mps; default: "
              "the model's).")] = None,
+    target_rate: Annotated[float | None, typer.Option(
+        help="Share of the robot's observed foothold cells allowed below the "
+             "'untraversable' level (default 0.02).")] = None,
+    traversable_logit: Annotated[float | None, typer.Option(
+        help="Log-odds from which a cell counts as traversable (default 1.4 = P 0.80).")
+                                 ] = None,
+    border_px: Annotated[int | None, typer.Option(
+        help="Drop pixels within this many pixels of the edge of a frame's scored region "
+             "(default 8).")] = None,
+    full_confidence_m: Annotated[float | None, typer.Option(
+        help="Pixels farther than this count less: confidence = this / depth (default "
+             "1.25 m).")] = None,
+    full_confidence_cos: Annotated[float | None, typer.Option(
+        help="Pixels seen more grazing than this cosine to the surface normal count less; 0 "
+             "switches it off (default 0.25).")] = None,
     progress: Progress = True,
 ) -> None:
-    """Project every frame's scores to 3D and fuse them into a 2D traversability grid."""
+    """Project every frame's scores to 3D and fuse them into a 2D traversability grid; cells
+    are traversable, uncertain or untraversable by a rule calibrated on the robot's own
+    footholds (map.json decision, calibration.png)."""
     from anomalynav.data.artifacts import check_map_out, read_score_maps
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import MapSettings, build_map, save_map
@@ -351,7 +368,10 @@ def map_(
                          inputs[0])
     check_map_out(out, sortie)  # before the slow part
     with naming(sortie):  # --resolution, --every: what they make of this sortie
-        settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id)
+        settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id,
+                               target_rate=target_rate, traversable_logit=traversable_logit,
+                               border_px=border_px, full_confidence_m=full_confidence_m,
+                               full_confidence_cos=full_confidence_cos)
         if len(inputs) == 2:
             det = _load_detector(run_dir, device)
             source = score_maps(det, sortie, every=every, progress=progress)

@@ -245,9 +245,11 @@ class FusionParams:
                 and 0 < lim[0] <= lim[1] <= 1):
             raise InputError("untraversable_limits must be (low, high) with 0 < low <= high "
                              f"<= 1, got {lim!r}")
-        if not _finite(self.traversable_logit):
-            raise InputError(f"traversable_logit must be finite, got "
-                             f"{self.traversable_logit!r}")
+        if not (_finite(self.traversable_logit)
+                and 0 < self.traversable_logit <= self.clamp_max):
+            raise InputError(f"traversable_logit must be in (0, clamp_max = "
+                             f"{self.clamp_max:g}] (P above 0.5 that fused evidence can "
+                             f"reach), got {self.traversable_logit!r}")
 
 
 def _finite(value: Any) -> bool:
