@@ -21,7 +21,9 @@ map folder (``pipeline.mapping.save_map`` / ``load_map``)::
                    traversable), unknown grey, axes in metres
     prob.npy       (H, W) float32 P(traversable), NaN = unknown      (lossless)
     count.npy      (H, W) int32 frames that observed each cell      (lossless)
-    map.json       resolution, origin, shape, frame id, conventions, how it was made
+    map.json       resolution, origin, shape, frame id, conventions, how it was made, the
+                   decision rule and calibration (and error rates against world truth)
+    calibration.png  reliability diagram and the foothold cells' P with the decision levels
     nav2.yaml      ROS map_server / nav2 map, mode trinary: free (254) = P >= free_p,
     nav2.pgm         occupied (0) = P < occupied_p, unknown (205) otherwise / unseen;
                      free_thresh 0.196 so that 205 reloads as unknown (FACTS.md §6)
