@@ -164,6 +164,23 @@ def _one_thread(enabled: bool) -> None:
         torch.set_num_threads(1)
 
 
+def markdown(summary: list[dict[str, Any]]) -> str:
+    """The summary as a markdown table (docs/benchmarks.md)."""
+    def num(v: float | None, fmt: str) -> str:
+        return "-" if v is None else format(v, fmt)
+
+    lines = ["| labels | condition | runs | reached | runs with hazard footholds | hazard "
+             "footholds | length / shortest | length / shortest for the footprint | "
+             "outcomes |", "|---|---|---|---|---|---|---|---|---|"]
+    for s in summary:
+        outcomes = ", ".join(f"{k} {v}" for k, v in s["outcomes"].items())
+        lines.append(f"| {s['labels']} | {s['condition']} | {s['runs']} | "
+                     f"{s['success']:.0%} | {s['runs_with_hazard_footholds']} | "
+                     f"{s['hazard_footholds']} | {num(s['mean_ratio'], '.2f')} | "
+                     f"{num(s['mean_ratio_footprint'], '.2f')} | {outcomes} |")
+    return "\n".join(lines)
+
+
 def _worlds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -204,8 +221,7 @@ def main() -> None:
                   f"{row['outcome']:<10} {row['path_length_m']:6.1f} m  hazard footholds "
                   f"{row['hazard_footholds']}  ({row['wall_s']:.0f} s)", flush=True)
             _write_results(args.work, run, pairs, rows, t0)  # partial results survive a stop
-    for s in summarise(rows):
-        print(json.dumps(s))
+    print(markdown(summarise(rows)))
     print(f"results: {args.work / 'results.json'} ({(time.perf_counter() - t0) / 60:.1f} min)")
 
 
