@@ -247,17 +247,28 @@ def _mark_walked(loop: Loop, state: LoopState, since: int, feet_since: int) -> N
 
 def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     """Plan from the body to the goal; False (the reason in ``detail``) when there is no
-    path on the map as it is now."""
-    view = footprint_map(tmap, loop.settings.footprint_m,
-                         keep_xy=np.stack([state.body.xy, loop.goal]))
-    try:
-        state.path = plan(view, state.body.xy, loop.goal, loop.settings.costs).xy
-    except InputError as e:
-        state.path, state.detail = None, f"no path: {e.problem}"
-        return False
-    state.replans += 1
-    state.detail = ""
-    return True
+    path on the map as it is now.
+
+    The footprint view keeps the goal's own cells (a false anomaly beside it must not make
+    it unreachable); only when the robot's own cell is blocked in that view (a false
+    anomaly within the footprint) is the ground around the robot kept too, to let it leave.
+    Keeping it always would let a path squeeze through a gap next to the robot (a thin
+    wall's), feet landing on the wall beside it.
+    """
+    fp = loop.settings.footprint_m
+    for keep in (loop.goal[None], np.stack([state.body.xy, loop.goal])):
+        view = footprint_map(tmap, fp, keep_xy=keep)
+        try:
+            state.path = plan(view, state.body.xy, loop.goal, loop.settings.costs).xy
+        except InputError as e:
+            state.path, state.detail = None, f"no path: {e.problem}"
+            if "start cell is impassable" not in e.problem:
+                return False
+            continue
+        state.replans += 1
+        state.detail = ""
+        return True
+    return False
 
 
 def _look_around(loop: Loop, state: LoopState) -> None:
