@@ -71,18 +71,21 @@ def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
     path = np.array([[1.0, 1.0], [1.0, 4.0]])  # straight up (+y) ...
     body = BodyState(0.0, np.array([1.0, 1.0]), 0.0)  # ... while facing +x
     m = Motion()
-    body, moved = step_towards(body, path, known, grid, m)
-    assert moved and body.xy == pytest.approx([1.0, 1.0])  # turned in place
+    body, moved, blocked = step_towards(body, path, known, grid, m)
+    assert moved and blocked is None and body.xy == pytest.approx([1.0, 1.0])  # turned
     assert body.yaw == pytest.approx(m.turn_rate * m.substep_s)
     for _ in range(30):
-        body, _ = step_towards(body, path, known, grid, m)
+        body = step_towards(body, path, known, grid, m).body
     assert body.xy[1] > 1.5 and body.xy[0] == pytest.approx(1.0)
     # towards unobserved ground (x >= 3 m) it stops short of the frontier
     path = np.array([body.xy, [4.5, body.xy[1]]])
     body.yaw = 0.0
     for _ in range(60):
-        body, _ = step_towards(body, path, known, grid, m)
-    assert 2.5 < body.xy[0] <= 3.05 - m.known_radius_m + 1e-9  # first unknown centre 3.05
+        step = step_towards(body, path, known, grid, m)
+        body = step.body
+    assert 2.3 < body.xy[0] <= 3.05 - m.known_radius_m + 1e-9  # first unknown centre 3.05
+    assert not step.moved and step.blocked_at is not None
+    assert step.blocked_at[0] > body.xy[0]  # where it wanted to go
 
 
 def test_footprint_map_takes_the_worst_cell_within_the_radius() -> None:

@@ -31,7 +31,7 @@ from anomalynav.data.sortie import (
     WorldTruth,
 )
 from anomalynav.errors import InputError
-from anomalynav.navigation.walker import BodyState, Motion, step_towards
+from anomalynav.navigation.walker import BodyState, Motion, disc_cells, step_towards
 from anomalynav.pipeline.experience import Experience, walked_cells
 from anomalynav.pipeline.mapping import FusionGrid, FusionParams, ScoreRamp
 from anomalynav.pipeline.planning import CostModel, plan
@@ -219,6 +219,10 @@ class Loop:
     writer: Any
     phase: float
     experience: Experience = field(default_factory=Experience)
+    #: (H, W) bool: the clear ground around the start, known without a frame
+    start_known: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
+    #: (H, W) bool: unobserved cells the robot was blocked by (impassable to the planner)
+    unobservable: np.ndarray = field(default_factory=lambda: np.zeros((0, 0), bool))
 
 
 def _sense(loop: Loop, state: LoopState) -> None:
@@ -256,6 +260,11 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     wall's), feet landing on the wall beside it.
     """
     fp = loop.settings.footprint_m
+    blind = loop.unobservable & (loop.fusion.count == 0)
+    if blind.any():
+        tmap = TraversabilityMap(prob=np.where(blind, 0.0, tmap.prob).astype(np.float32),
+                                 count=np.where(blind, 1, tmap.count).astype(np.int32),
+                                 grid=tmap.grid, frame_id=tmap.frame_id, meta=tmap.meta)
     for keep in (loop.goal[None], np.stack([state.body.xy, loop.goal])):
         view = footprint_map(tmap, fp, keep_xy=keep)
         try:
@@ -286,16 +295,27 @@ def _look_around(loop: Loop, state: LoopState) -> None:
     _mark_walked(loop, state, since, feet_since)
 
 
-def _walk_interval(loop: Loop, state: LoopState, known: np.ndarray, motion: Motion) -> None:
-    """Follow the current path for one frame interval, placing footholds."""
+def _walk_interval(loop: Loop, state: LoopState, motion: Motion) -> None:
+    """Follow the current path for one frame interval, placing footholds.
+
+    Only ground a frame has observed (or the start's clear ground) may take a foot; where
+    the path asks for more, the unobserved cells there are marked unobservable: they lie
+    in the camera's blind zone in front of the feet, so no later frame will see them from
+    here, and the planner treats them as impassable from now on.
+    """
     assert state.path is not None
     t_end = state.body.t + loop.settings.frame_interval_s
     moved = False
     since, feet_since = len(state.trajectory), len(state.touchdowns)
+    seen = (loop.fusion.count > 0) | loop.start_known
     while state.body.t < t_end - 1e-9:
-        state.body, step_moved = step_towards(state.body, state.path, known,
-                                              loop.fusion.grid, motion)
-        moved |= step_moved
+        step = step_towards(state.body, state.path, seen, loop.fusion.grid, motion)
+        state.body = step.body
+        moved |= step.moved
+        if step.blocked_at is not None:
+            cells = disc_cells(loop.fusion.grid, step.blocked_at, motion.known_radius_m)
+            if cells is not None:
+                loop.unobservable[cells] |= ~seen[cells]
         state.trajectory.append((state.body.t, *map(float, state.body.xy)))
         state.touchdowns.extend(loop.gait.move(state.body.t, state.body.xy,
                                                      state.body.yaw))
@@ -322,7 +342,7 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             state.detail = state.detail or f"did not move for {state.still} frames"
             return state
         if _replan(loop, state, tmap):
-            _walk_interval(loop, state, tmap.known, motion)
+            _walk_interval(loop, state, motion)
         else:
             _look_around(loop, state)
         if bar is not None:

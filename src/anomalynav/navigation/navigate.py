@@ -81,6 +81,8 @@ def _start(loop: Loop, start: np.ndarray) -> LoopState:
     clear = Experience(foot_radius_m=0.0, body_radius_m=loop.settings.start_clear_m)
     loop.fusion.add_walked(walked_cells(np.zeros((0, 2)), start[None],
                                         loop.settings.resolution, clear, MAX_CELLS))
+    loop.start_known = loop.fusion.walked.copy()
+    loop.unobservable = np.zeros(loop.fusion.grid.shape, bool)
     return state
 
 

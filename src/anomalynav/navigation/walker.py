@@ -3,20 +3,23 @@
 The body moves along the path polyline at walking speed and faces where it goes; when the
 path turns away by more than ``max_heading_error`` it first turns in place (a quadruped
 can), so the camera, which looks forward, sees the ground before the body walks onto it.
-It never steps where the map knows nothing: the body's next position must have every cell
-within ``known_radius_m`` observed (the frontier of the map waits for the next frame).
+It never steps where no frame has looked: the body's next position must have every cell
+within ``known_radius_m`` (where its feet can land) observed, else it stops there and says
+where it was blocked (the frontier waits for the next frame, or the loop marks the ground
+it cannot see as impassable).
 """
 
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from anomalynav.data.grid import GridGeometry
 
-__all__ = ["BodyState", "Motion", "along", "step_towards"]
+__all__ = ["BodyState", "Motion", "Step", "along", "disc_cells", "step_towards"]
 
 
 @dataclass(frozen=True)
@@ -28,7 +31,7 @@ class Motion:
         max_heading_error: rad; beyond it the robot turns in place before walking on.
         lookahead_m: the heading aims at the path point this far ahead.
         known_radius_m: the cells within this radius of the body's next position must be
-            observed before it moves there.
+            observed before it moves there (the feet land up to 0.40 m from the body).
         substep_s: time step of the motion (and of the gait's body poses).
     """
 
@@ -36,7 +39,7 @@ class Motion:
     turn_rate: float = 1.2
     max_heading_error: float = math.radians(35)
     lookahead_m: float = 0.6
-    known_radius_m: float = 0.3
+    known_radius_m: float = 0.45
     substep_s: float = 0.1
 
 
@@ -65,12 +68,14 @@ def along(path: np.ndarray, xy: np.ndarray, dist: float) -> np.ndarray:
     return np.array([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
 
 
-def _known_disc(known: np.ndarray, grid: GridGeometry, xy: np.ndarray, radius: float) -> bool:
-    """All cells whose centre lies within ``radius`` of ``xy`` are inside and observed."""
+def disc_cells(grid: GridGeometry, xy: np.ndarray, radius: float
+               ) -> tuple[np.ndarray, np.ndarray] | None:
+    """Rows and columns of the cells whose centre lies within ``radius`` of ``xy``; None
+    when some of them lie outside the grid."""
     k = math.ceil(radius / grid.resolution) + 1
     j, i, inside = grid.cell_of(xy[None])
     if not inside[0]:
-        return False
+        return None
     rows = np.arange(int(j[0]) - k, int(j[0]) + k + 1)
     cols = np.arange(int(i[0]) - k, int(i[0]) + k + 1)
     rr, cc = np.meshgrid(rows, cols, indexing="ij")
@@ -79,26 +84,35 @@ def _known_disc(known: np.ndarray, grid: GridGeometry, xy: np.ndarray, radius: f
     rr, cc = rr.ravel()[near], cc.ravel()[near]
     h, w = grid.shape
     if rr.min() < 0 or cc.min() < 0 or rr.max() >= h or cc.max() >= w:
-        return False
-    return bool(known[rr, cc].all())
+        return None
+    return rr, cc
+
+
+class Step(NamedTuple):
+    """One substep: the new body state, whether it moved (turning counts), and the
+    position it could not walk to for want of observed ground (else None)."""
+
+    body: BodyState
+    moved: bool
+    blocked_at: np.ndarray | None = None
 
 
 def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: GridGeometry,
-                 motion: Motion) -> tuple[BodyState, bool]:
-    """One substep of following ``path`` (N, 2): the new body state and whether it moved
-    (turning counts); it stays put when the next position is not yet observed."""
+                 motion: Motion) -> Step:
+    """One substep of following ``path`` (N, 2) over the (H, W) bool ``known`` cells."""
     dt = motion.substep_s
     target = along(path, body.xy, motion.lookahead_m)
     gap = target - body.xy
     if np.hypot(*gap) < 1e-6:
-        return BodyState(body.t + dt, body.xy, body.yaw), False
+        return Step(BodyState(body.t + dt, body.xy, body.yaw), False)
     error = math.remainder(math.atan2(gap[1], gap[0]) - body.yaw, math.tau)
     turn = float(np.clip(error, -motion.turn_rate * dt, motion.turn_rate * dt))
     if abs(error) > motion.max_heading_error:
-        return BodyState(body.t + dt, body.xy, body.yaw + turn), True
+        return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True)
     nxt = along(path, body.xy, motion.speed * dt)
-    if not _known_disc(known, grid, nxt, motion.known_radius_m):
+    cells = disc_cells(grid, nxt, motion.known_radius_m)
+    if cells is None or not known[cells].all():
         if abs(turn) < 1e-3:
-            return BodyState(body.t + dt, body.xy, body.yaw), False
-        return BodyState(body.t + dt, body.xy, body.yaw + turn), True
-    return BodyState(body.t + dt, nxt, body.yaw + turn), True
+            return Step(BodyState(body.t + dt, body.xy, body.yaw), False, nxt)
+        return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True, nxt)
+    return Step(BodyState(body.t + dt, nxt, body.yaw + turn), True)
