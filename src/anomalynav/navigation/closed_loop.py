@@ -280,6 +280,13 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     return False
 
 
+def _move_body(loop: Loop, state: LoopState, body: BodyState) -> None:
+    """The body at its next substep pose: recorded, and the gait's new touchdowns."""
+    state.body = body
+    state.trajectory.append((body.t, *map(float, body.xy)))
+    state.touchdowns.extend(loop.gait.move(body.t, body.xy, body.yaw))
+
+
 def _look_around(loop: Loop, state: LoopState) -> None:
     """No path: turn in place by 45 degrees over one interval (stepping on the spot), so the
     next frames see new ground and the evidence can change; it counts as not moving."""
@@ -287,10 +294,9 @@ def _look_around(loop: Loop, state: LoopState) -> None:
     steps = max(round(loop.settings.frame_interval_s / Motion.substep_s), 1)
     since, feet_since = len(state.trajectory), len(state.touchdowns)
     for _ in range(steps):
-        state.body = BodyState(min(state.body.t + Motion.substep_s, t_end), state.body.xy,
-                               state.body.yaw + math.radians(45) / steps)
-        state.trajectory.append((state.body.t, *map(float, state.body.xy)))
-        state.touchdowns.extend(loop.gait.move(state.body.t, state.body.xy, state.body.yaw))
+        _move_body(loop, state, BodyState(min(state.body.t + Motion.substep_s, t_end),
+                                          state.body.xy,
+                                          state.body.yaw + math.radians(45) / steps))
     state.still += 1
     _mark_walked(loop, state, since, feet_since)
 
@@ -310,15 +316,12 @@ def _walk_interval(loop: Loop, state: LoopState, motion: Motion) -> None:
     seen = (loop.fusion.count > 0) | loop.start_known
     while state.body.t < t_end - 1e-9:
         step = step_towards(state.body, state.path, seen, loop.fusion.grid, motion)
-        state.body = step.body
+        _move_body(loop, state, step.body)
         moved |= step.moved
         if step.blocked_at is not None:
             cells = disc_cells(loop.fusion.grid, step.blocked_at, motion.known_radius_m)
             if cells is not None:
                 loop.unobservable[cells] |= ~seen[cells]
-        state.trajectory.append((state.body.t, *map(float, state.body.xy)))
-        state.touchdowns.extend(loop.gait.move(state.body.t, state.body.xy,
-                                                     state.body.yaw))
         if np.hypot(*(state.body.xy - loop.goal)) <= loop.settings.goal_tolerance_m:
             break
     state.still = 0 if moved else state.still + 1

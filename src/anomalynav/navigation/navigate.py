@@ -20,6 +20,7 @@ import numpy as np
 from anomalynav import __version__
 from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.artifacts import MAX_CELLS, path_csv
+from anomalynav.data.grid import PlannedPath
 from anomalynav.data.sortie import SortieWriter
 from anomalynav.errors import InputError
 from anomalynav.navigation.closed_loop import (
@@ -86,14 +87,19 @@ def _start(loop: Loop, start: np.ndarray) -> LoopState:
     return state
 
 
-def _result(loop: Loop, state: LoopState, start: np.ndarray, wall_s: float,
-            run: str | None) -> dict[str, Any]:
-    """navigate.json's content."""
-    walked = walked_path(state, loop.fusion.grid)
+def _shortest(loop: Loop, start: np.ndarray) -> PlannedPath | None:
+    """The shortest hazard-free path from start to goal on the true grid, if there is one."""
     try:
-        shortest: float | None = truth_shortest_path(loop.truth, start, loop.goal).length
+        return truth_shortest_path(loop.truth, start, loop.goal)
     except InputError:
-        shortest = None
+        return None
+
+
+def _result(loop: Loop, state: LoopState, walked: PlannedPath, truth_path: PlannedPath | None,
+            wall_s: float, run: str | None) -> dict[str, Any]:
+    """navigate.json's content."""
+    start = walked.xy[0]
+    shortest = None if truth_path is None else truth_path.length
     hazards = hazard_footholds(state.touchdowns, loop.truth)
     s = loop.settings
     return {
@@ -176,24 +182,23 @@ def navigate(run: str | Path | None, out: str | Path,
             writer.set_footholds([td[0] for td in tds], [td[1] for td in tds],
                                  np.asarray([td[2] for td in tds], np.float64).reshape(-1, 3))
             writer.set_world(loop.truth)
-        result = _result(loop, state, start, round(time.perf_counter() - t0, 2),
+        walked, shortest = walked_path(state, loop.fusion.grid), _shortest(loop, start)
+        result = _result(loop, state, walked, shortest, round(time.perf_counter() - t0, 2),
                          None if det is None else det[1])
-        _write(loop, state, tmp, out, result)
+        _write(loop, tmp, out, result, (walked, shortest))
     return result
 
 
-def _write(loop: Loop, state: LoopState, tmp: Path, out: Path, result: dict[str, Any]) -> None:
-    """The map, path, figure and navigate.json into the folder being written."""
+def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
+           paths: tuple[PlannedPath, PlannedPath | None]) -> None:
+    """The map, path, figure and navigate.json into the folder being written; ``paths``:
+    the walked one and the shortest safe one on the true grid."""
+    walked, shortest = paths
     tmap = loop.fusion.to_map()
     tmap = replace(tmap, meta={**tmap.meta, "sortie": str(out / "sortie"),
                                "start_xy": result["start_xy"]})
     save_map(tmap, tmp / "map")
-    walked = walked_path(state, loop.fusion.grid)
     (tmp / "path.csv").write_text(path_csv(walked), encoding="utf-8")
-    try:
-        shortest = truth_shortest_path(loop.truth, walked.xy[0], loop.goal)
-    except InputError:
-        shortest = None
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
              f"{result['hazard_footholds']} footholds on hazards")
     (tmp / "navigate.png").write_bytes(map_figure(tmap, hazard_truth=loop.truth, path=walked,
