@@ -31,7 +31,9 @@ class Motion:
         max_heading_error: rad; beyond it the robot turns in place before walking on.
         lookahead_m: the heading aims at the path point this far ahead.
         known_radius_m: the cells within this radius of the body's next position must be
-            observed before it moves there (the feet land up to 0.40 m from the body).
+            observed before it moves there (the feet land up to 0.40 m from the body)...
+        known_share: ... at least this share of them (single cells go unobserved where the
+            map drops pixels beside depth holes), and the cell under the body itself.
         substep_s: time step of the motion (and of the gait's body poses).
     """
 
@@ -40,6 +42,7 @@ class Motion:
     max_heading_error: float = math.radians(35)
     lookahead_m: float = 0.6
     known_radius_m: float = 0.45
+    known_share: float = 0.9
     substep_s: float = 0.1
 
 
@@ -111,7 +114,9 @@ def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: Gri
         return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True)
     nxt = along(path, body.xy, motion.speed * dt)
     cells = disc_cells(grid, nxt, motion.known_radius_m)
-    if cells is None or not known[cells].all():
+    j, i, _ = grid.cell_of(nxt[None])
+    if (cells is None or known[cells].mean() < motion.known_share
+            or not known[int(j[0]), int(i[0])]):
         if abs(turn) < 1e-3:
             return Step(BodyState(body.t + dt, body.xy, body.yaw), False, nxt)
         return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True, nxt)
