@@ -83,7 +83,8 @@ def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
     for _ in range(60):
         step = step_towards(body, path, known, grid, m)
         body = step.body
-    assert 2.3 < body.xy[0] <= 3.05 - m.known_radius_m + 1e-9  # first unknown centre 3.05
+    # stops once more than 10 % of its footprint would be unobserved (x >= 3 m unknown)
+    assert 3.0 - m.known_radius_m < body.xy[0] < 3.0 - 0.2 * m.known_radius_m
     assert not step.moved and step.blocked_at is not None
     assert step.blocked_at[0] > body.xy[0]  # where it wanted to go
 
