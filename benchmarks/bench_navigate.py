@@ -34,11 +34,14 @@ from typing import Any
 import numpy as np
 
 from anomalynav.data.anna import load_anna
+from anomalynav.data.artifacts import load_map
+from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.models.detector import Detector
 from anomalynav.navigation.closed_loop import NavigateSettings, start_is_clear
 from anomalynav.navigation.navigate import navigate
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
+from anomalynav.pipeline.mapping import map_errors
 from anomalynav.pipeline.planning import inflate, truth_shortest_path
 from anomalynav.sim import SimSettings, simulate_sortie
 from anomalynav.sim.world import build_world
@@ -120,10 +123,22 @@ def one_run(job: tuple[str | None, Path, dict[str, Any], str]) -> dict[str, Any]
     row["ratio"] = r["path_length_m"] / pair["shortest_m"] if r["reached"] else None
     row["ratio_footprint"] = (r["path_length_m"] / pair["shortest_footprint_m"]
                               if r["reached"] else None)
-    errors = json.loads((out / "map" / "map.json").read_text()).get("errors")
-    if errors:
-        row["map_errors"] = errors
+    row["map_errors"] = map_quality(out)
     return row
+
+
+def map_quality(out: Path) -> dict[str, Any]:
+    """The final map's error rates over observed cells against the world's truth."""
+    errors = json.loads((out / "map" / "map.json").read_text())["meta"].get("errors")
+    if errors is None:  # navigate folders written before navigate recorded them
+        errors = map_errors(load_map(out / "map"), read_sortie(out / "sortie").world)
+    return {k: errors[k] for k in ("observed_cells", "free_untraversable",
+                                   "hazard_traversable")}
+
+
+def _mean(values: Any) -> float | None:
+    vals = [v for v in values if v is not None]
+    return float(np.mean(vals)) if vals else None
 
 
 def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -143,6 +158,10 @@ def summarise(rows: list[dict[str, Any]]) -> list[dict[str, Any]]:
                 "mean_ratio": float(np.mean([r["ratio"] for r in ok])) if ok else None,
                 "mean_ratio_footprint": (float(np.mean([r["ratio_footprint"] for r in ok]))
                                          if ok else None),
+                "map_free_untraversable": _mean(r["map_errors"]["free_untraversable"]
+                                                for r in sel),
+                "map_hazard_traversable": _mean(r["map_errors"]["hazard_traversable"]
+                                                for r in sel),
                 "outcomes": {o: sum(r["outcome"] == o for r in sel)
                              for o in dict.fromkeys(r["outcome"] for r in sel)}})
     return out
@@ -171,13 +190,16 @@ def markdown(summary: list[dict[str, Any]]) -> str:
 
     lines = ["| labels | condition | runs | reached | runs with hazard footholds | hazard "
              "footholds | length / shortest | length / shortest for the footprint | "
-             "outcomes |", "|---|---|---|---|---|---|---|---|---|"]
+             "map: free marked untraversable | map: hazard marked traversable | outcomes |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for s in summary:
         outcomes = ", ".join(f"{k} {v}" for k, v in s["outcomes"].items())
         lines.append(f"| {s['labels']} | {s['condition']} | {s['runs']} | "
                      f"{s['success']:.0%} | {s['runs_with_hazard_footholds']} | "
                      f"{s['hazard_footholds']} | {num(s['mean_ratio'], '.2f')} | "
-                     f"{num(s['mean_ratio_footprint'], '.2f')} | {outcomes} |")
+                     f"{num(s['mean_ratio_footprint'], '.2f')} | "
+                     f"{num(s['map_free_untraversable'], '.1%')} | "
+                     f"{num(s['map_hazard_traversable'], '.2%')} | {outcomes} |")
     return "\n".join(lines)
 
 

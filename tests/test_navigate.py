@@ -140,6 +140,8 @@ def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:
     assert straight - settings.goal_tolerance_m - 0.01 < result["path_length_m"]
     assert result["path_length_m"] < 1.3 * result["shortest_safe_m"]
     on_disk = json.loads((out / "navigate.json").read_text())
+    errors = on_disk["map_errors"]
+    assert errors["observed_cells"] > 100 and errors["hazard_traversable"] in (None, 0.0)
     assert on_disk["frames"] == result["frames"] >= 5
     sortie = read_sortie(out / "sortie")
     assert len(sortie) == result["frames"]

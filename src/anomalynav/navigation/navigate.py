@@ -36,7 +36,13 @@ from anomalynav.navigation.closed_loop import (
 )
 from anomalynav.navigation.walker import BodyState
 from anomalynav.pipeline.experience import Experience, walked_cells
-from anomalynav.pipeline.mapping import FusionGrid, FusionParams, model_range, save_map
+from anomalynav.pipeline.mapping import (
+    FusionGrid,
+    FusionParams,
+    map_errors,
+    model_range,
+    save_map,
+)
 from anomalynav.pipeline.planning import truth_shortest_path
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.gait import Gait
@@ -195,8 +201,11 @@ def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
     the walked one and the shortest safe one on the true grid."""
     walked, shortest = paths
     tmap = loop.fusion.to_map()
+    errors = map_errors(tmap, loop.truth)
     tmap = replace(tmap, meta={**tmap.meta, "sortie": str(out / "sortie"),
-                               "start_xy": result["start_xy"]})
+                               "start_xy": result["start_xy"], "errors": errors})
+    result["map_errors"] = {k: errors[k] for k in ("observed_cells", "free_untraversable",
+                                                   "hazard_traversable")}
     save_map(tmap, tmp / "map")
     (tmp / "path.csv").write_text(path_csv(walked), encoding="utf-8")
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
