@@ -90,12 +90,12 @@ def pick_pair(world_seed: int, footprint: float, clear: float) -> dict[str, Any]
     pass between them on the true grid (``world_seed`` seeds the draw)."""
     world = build_world("site", world_seed)
     rng = np.random.default_rng([world_seed, 13])
+    wet = world.truth_for(True)  # the hazards of every condition (puddles hold water)
     for _ in range(2000):
         s = rng.uniform([2.0, 2.0], [SIZE[0] - 2.0, SIZE[1] - 2.0])
         g = rng.uniform([2.0, 2.0], [SIZE[0] - 2.0, SIZE[1] - 2.0])
         if not 15.0 <= float(np.hypot(*(g - s))) <= 30.0:
             continue
-        wet = world.truth_for(True)  # the hazards of every condition (puddles hold water)
         if not (start_is_clear(wet, s, clear) and start_is_clear(wet, g, footprint)):
             continue
         fit = footprint_shortest(world, s, g, footprint)
