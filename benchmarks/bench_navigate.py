@@ -229,7 +229,7 @@ def main() -> None:
     defaults = NavigateSettings()
     pairs = [pick_pair(w, defaults.footprint_m, defaults.start_clear_m)
              for w in _worlds(args.worlds)]
-    conds = args.conditions.split(",")
+    conds = [c for c in args.conditions.split(",") if c]
     jobs = [(str(run), args.work / "runs" / f"w{p['world']}_{c}", p, c)
             for p in pairs for c in conds]
     jobs += [(None, args.work / "runs" / f"w{p['world']}_{c}_truth", p, c)

@@ -17,7 +17,7 @@ from anomalynav.navigation.closed_loop import (
     map_grid,
     start_is_clear,
 )
-from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
+from anomalynav.navigation.walker import BodyState, Motion, along, footing, step_towards
 from anomalynav.sim.gait import Gait
 from anomalynav.sim.robot import HIPS, Robot
 
@@ -77,16 +77,26 @@ def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
     for _ in range(30):
         body = step_towards(body, path, known, grid, m).body
     assert body.xy[1] > 1.5 and body.xy[0] == pytest.approx(1.0)
-    # towards unobserved ground (x >= 3 m) it stops short of the frontier
+    # towards unobserved ground (x >= 3 m) it stops where a front hip would leave the seen
     path = np.array([body.xy, [4.5, body.xy[1]]])
     body.yaw = 0.0
     for _ in range(60):
         step = step_towards(body, path, known, grid, m)
         body = step.body
-    # stops once more than 10 % of its footprint would be unobserved (x >= 3 m unknown)
-    assert 3.0 - m.known_radius_m < body.xy[0] < 3.0 - 0.2 * m.known_radius_m
-    assert not step.moved and step.blocked_at is not None
-    assert step.blocked_at[0] > body.xy[0]  # where it wanted to go
+    assert 3.0 - 0.34 - m.speed * m.substep_s < body.xy[0] < 3.0 - 0.34
+    assert not step.moved and step.blocked_by is not None
+    rows, cols = step.blocked_by
+    assert len(cols) == 2 and (cols == 30).all()  # the two front feet's cells, just beyond
+    assert not known[rows, cols].any()
+
+
+def test_footing_is_the_body_and_hip_cells_at_the_pose() -> None:
+    grid = GridGeometry((0.0, 0.0), 0.1, (50, 50))
+    rows, cols = footing(grid, np.array([2.05, 2.05]), math.pi / 2)  # facing +y
+    assert (rows[0], cols[0]) == (20, 20)
+    # hips at (+-0.34 forward, +-0.22 left): facing +y, forward is +y and left is -x
+    assert sorted(zip(rows[1:].tolist(), cols[1:].tolist(), strict=True)) == [
+        (17, 18), (17, 22), (23, 18), (23, 22)]
 
 
 def test_footprint_map_takes_the_worst_cell_within_the_radius() -> None:

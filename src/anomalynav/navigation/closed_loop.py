@@ -31,7 +31,7 @@ from anomalynav.data.sortie import (
     WorldTruth,
 )
 from anomalynav.errors import InputError
-from anomalynav.navigation.walker import BodyState, Motion, disc_cells, step_towards
+from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
 from anomalynav.pipeline.experience import Experience, walked_cells
 from anomalynav.pipeline.mapping import FusionGrid, FusionParams, ScoreRamp
 from anomalynav.pipeline.planning import CostModel, plan
@@ -73,6 +73,8 @@ class NavigateSettings:
         cell_step: the model scores every n-th cell of its dense map along each axis
             (``Detector.score_image``): at 2 m a stride-8 cell is 4 cm, finer than the
             map's cells, and the flow head is most of a frame's cost.
+        back_off_m: how far it walks back along its own path when the ground in front of
+            its feet stays unobserved (the camera's blind zone) and it cannot go on.
     """
 
     world_seed: int = 0
@@ -89,6 +91,7 @@ class NavigateSettings:
     resolution: float = 0.1
     start_clear_m: float = 1.2
     cell_step: int = 2
+    back_off_m: float = 0.6
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -101,7 +104,7 @@ class NavigateSettings:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= 10):
                 raise InputError(f"{name} must be in (0, 10], got {v!r}")
-        for name in ("footprint_m", "start_clear_m"):
+        for name in ("footprint_m", "start_clear_m", "back_off_m"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 2):
                 raise InputError(f"{name} must be in [0, 2] m, got {v!r}")
@@ -198,6 +201,8 @@ class LoopState:
     frames: int = 0
     replans: int = 0
     still: int = 0
+    #: the last interval stopped at unobserved ground the path needed
+    blocked: bool = False
     outcome: str = ""
     detail: str = ""
     path: np.ndarray | None = None
@@ -301,6 +306,31 @@ def _look_around(loop: Loop, state: LoopState) -> None:
     _mark_walked(loop, state, since, feet_since)
 
 
+def _back_off(loop: Loop, state: LoopState, motion: Motion) -> None:
+    """Blocked twice by ground no frame has seen: walk backwards along the walked path for
+    one interval (at most ``back_off_m``), still facing ahead, so the camera sees the
+    ground just in front of the feet and the path's start leaves the blind cells beside
+    it; it counts as not moving."""
+    pts = np.asarray([p[1:] for p in state.trajectory], np.float64)[::-1]
+    keep = np.concatenate([[True], np.hypot(*np.diff(pts, axis=0).T) > 1e-6])
+    back = pts[keep]
+    t_end = state.body.t + loop.settings.frame_interval_s
+    since, feet_since = len(state.trajectory), len(state.touchdowns)
+    if len(back) > 1:
+        goal = along(back, back[0], loop.settings.back_off_m)
+        back = np.vstack([back[:np.searchsorted(
+            np.cumsum(np.r_[0.0, np.hypot(*np.diff(back, axis=0).T)]),
+            loop.settings.back_off_m)], goal])
+    d = motion.speed * motion.substep_s
+    while state.body.t < t_end - 1e-9:
+        xy = along(back, state.body.xy, d) if len(back) > 1 else state.body.xy
+        _move_body(loop, state, BodyState(min(state.body.t + motion.substep_s, t_end), xy,
+                                          state.body.yaw))
+    state.still += 1
+    state.blocked = False
+    _mark_walked(loop, state, since, feet_since)
+
+
 def _walk_interval(loop: Loop, state: LoopState, motion: Motion) -> None:
     """Follow the current path for one frame interval, placing footholds.
 
@@ -314,14 +344,14 @@ def _walk_interval(loop: Loop, state: LoopState, motion: Motion) -> None:
     moved = False
     since, feet_since = len(state.trajectory), len(state.touchdowns)
     seen = (loop.fusion.count > 0) | loop.start_known
+    state.blocked = False
     while state.body.t < t_end - 1e-9:
         step = step_towards(state.body, state.path, seen, loop.fusion.grid, motion)
         _move_body(loop, state, step.body)
         moved |= step.moved
-        if step.blocked_at is not None:
-            cells = disc_cells(loop.fusion.grid, step.blocked_at, motion.known_radius_m)
-            if cells is not None:
-                loop.unobservable[cells] |= ~seen[cells]
+        if step.blocked_by is not None:
+            loop.unobservable[step.blocked_by] = True
+            state.blocked = True
         if np.hypot(*(state.body.xy - loop.goal)) <= loop.settings.goal_tolerance_m:
             break
     state.still = 0 if moved else state.still + 1
@@ -345,7 +375,10 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             state.detail = state.detail or f"did not move for {state.still} frames"
             return state
         if _replan(loop, state, tmap):
-            _walk_interval(loop, state, motion)
+            if state.blocked and state.still > 0:
+                _back_off(loop, state, motion)
+            else:
+                _walk_interval(loop, state, motion)
         else:
             _look_around(loop, state)
         if bar is not None:

@@ -3,10 +3,10 @@
 The body moves along the path polyline at walking speed and faces where it goes; when the
 path turns away by more than ``max_heading_error`` it first turns in place (a quadruped
 can), so the camera, which looks forward, sees the ground before the body walks onto it.
-It never steps where no frame has looked: the body's next position must have every cell
-within ``known_radius_m`` (where its feet can land) observed, else it stops there and says
-where it was blocked (the frontier waits for the next frame, or the loop marks the ground
-it cannot see as impassable).
+It never steps where no frame has looked: at the body's next pose the cell under it and
+the cells under its four hips (where the trot puts the feet down, ``sim.gait``) must be
+observed, else it stops and says which cells blocked it (the frontier waits for the next
+frame, or the loop marks the ground it cannot see as impassable).
 """
 
 from __future__ import annotations
@@ -18,8 +18,9 @@ from typing import NamedTuple
 import numpy as np
 
 from anomalynav.data.grid import GridGeometry
+from anomalynav.sim.robot import HIPS
 
-__all__ = ["BodyState", "Motion", "Step", "along", "disc_cells", "step_towards"]
+__all__ = ["BodyState", "Motion", "Step", "along", "disc_cells", "footing", "step_towards"]
 
 
 @dataclass(frozen=True)
@@ -30,10 +31,6 @@ class Motion:
         speed: m/s along the path. turn_rate: rad/s in place or while walking.
         max_heading_error: rad; beyond it the robot turns in place before walking on.
         lookahead_m: the heading aims at the path point this far ahead.
-        known_radius_m: the cells within this radius of the body's next position must be
-            observed before it moves there (the feet land up to 0.40 m from the body)...
-        known_share: ... at least this share of them (single cells go unobserved where the
-            map drops pixels beside depth holes), and the cell under the body itself.
         substep_s: time step of the motion (and of the gait's body poses).
     """
 
@@ -41,8 +38,6 @@ class Motion:
     turn_rate: float = 1.2
     max_heading_error: float = math.radians(35)
     lookahead_m: float = 0.6
-    known_radius_m: float = 0.45
-    known_share: float = 0.9
     substep_s: float = 0.1
 
 
@@ -91,13 +86,23 @@ def disc_cells(grid: GridGeometry, xy: np.ndarray, radius: float
     return rr, cc
 
 
+def footing(grid: GridGeometry, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the cells under the body at (``xy``, ``yaw``) and under its four
+    hips, where the trot puts the feet down (clipped to the grid)."""
+    c, s = math.cos(yaw), math.sin(yaw)
+    pts = np.vstack([xy, xy + HIPS @ np.array([[c, s], [-s, c]])])
+    j, i, _ = grid.cell_of(pts)
+    h, w = grid.shape
+    return np.clip(j, 0, h - 1).astype(np.intp), np.clip(i, 0, w - 1).astype(np.intp)
+
+
 class Step(NamedTuple):
     """One substep: the new body state, whether it moved (turning counts), and the
-    position it could not walk to for want of observed ground (else None)."""
+    unobserved cells that kept it from walking on (rows, cols; else None)."""
 
     body: BodyState
     moved: bool
-    blocked_at: np.ndarray | None = None
+    blocked_by: tuple[np.ndarray, np.ndarray] | None = None
 
 
 def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: GridGeometry,
@@ -113,11 +118,11 @@ def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: Gri
     if abs(error) > motion.max_heading_error:
         return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True)
     nxt = along(path, body.xy, motion.speed * dt)
-    cells = disc_cells(grid, nxt, motion.known_radius_m)
-    j, i, _ = grid.cell_of(nxt[None])
-    if (cells is None or known[cells].mean() < motion.known_share
-            or not known[int(j[0]), int(i[0])]):
+    rows, cols = footing(grid, nxt, body.yaw + turn)
+    unseen = ~known[rows, cols]
+    if unseen.any() or not grid.cell_of(nxt[None])[2][0]:
+        blocked = (rows[unseen], cols[unseen])
         if abs(turn) < 1e-3:
-            return Step(BodyState(body.t + dt, body.xy, body.yaw), False, nxt)
-        return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True, nxt)
+            return Step(BodyState(body.t + dt, body.xy, body.yaw), False, blocked)
+        return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True, blocked)
     return Step(BodyState(body.t + dt, nxt, body.yaw + turn), True)
