@@ -3,6 +3,7 @@ nav2 / map_server round trip with the documented YAML semantics."""
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import cv2
@@ -799,3 +800,30 @@ def test_map_folder_records_calibration_and_errors(tmp_path: Path) -> None:
     assert load_map(out).meta["decision"] == info["decision"]
     # A map without truth or calibration still gets its (empty) figure.
     assert (save_map(example_map(), tmp_path / "plain") / "calibration.png").stat().st_size
+
+
+@pytest.mark.parametrize("rise, flagged", [(0.2, True), (0.08, False)])
+def test_a_step_in_height_is_untraversable_whatever_the_scores(rise: float,
+                                                                flagged: bool) -> None:
+    T = looking_down(0.0, 0.0, 1.5)
+    depth = np.full((H, W), 1.5, np.float32)
+    depth[16:32, 24:40] = 1.5 - rise  # a box on the floor
+    logit = np.full((H, W), 3.0, np.float32)  # the detector calls everything traversable
+    params = FusionParams(max_range_m=10, **EXACT)
+    tmap = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params)
+    off = fuse_observations([(depth, logit, T)], K, resolution=0.1,
+                            params=replace(params, max_step_m=None))
+    low = tmap.known & (tmap.prob < 0.1)
+    assert tmap.meta["step_cells"] == low.sum()
+    assert not (off.known & (off.prob < 0.5)).any()
+    if not flagged:
+        assert not low.any()
+        return
+    # the box's rim (cells that mix box and floor) and the floor cells touching it; not
+    # the top of the box (cells within 0.2 m of its centre) nor the open floor
+    centre = tmap.grid.cell_of(np.array([[-0.013, -0.013]]))
+    assert not low[centre[0][0], centre[1][0]]
+    assert tmap.prob[low] == pytest.approx(1 / (1 + np.exp(-params.clamp_min)), rel=1e-5)
+    xy = tmap.grid.centre_of(*np.nonzero(low))
+    assert len(xy) >= 8 and (np.abs(xy) < 0.45).all()  # around the box (0.4 m wide) only
+    assert (np.abs(xy).max(axis=1) > 0.1).all()

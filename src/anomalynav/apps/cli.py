@@ -346,6 +346,10 @@ def map_(
     full_confidence_cos: Annotated[float | None, typer.Option(
         help="Pixels seen more grazing than this cosine to the surface normal count less; 0 "
              "switches it off (default 0.25).")] = None,
+    max_step: Annotated[float | None, typer.Option(
+        help="The robot's step limit (m): cells whose 3x3 neighbourhood spans more in height "
+             "are untraversable whatever the detector says; 0 switches it off (default "
+             "0.12).")] = None,
     progress: Progress = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid; cells
@@ -371,7 +375,8 @@ def map_(
         settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id,
                                target_rate=target_rate, traversable_logit=traversable_logit,
                                border_px=border_px, full_confidence_m=full_confidence_m,
-                               full_confidence_cos=full_confidence_cos)
+                               full_confidence_cos=full_confidence_cos,
+                               max_step_m=max_step)
         if len(inputs) == 2:
             det = _load_detector(run_dir, device)
             source = score_maps(det, sortie, every=every, progress=progress)

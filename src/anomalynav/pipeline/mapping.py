@@ -44,6 +44,7 @@ from anomalynav.data.modalities import fals_normals
 from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
 from anomalynav.data.sortie import HAZARD_NAMES, Frame, Hazard, Sortie, WorldTruth
 from anomalynav.errors import InputError, naming
+from anomalynav.pipeline.elevation import HeightGrid, frame_points, height_sums
 from anomalynav.pipeline.experience import Experience, experience_cells, start_xy
 from anomalynav.viz.calibration import calibration_figure
 from anomalynav.viz.maps import map_figure
@@ -197,6 +198,14 @@ class FusionParams:
       seen only from afar needs several agreeing frames. On both validation sorties no
       observed hazard cell reached 0.8 (mud, the hardest, stays below 0.7); free cells
       saturate at 0.88.
+
+    Geometry (``pipeline.elevation``): every in-range depth pixel adds its height to its
+    cell; a cell whose 3 x 3 neighbourhood spans more than ``max_step_m`` in mean height
+    is a step the robot cannot take and untraversable (P at the anomalous clamp) whatever
+    the detector says, unless the robot walked on it. 0.12 m: the simulated robot's curbs
+    and stair rises (0.15-0.2 m) are hazards, and a 3 x 3 neighbourhood (0.2 m across) of
+    a 25 degree slope, the steepest traversable ground, spans 0.09 m. None: off. Set it
+    to your robot's step limit.
     """
 
     weight: float = 0.5
@@ -213,6 +222,7 @@ class FusionParams:
     target_rate: float = 0.02
     untraversable_limits: tuple[float, float] = (0.05, 0.35)
     traversable_logit: float = 1.4
+    max_step_m: float | None = 0.12
 
     def __post_init__(self) -> None:
         if not 0 < self.weight <= 1:
@@ -245,6 +255,10 @@ class FusionParams:
                 and 0 < lim[0] <= lim[1] <= 1):
             raise InputError("untraversable_limits must be (low, high) with 0 < low <= high "
                              f"<= 1, got {lim!r}")
+        if self.max_step_m is not None and not (_finite(self.max_step_m)
+                                                and 0 < self.max_step_m <= 2):
+            raise InputError(f"max_step_m must be None or in (0, 2] m, got "
+                             f"{self.max_step_m!r}")
         if not (_finite(self.traversable_logit)
                 and 0 < self.traversable_logit <= self.clamp_max):
             raise InputError(f"traversable_logit must be in (0, clamp_max = "
@@ -347,6 +361,18 @@ def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
     return f.astype(np.int64)
 
 
+def _height_sums(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
+                 params: FusionParams, res: float
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A frame's in-range points per cell for the step test (``elevation.height_sums``);
+    none when ``max_step_m`` is None."""
+    if params.max_step_m is None:
+        return np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64)
+    pts = frame_points(depth, T_world_camera, K, (params.min_range_m, params.max_range_m),
+                       params.pixel_step)
+    return height_sums(pts[np.isfinite(pts).all(axis=1)], res)
+
+
 def _frame_means(cell: np.ndarray, lg: np.ndarray, conf: np.ndarray, params: FusionParams
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Cells (M, 2) seen by at least ``min_pixels`` of a frame's pixels, and their evidence
@@ -376,11 +402,12 @@ def _bounds_cells(bounds: Any, res: float, source: Path | None) -> tuple[np.ndar
 def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray]],
                  K: np.ndarray, res: float, params: FusionParams,
                  window: tuple[np.ndarray, np.ndarray] | None, src: Path | None
-                 ) -> tuple[list[tuple[np.ndarray, np.ndarray]], np.ndarray, np.ndarray]:
-    """Per frame, its cells and their mean log-odds (``_frame_means``), kept inside
+                 ) -> tuple[list[tuple[np.ndarray, ...]], np.ndarray, np.ndarray]:
+    """Per frame, its cells and their mean log-odds (``_frame_means``) and its points'
+    heights per cell (``_height_sums``); score cells kept inside
     ``window`` (first, last cell) if given; and the first and last cell seen (float, inf
     if none)."""
-    per_frame: list[tuple[np.ndarray, np.ndarray]] = []
+    per_frame: list[tuple[np.ndarray, ...]] = []
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
     for depth, logit, T in observations:
@@ -392,7 +419,7 @@ def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray
         if len(f) == 0:
             continue
         cells, mean = _frame_means(_int_cells(f, res, src), lg, conf, params)
-        per_frame.append((cells, mean))
+        per_frame.append((cells, mean, *_height_sums(depth, T, K, params, res)))
         if len(cells):
             lo = np.minimum(lo, cells.min(axis=0))
             hi = np.maximum(hi, cells.max(axis=0))
@@ -453,8 +480,9 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
     origin = lo_i.astype(np.float64) * res
     fusion = FusionGrid(GridGeometry((float(origin[0]), float(origin[1])), res, (h, w)), K,
                         params)
-    for cells, mean in per_frame:
+    for cells, mean, h_cells, z_sum, n in per_frame:
         fusion.add_cell_means(cells, mean)
+        fusion.add_heights(h_cells, z_sum, n)
     fusion.add_walked(walked)
     return fusion.to_map(footholds)
 
@@ -475,6 +503,7 @@ class FusionGrid:
         self.L = np.zeros(grid.shape, dtype=np.float64)
         self.count = np.zeros(grid.shape, dtype=np.int32)
         self.walked = np.zeros(grid.shape, dtype=bool)
+        self.height = HeightGrid(grid.shape)
         self.n_frames = 0
 
     def _inside(self, cells: np.ndarray) -> np.ndarray:
@@ -492,6 +521,23 @@ class FusionGrid:
         if inside.any():
             self.add_cell_means(*_frame_means(f[inside].astype(np.int64), lg[inside],
                                               conf[inside], self.params))
+        self.add_heights(*_height_sums(depth, T_world_camera, self.K, self.params,
+                                       self.grid.resolution))
+
+    def add_heights(self, cells: np.ndarray, z_sum: np.ndarray, n: np.ndarray) -> None:
+        """Add one frame's points per cell ((M, 2) int64 cells, column and row; (M,) summed
+        height in m; (M,) point counts; ``elevation.height_sums``); cells outside the grid
+        are dropped."""
+        inside = self._inside(cells)
+        c = cells[inside] - self.first_cell
+        self.height.add(c[:, 1], c[:, 0], z_sum[inside], n[inside])
+
+    def steps(self) -> np.ndarray:
+        """(H, W) bool: cells the terrain's height marks as a step the robot cannot take
+        (``FusionParams.max_step_m``; none when it is None)."""
+        if self.params.max_step_m is None:
+            return np.zeros(self.grid.shape, dtype=bool)
+        return self.height.steps(self.params.max_step_m, self.params.min_pixels)
 
     def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
         """One frame's update: (M, 2) int64 cells inside the grid, (M,) evidence (the mean
@@ -534,11 +580,14 @@ class FusionGrid:
 
     def to_map(self, foothold_cells: np.ndarray | None = None) -> TraversabilityMap:
         """The fused map: walked cells at the traversable clamp with one more observation;
-        cells never observed are unknown (NaN, count 0). ``meta["decision"]`` holds the
+        other cells the terrain's height marks as steps (``steps``) at the anomalous clamp,
+        observed; cells never observed are unknown (NaN, count 0). ``meta["decision"]`` holds the
         decision levels calibrated on ``foothold_cells`` (default: the walked cells) and
         ``meta["calibration"]`` the histogram of their frames-only P."""
-        L = np.where(self.walked, self.params.clamp_max, self.L)
-        count = self.count + self.walked
+        step = self.steps() & ~self.walked
+        L = np.where(step, np.minimum(self.L, self.params.clamp_min), self.L)
+        L = np.where(self.walked, self.params.clamp_max, L)
+        count = np.where(step, np.maximum(self.count, 1), self.count) + self.walked
         prob = (1.0 / (1.0 + np.exp(-L))).astype(np.float32)
         prob[count == 0] = np.nan
         calib_p, what = self.calibration_p(foothold_cells)
@@ -547,7 +596,7 @@ class FusionGrid:
                                      "cell, clamped",
                            **{k: getattr(self.params, k)
                               for k in self.params.__dataclass_fields__}},
-                "n_frames_fused": self.n_frames,
+                "n_frames_fused": self.n_frames, "step_cells": int(step.sum()),
                 "decision": decision_rule(calib_p, what, self.params),
                 "calibration": {
                     "cells": len(calib_p), "what": f"frames-only P of observed {what}",
@@ -608,6 +657,8 @@ class MapSettings:
         target_rate, traversable_logit, border_px, full_confidence_m,
             full_confidence_cos: override these ``FusionParams`` fields of ``params`` (or of
             the model's default), keeping the rest; None keeps them.
+        max_step_m: override ``FusionParams.max_step_m`` (the robot's step limit); 0
+            switches the step test off; None keeps it.
     """
 
     resolution: float = 0.1
@@ -623,6 +674,7 @@ class MapSettings:
     border_px: int | None = None
     full_confidence_m: float | None = None
     full_confidence_cos: float | None = None
+    max_step_m: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution)
@@ -640,6 +692,8 @@ class MapSettings:
         names = ("target_rate", "traversable_logit", "border_px", "full_confidence_m",
                  "full_confidence_cos")
         given = {k: getattr(self, k) for k in names if getattr(self, k) is not None}
+        if self.max_step_m is not None:
+            given["max_step_m"] = self.max_step_m or None
         return replace(base, **given) if given else base
 
 
