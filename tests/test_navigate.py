@@ -13,6 +13,7 @@ from anomalynav.data.sortie import WorldTruth, read_sortie
 from anomalynav.errors import InputError
 from anomalynav.navigation.closed_loop import (
     NavigateSettings,
+    despeckle,
     footprint_map,
     map_grid,
     start_is_clear,
@@ -184,3 +185,23 @@ def test_cli_navigate_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, m
     err = capsys.readouterr().err.strip()
     assert message in err and "\n" not in err and "Traceback" not in err
     assert not (tmp_path / "nav").exists()
+
+
+def test_despeckle_removes_single_cells_and_keeps_blobs_and_steps() -> None:
+    grid = GridGeometry((0.0, 0.0), 0.1, (20, 20))
+    prob = np.full(grid.shape, 0.9, np.float32)
+    count = np.ones(grid.shape, np.int32)
+    prob[3, 3] = 0.05  # a lone false anomaly
+    prob[10:14, 10:14] = 0.05  # a hazard four cells across
+    prob[17, 3] = 0.05  # a lone cell the terrain's height marks as a step
+    prob[0, :], count[0, :] = np.nan, 0  # unobserved
+    keep = np.zeros(grid.shape, bool)
+    keep[17, 3] = True
+    out = despeckle(TraversabilityMap(prob=prob, count=count, grid=grid), 3, keep)
+    assert out.prob[3, 3] == pytest.approx(0.9)
+    blob = out.prob[10:14, 10:14]  # a blob stays but for its corners
+    assert (np.isclose(blob, 0.05).sum(), np.isclose(blob[::3, ::3], 0.9).all()) == (12, True)
+    assert out.prob[17, 3] == pytest.approx(0.05)
+    assert np.isnan(out.prob[0]).all()
+    same = despeckle(TraversabilityMap(prob=prob, count=count, grid=grid), 1, keep)
+    np.testing.assert_array_equal(same.prob, prob)

@@ -16,7 +16,8 @@ hazard cells by class, time).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+import warnings
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -42,7 +43,7 @@ from anomalynav.sim.render import Rendered, render
 from anomalynav.sim.robot import Robot, camera_pose
 from anomalynav.sim.sensor import D435
 
-__all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "footprint_map",
+__all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "despeckle", "footprint_map",
            "hazard_footholds", "map_grid", "run_loop", "start_is_clear", "walked_path"]
 
 #: Stream ids of the loop's randomness (as in ``sim.simulate``).
@@ -73,6 +74,9 @@ class NavigateSettings:
         cell_step: the model scores every n-th cell of its dense map along each axis
             (``Detector.score_image``): at 2 m a stride-8 cell is 4 cm, finer than the
             map's cells, and the flow head is most of a frame's cost.
+        despeckle_cells: the planner sees the map through a median of this many cells
+            across (``despeckle``; 1: off), so single-cell false anomalies do not close
+            corridors; the terrain's steps are kept as they are.
         back_off_m: how far it walks back along its own path when the ground in front of
             its feet stays unobserved (the camera's blind zone) and it cannot go on.
     """
@@ -92,6 +96,7 @@ class NavigateSettings:
     start_clear_m: float = 1.2
     cell_step: int = 2
     back_off_m: float = 0.6
+    despeckle_cells: int = 3
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -114,6 +119,9 @@ class NavigateSettings:
         if not isinstance(self.cell_step, int) or not 1 <= self.cell_step <= 8:
             raise InputError(f"cell_step must be an integer from 1 to 8, got "
                              f"{self.cell_step!r}")
+        if not (isinstance(self.despeckle_cells, int) and self.despeckle_cells in (1, 3, 5)):
+            raise InputError(f"despeckle_cells must be 1 (off), 3 or 5, got "
+                             f"{self.despeckle_cells!r}")
         if not isinstance(self.patience, int) or self.patience < 1:
             raise InputError(f"patience must be a positive integer, got {self.patience!r}")
 
@@ -161,6 +169,27 @@ def map_grid(truth: WorldTruth, resolution: float) -> GridGeometry:
     w, h = (hi - lo).astype(int).tolist()
     return GridGeometry((float(lo[0] * resolution), float(lo[1] * resolution)), resolution,
                         (h, w))
+
+
+def despeckle(tmap: TraversabilityMap, size: int, keep: np.ndarray) -> TraversabilityMap:
+    """The map with each observed cell at the median P(traversable) of the observed cells in
+    its ``size`` x ``size`` window, except the ``keep`` (H, W) bool cells (the terrain's
+    steps), which stay as they are. A detector's false anomalies come as single cells
+    scattered over free ground (in rain they block every corridor once the footprint takes
+    the worst cell within 0.5 m); a real hazard is a blob of cells and survives, one cell
+    thinner at its edge. ``size`` 1: the map unchanged."""
+    if size <= 1:
+        return tmap
+    k = size // 2
+    known = tmap.known & np.isfinite(tmap.prob)
+    p = np.pad(np.where(known, tmap.prob, np.nan), k, constant_values=np.nan)
+    h, w = tmap.shape
+    stack = np.stack([p[dy:dy + h, dx:dx + w] for dy in range(size) for dx in range(size)])
+    with warnings.catch_warnings():  # windows with no observed cell: NaN, not used
+        warnings.simplefilter("ignore", RuntimeWarning)
+        med = np.nanmedian(stack, axis=0)
+    prob = np.where(known & ~keep, med, tmap.prob).astype(np.float32)
+    return replace(tmap, prob=prob)
 
 
 def footprint_map(tmap: TraversabilityMap, radius_m: float,
@@ -265,6 +294,7 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     wall's), feet landing on the wall beside it.
     """
     fp = loop.settings.footprint_m
+    tmap = despeckle(tmap, loop.settings.despeckle_cells, loop.fusion.steps())
     blind = loop.unobservable & (loop.fusion.count == 0)
     if blind.any():
         tmap = TraversabilityMap(prob=np.where(blind, 0.0, tmap.prob).astype(np.float32),
