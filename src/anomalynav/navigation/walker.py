@@ -20,7 +20,7 @@ import numpy as np
 from anomalynav.data.grid import GridGeometry
 from anomalynav.sim.robot import HIPS
 
-__all__ = ["BodyState", "Motion", "Step", "along", "disc_cells", "footing", "step_towards"]
+__all__ = ["BodyState", "Motion", "Step", "along", "footing", "step_towards"]
 
 
 @dataclass(frozen=True)
@@ -64,26 +64,6 @@ def along(path: np.ndarray, xy: np.ndarray, dist: float) -> np.ndarray:
     s = np.concatenate([[0.0], np.cumsum(length)])
     d = min(s[k] + u[k] * length[k] + dist, float(s[-1]))
     return np.array([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
-
-
-def disc_cells(grid: GridGeometry, xy: np.ndarray, radius: float
-               ) -> tuple[np.ndarray, np.ndarray] | None:
-    """Rows and columns of the cells whose centre lies within ``radius`` of ``xy``; None
-    when some of them lie outside the grid."""
-    k = math.ceil(radius / grid.resolution) + 1
-    j, i, inside = grid.cell_of(xy[None])
-    if not inside[0]:
-        return None
-    rows = np.arange(int(j[0]) - k, int(j[0]) + k + 1)
-    cols = np.arange(int(i[0]) - k, int(i[0]) + k + 1)
-    rr, cc = np.meshgrid(rows, cols, indexing="ij")
-    centres = grid.centre_of(rr.ravel(), cc.ravel())
-    near = np.hypot(*(centres - xy).T) <= radius
-    rr, cc = rr.ravel()[near], cc.ravel()[near]
-    h, w = grid.shape
-    if rr.min() < 0 or cc.min() < 0 or rr.max() >= h or cc.max() >= w:
-        return None
-    return rr, cc
 
 
 def footing(grid: GridGeometry, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
