@@ -84,10 +84,11 @@ def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
     for _ in range(60):
         step = step_towards(body, path, known, grid, m)
         body = step.body
-    assert 3.0 - 0.34 - m.speed * m.substep_s < body.xy[0] < 3.0 - 0.34
+    edge = 3.0 - 0.1 * m.foot_margin_cells - 0.34  # a front hip's cell and its margin seen
+    assert edge - m.speed * m.substep_s < body.xy[0] <= edge + 1e-9
     assert not step.moved and step.blocked_by is not None
-    rows, cols = step.blocked_by
-    assert len(cols) == 2 and (cols == 30).all()  # the two front feet's cells, just beyond
+    rows, cols = step.blocked_by  # beside the two front feet, just beyond the seen ground
+    assert len(cols) == 2 * (2 * m.foot_margin_cells + 1) and (cols == 30).all()
     assert not known[rows, cols].any()
 
 
@@ -98,6 +99,8 @@ def test_footing_is_the_body_and_hip_cells_at_the_pose() -> None:
     # hips at (+-0.34 forward, +-0.22 left): facing +y, forward is +y and left is -x
     assert sorted(zip(rows[1:].tolist(), cols[1:].tolist(), strict=True)) == [
         (17, 18), (17, 22), (23, 18), (23, 22)]
+    rows, cols = footing(grid, np.array([2.05, 2.05]), math.pi / 2, margin=1)
+    assert len(rows) == 1 + 4 * 9 and (rows[1:10].min(), rows[1:10].max()) == (22, 24)
 
 
 def test_footprint_map_takes_the_worst_cell_within_the_radius() -> None:

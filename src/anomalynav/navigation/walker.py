@@ -4,9 +4,10 @@ The body moves along the path polyline at walking speed and faces where it goes;
 path turns away by more than ``max_heading_error`` it first turns in place (a quadruped
 can), so the camera, which looks forward, sees the ground before the body walks onto it.
 It never steps where no frame has looked: at the body's next pose the cell under it and
-the cells under its four hips (where the trot puts the feet down, ``sim.gait``) must be
-observed, else it stops and says which cells blocked it (the frontier waits for the next
-frame, or the loop marks the ground it cannot see as impassable).
+the cells under its four hips (where the trot puts the feet down, ``sim.gait``) and their
+neighbours (``foot_margin_cells``) must be observed, else it stops and says which cells
+blocked it (the frontier waits for the next frame, or the loop marks the ground it cannot
+see as impassable).
 """
 
 from __future__ import annotations
@@ -31,6 +32,9 @@ class Motion:
         speed: m/s along the path. turn_rate: rad/s in place or while walking.
         max_heading_error: rad; beyond it the robot turns in place before walking on.
         lookahead_m: the heading aims at the path point this far ahead.
+        foot_margin_cells: the cells within this many cells of a foot's cell must be
+            observed too: a foot on the last observed cell before a depth hole (water
+            returns almost no depth) lands in the hole as often as not.
         substep_s: time step of the motion (and of the gait's body poses).
     """
 
@@ -38,6 +42,7 @@ class Motion:
     turn_rate: float = 1.2
     max_heading_error: float = math.radians(35)
     lookahead_m: float = 0.6
+    foot_margin_cells: int = 1
     substep_s: float = 0.1
 
 
@@ -66,14 +71,19 @@ def along(path: np.ndarray, xy: np.ndarray, dist: float) -> np.ndarray:
     return np.array([np.interp(d, s, path[:, 0]), np.interp(d, s, path[:, 1])])
 
 
-def footing(grid: GridGeometry, xy: np.ndarray, yaw: float) -> tuple[np.ndarray, np.ndarray]:
-    """Rows and columns of the cells under the body at (``xy``, ``yaw``) and under its four
-    hips, where the trot puts the feet down (clipped to the grid)."""
+def footing(grid: GridGeometry, xy: np.ndarray, yaw: float, margin: int = 0
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """Rows and columns of the cell under the body at (``xy``, ``yaw``) and of the cells
+    within ``margin`` cells (chessboard) of those under its four hips, where the trot puts
+    the feet down (clipped to the grid; body cell first)."""
     c, s = math.cos(yaw), math.sin(yaw)
-    pts = np.vstack([xy, xy + HIPS @ np.array([[c, s], [-s, c]])])
-    j, i, _ = grid.cell_of(pts)
+    j, i, _ = grid.cell_of(np.vstack([xy, xy + HIPS @ np.array([[c, s], [-s, c]])]))
+    d = np.arange(-margin, margin + 1)
+    dj, di = (a.ravel() for a in np.meshgrid(d, d, indexing="ij"))
+    rows = np.concatenate([j[:1], (j[1:, None] + dj).ravel()])
+    cols = np.concatenate([i[:1], (i[1:, None] + di).ravel()])
     h, w = grid.shape
-    return np.clip(j, 0, h - 1).astype(np.intp), np.clip(i, 0, w - 1).astype(np.intp)
+    return np.clip(rows, 0, h - 1).astype(np.intp), np.clip(cols, 0, w - 1).astype(np.intp)
 
 
 class Step(NamedTuple):
@@ -98,7 +108,7 @@ def step_towards(body: BodyState, path: np.ndarray, known: np.ndarray, grid: Gri
     if abs(error) > motion.max_heading_error:
         return Step(BodyState(body.t + dt, body.xy, body.yaw + turn), True)
     nxt = along(path, body.xy, motion.speed * dt)
-    rows, cols = footing(grid, nxt, body.yaw + turn)
+    rows, cols = footing(grid, nxt, body.yaw + turn, motion.foot_margin_cells)
     unseen = ~known[rows, cols]
     if unseen.any() or not grid.cell_of(nxt[None])[2][0]:
         blocked = (rows[unseen], cols[unseen])
