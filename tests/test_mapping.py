@@ -807,7 +807,7 @@ def test_a_step_in_height_is_untraversable_whatever_the_scores(rise: float,
                                                                 flagged: bool) -> None:
     T = looking_down(0.0, 0.0, 1.5)
     depth = np.full((H, W), 1.5, np.float32)
-    depth[16:32, 24:40] = 1.5 - rise  # a box on the floor
+    depth[8:40, 16:48] = 1.5 - rise  # a box 0.8 m wide on the floor
     logit = np.full((H, W), 3.0, np.float32)  # the detector calls everything traversable
     params = FusionParams(max_range_m=10, **EXACT)
     tmap = fuse_observations([(depth, logit, T)], K, resolution=0.1, params=params)
@@ -819,11 +819,11 @@ def test_a_step_in_height_is_untraversable_whatever_the_scores(rise: float,
     if not flagged:
         assert not low.any()
         return
-    # the box's rim (cells that mix box and floor) and the floor cells touching it; not
-    # the top of the box (cells within 0.2 m of its centre) nor the open floor
+    # the box's top within 0.2 m of its edge (it stands above the floor there); not the
+    # middle of its top, nor the floor at its foot
     centre = tmap.grid.cell_of(np.array([[-0.013, -0.013]]))
     assert not low[centre[0][0], centre[1][0]]
     assert tmap.prob[low] == pytest.approx(1 / (1 + np.exp(-params.clamp_min)), rel=1e-5)
     xy = tmap.grid.centre_of(*np.nonzero(low))
-    assert len(xy) >= 8 and (np.abs(xy) < 0.45).all()  # around the box (0.4 m wide) only
-    assert (np.abs(xy).max(axis=1) > 0.1).all()
+    assert len(xy) >= 16 and (np.abs(xy) < 0.5).all()  # the box and its edge cells
+    assert (np.abs(xy).max(axis=1) > 0.15).all()

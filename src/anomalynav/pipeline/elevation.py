@@ -4,26 +4,46 @@ The learned detector judges a patch by what it looks like; when the light or the
 changes, its scores drift (in rain the sun-trained model marked boxes, rubble and slopes
 traversable). Height does not depend on the light. Like the step filter of an elevation
 map (Fankhauser et al. 2018), every in-range depth pixel adds its world height to its
-cell; a cell whose mean height differs by more than ``max_step_m`` from a neighbour's
-(3 x 3 cells) is a step the robot cannot take: walls, boxes, curbs, rubble, poles, the
-flanks of steep mounds. Flat hazards (water, mud, fire) stay the detector's job.
+cell (each frame contributes the median of its points there); a cell standing more than
+``max_step_m`` above the lowest cell within 0.2 m is a step the robot cannot take: walls,
+boxes, curbs, rubble, poles, the flanks of steep mounds. Flat hazards (water, mud, fire)
+stay the detector's job.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 from scipy import ndimage
 
 from anomalynav.camera import ray_axes
 
-__all__ = ["HeightGrid", "frame_points", "height_sums"]
+__all__ = ["HeightGrid", "despeckled", "frame_points", "height_sums"]
+
+
+#: Depth blobs of at most this many pixels that stand apart from their surroundings by
+#: more than ``SPECKLE_DIFF_M`` are dropped (``cv2.filterSpeckles``, RealSense's speckle
+#: post-processing): rain drops and spray give false near returns a few pixels across,
+#: which would stand as phantom steps in the blind zone just in front of the feet, where
+#: nothing else is measured. A pole 0.1 m wide at 3 m is 14 pixels across and far taller.
+SPECKLE_PX = 60
+SPECKLE_DIFF_M = 0.1
+
+
+def despeckled(depth: np.ndarray) -> np.ndarray:
+    """(H, W) float64 z-depth (m, 0 invalid) without small isolated blobs (``SPECKLE_PX``)."""
+    d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
+    mm = np.clip(np.rint(d * 1000.0), 0, 32767).astype(np.int16)
+    cv2.filterSpeckles(mm, 0, SPECKLE_PX, int(SPECKLE_DIFF_M * 1000))
+    return np.where(mm > 0, d, 0.0)
 
 
 def frame_points(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
                  depth_range: tuple[float, float], step: int = 1) -> np.ndarray:
     """(N, 3) float64 world points (m) of the (H, W) z-depth frame's valid pixels with a
-    depth in ``depth_range`` (m), every ``step``-th pixel along each axis."""
-    d = np.asarray(depth, dtype=np.float64)[::step, ::step]
+    depth in ``depth_range`` (m), every ``step``-th pixel along each axis, after
+    ``despeckled``."""
+    d = despeckled(depth)[::step, ::step]
     lo, hi = depth_range
     rows, cols = np.nonzero(np.isfinite(d) & (d >= lo) & (d <= hi))
     x_ax, y_ax = ray_axes(K, *np.shape(depth))
@@ -33,19 +53,30 @@ def frame_points(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
     return p_cam @ T[:3, :3].T + T[:3, 3]
 
 
-def height_sums(points: np.ndarray, resolution: float
+def height_sums(points: np.ndarray, resolution: float, min_points: int
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The (N, 3) world points per cell: (M, 2) int64 cells (column, row; floor(xy /
-    resolution)), (M,) sum of their heights (m) and (M,) int64 number of points."""
+    """One frame's (N, 3) world points per cell: (M, 2) int64 cells (column, row;
+    floor(xy / resolution)) holding at least ``min_points`` of them, (M,) the median of
+    their heights (m) and (M,) ones (this frame counts once). The median, not the mean:
+    a rain drop's false return or a flying pixel at an edge lifts a few points of a cell
+    by half a metre."""
     if len(points) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64)
     cells = np.floor(points[:, :2] / resolution).astype(np.int64)
-    uniq, inv, n = np.unique(cells, axis=0, return_inverse=True, return_counts=True)
-    return uniq, np.bincount(inv.ravel(), weights=points[:, 2]), n.astype(np.int64)
+    order = np.lexsort((points[:, 2], cells[:, 1], cells[:, 0]))
+    cells, z = cells[order], points[order, 2]
+    new = np.r_[True, (np.diff(cells, axis=0) != 0).any(axis=1)]
+    start = np.flatnonzero(new)
+    n = np.diff(np.r_[start, len(z)])
+    keep = n >= min_points
+    start, n = start[keep], n[keep]
+    median = 0.5 * (z[start + (n - 1) // 2] + z[start + n // 2])
+    return cells[start], median, np.ones(len(start), np.int64)
 
 
 class HeightGrid:
-    """Mean height per cell of a fixed (H, W) grid, accumulated frame by frame."""
+    """Height per cell of a fixed (H, W) grid, accumulated frame by frame (``z_sum``: the
+    sum of the frames' median heights, ``n``: the number of frames)."""
 
     def __init__(self, shape: tuple[int, int]) -> None:
         self.z_sum = np.zeros(shape, dtype=np.float64)
@@ -53,22 +84,25 @@ class HeightGrid:
 
     def add(self, rows: np.ndarray, cols: np.ndarray, z_sum: np.ndarray, n: np.ndarray
             ) -> None:
-        """Add ``n`` points of summed height ``z_sum`` (m) to the distinct cells
+        """Add summed heights ``z_sum`` (m) over ``n`` frames to the distinct cells
         (``rows``, ``cols``), all inside the grid."""
         self.z_sum[rows, cols] += z_sum
         self.n[rows, cols] += n
 
-    def heights(self, min_points: int) -> np.ndarray:
-        """(H, W) mean height (m) of the cells with at least ``min_points`` points, NaN
-        elsewhere."""
+    def heights(self, min_frames: int = 1) -> np.ndarray:
+        """(H, W) mean over frames of each cell's median height (m), for cells measured
+        in at least ``min_frames`` frames, NaN elsewhere."""
         with np.errstate(invalid="ignore", divide="ignore"):
-            return np.where(self.n >= min_points, self.z_sum / self.n, np.nan)
+            return np.where(self.n >= min_frames, self.z_sum / self.n, np.nan)
 
-    def steps(self, max_step_m: float, min_points: int) -> np.ndarray:
-        """(H, W) bool: cells with a height whose 3 x 3 neighbourhood spans more than
-        ``max_step_m`` between its highest and lowest measured cell."""
-        h = self.heights(min_points)
+    def steps(self, max_step_m: float, min_frames: int = 1) -> np.ndarray:
+        """(H, W) bool: cells standing more than ``max_step_m`` above the lowest measured
+        cell within two cells (0.2 m at 0.1 m cells): the top of a wall, box, curb or
+        rubble heap, or the upper cells of a flank steeper than atan(max_step_m / 2 cells).
+        Only the high side counts, so the free ground at a wall's foot stays free."""
+        h = self.heights(min_frames)
         known = np.isfinite(h)
-        top = ndimage.maximum_filter(np.where(known, h, -np.inf), size=3, mode="nearest")
-        low = ndimage.minimum_filter(np.where(known, h, np.inf), size=3, mode="nearest")
-        return known & (top - low > max_step_m)
+        yy, xx = np.mgrid[-2:3, -2:3]
+        low = ndimage.minimum_filter(np.where(known, h, np.inf),
+                                     footprint=xx * xx + yy * yy <= 4, mode="nearest")
+        return known & (h - low > max_step_m)

@@ -199,13 +199,13 @@ class FusionParams:
       observed hazard cell reached 0.8 (mud, the hardest, stays below 0.7); free cells
       saturate at 0.88.
 
-    Geometry (``pipeline.elevation``): every in-range depth pixel adds its height to its
-    cell; a cell whose 3 x 3 neighbourhood spans more than ``max_step_m`` in mean height
-    is a step the robot cannot take and untraversable (P at the anomalous clamp) whatever
-    the detector says, unless the robot walked on it. 0.12 m: the simulated robot's curbs
-    and stair rises (0.15-0.2 m) are hazards, and a 3 x 3 neighbourhood (0.2 m across) of
-    a 25 degree slope, the steepest traversable ground, spans 0.09 m. None: off. Set it
-    to your robot's step limit.
+    Geometry (``pipeline.elevation``): each frame gives a cell the median height of its
+    in-range depth points there (at least ``min_pixels``); a cell whose mean of those
+    stands more than ``max_step_m`` above the lowest cell within 0.2 m is a step the
+    robot cannot take and untraversable (P at the anomalous clamp) whatever the detector
+    says, unless the robot walked on it. 0.12 m: the simulated robot's curbs and stair
+    rises (0.15-0.2 m) are hazards, and over 0.2 m a 25 degree slope, the steepest
+    traversable ground, rises 0.09 m. None: off. Set it to your robot's step limit.
     """
 
     weight: float = 0.5
@@ -370,7 +370,7 @@ def _height_sums(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
         return np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64)
     pts = frame_points(depth, T_world_camera, K, (params.min_range_m, params.max_range_m),
                        params.pixel_step)
-    return height_sums(pts[np.isfinite(pts).all(axis=1)], res)
+    return height_sums(pts[np.isfinite(pts).all(axis=1)], res, params.min_pixels)
 
 
 def _frame_means(cell: np.ndarray, lg: np.ndarray, conf: np.ndarray, params: FusionParams
@@ -537,7 +537,7 @@ class FusionGrid:
         (``FusionParams.max_step_m``; none when it is None)."""
         if self.params.max_step_m is None:
             return np.zeros(self.grid.shape, dtype=bool)
-        return self.height.steps(self.params.max_step_m, self.params.min_pixels)
+        return self.height.steps(self.params.max_step_m)
 
     def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
         """One frame's update: (M, 2) int64 cells inside the grid, (M,) evidence (the mean
