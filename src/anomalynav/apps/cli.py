@@ -347,9 +347,9 @@ def map_(
         help="Pixels seen more grazing than this cosine to the surface normal count less; 0 "
              "switches it off (default 0.25).")] = None,
     max_step: Annotated[float | None, typer.Option(
-        help="The robot's step limit (m): cells whose 3x3 neighbourhood spans more in height "
-             "are untraversable whatever the detector says; 0 switches it off (default "
-             "0.12).")] = None,
+        help="The robot's step limit (m): cells standing more than this above the lowest "
+             "cell within 0.2 m are untraversable whatever the detector says; 0 switches it "
+             "off (default 0.12).")] = None,
     progress: Progress = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid; cells

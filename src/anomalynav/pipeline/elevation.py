@@ -54,14 +54,14 @@ def frame_points(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
 
 
 def height_sums(points: np.ndarray, resolution: float, min_points: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                ) -> tuple[np.ndarray, np.ndarray]:
     """One frame's (N, 3) world points per cell: (M, 2) int64 cells (column, row;
-    floor(xy / resolution)) holding at least ``min_points`` of them, (M,) the median of
-    their heights (m) and (M,) ones (this frame counts once). The median, not the mean:
+    floor(xy / resolution)) holding at least ``min_points`` of them, and (M,) the median
+    of their heights (m). The median, not the mean:
     a rain drop's false return or a flying pixel at an edge lifts a few points of a cell
     by half a metre."""
     if len(points) == 0:
-        return np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return np.zeros((0, 2), np.int64), np.zeros(0)
     cells = np.floor(points[:, :2] / resolution).astype(np.int64)
     order = np.lexsort((points[:, 2], cells[:, 1], cells[:, 0]))
     cells, z = cells[order], points[order, 2]
@@ -71,7 +71,7 @@ def height_sums(points: np.ndarray, resolution: float, min_points: int
     keep = n >= min_points
     start, n = start[keep], n[keep]
     median = 0.5 * (z[start + (n - 1) // 2] + z[start + n // 2])
-    return cells[start], median, np.ones(len(start), np.int64)
+    return cells[start], median
 
 
 class HeightGrid:
@@ -82,12 +82,11 @@ class HeightGrid:
         self.z_sum = np.zeros(shape, dtype=np.float64)
         self.n = np.zeros(shape, dtype=np.int64)
 
-    def add(self, rows: np.ndarray, cols: np.ndarray, z_sum: np.ndarray, n: np.ndarray
-            ) -> None:
-        """Add summed heights ``z_sum`` (m) over ``n`` frames to the distinct cells
-        (``rows``, ``cols``), all inside the grid."""
-        self.z_sum[rows, cols] += z_sum
-        self.n[rows, cols] += n
+    def add(self, rows: np.ndarray, cols: np.ndarray, z: np.ndarray) -> None:
+        """Add one frame's height ``z`` (m) of the distinct cells (``rows``, ``cols``), all
+        inside the grid."""
+        self.z_sum[rows, cols] += z
+        self.n[rows, cols] += 1
 
     def heights(self, min_frames: int = 1) -> np.ndarray:
         """(H, W) mean over frames of each cell's median height (m), for cells measured

@@ -362,12 +362,11 @@ def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
 
 
 def _height_sums(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
-                 params: FusionParams, res: float
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                 params: FusionParams, res: float) -> tuple[np.ndarray, np.ndarray]:
     """A frame's in-range points per cell for the step test (``elevation.height_sums``);
     none when ``max_step_m`` is None."""
     if params.max_step_m is None:
-        return np.zeros((0, 2), np.int64), np.zeros(0), np.zeros(0, np.int64)
+        return np.zeros((0, 2), np.int64), np.zeros(0)
     pts = frame_points(depth, T_world_camera, K, (params.min_range_m, params.max_range_m),
                        params.pixel_step)
     return height_sums(pts[np.isfinite(pts).all(axis=1)], res, params.min_pixels)
@@ -480,9 +479,9 @@ def fuse_observations(observations: Iterable[tuple[np.ndarray, np.ndarray, np.nd
     origin = lo_i.astype(np.float64) * res
     fusion = FusionGrid(GridGeometry((float(origin[0]), float(origin[1])), res, (h, w)), K,
                         params)
-    for cells, mean, h_cells, z_sum, n in per_frame:
+    for cells, mean, h_cells, z in per_frame:
         fusion.add_cell_means(cells, mean)
-        fusion.add_heights(h_cells, z_sum, n)
+        fusion.add_heights(h_cells, z)
     fusion.add_walked(walked)
     return fusion.to_map(footholds)
 
@@ -504,6 +503,7 @@ class FusionGrid:
         self.count = np.zeros(grid.shape, dtype=np.int32)
         self.walked = np.zeros(grid.shape, dtype=bool)
         self.height = HeightGrid(grid.shape)
+        self._steps: np.ndarray | None = None
         self.n_frames = 0
 
     def _inside(self, cells: np.ndarray) -> np.ndarray:
@@ -524,20 +524,23 @@ class FusionGrid:
         self.add_heights(*_height_sums(depth, T_world_camera, self.K, self.params,
                                        self.grid.resolution))
 
-    def add_heights(self, cells: np.ndarray, z_sum: np.ndarray, n: np.ndarray) -> None:
-        """Add one frame's points per cell ((M, 2) int64 cells, column and row; (M,) summed
-        height in m; (M,) point counts; ``elevation.height_sums``); cells outside the grid
-        are dropped."""
+    def add_heights(self, cells: np.ndarray, z: np.ndarray) -> None:
+        """Add one frame's height per cell ((M, 2) int64 cells, column and row; (M,) height
+        in m; ``elevation.height_sums``); cells outside the grid are dropped."""
         inside = self._inside(cells)
         c = cells[inside] - self.first_cell
-        self.height.add(c[:, 1], c[:, 0], z_sum[inside], n[inside])
+        self.height.add(c[:, 1], c[:, 0], z[inside])
+        self._steps = None
 
     def steps(self) -> np.ndarray:
         """(H, W) bool: cells the terrain's height marks as a step the robot cannot take
-        (``FusionParams.max_step_m``; none when it is None)."""
-        if self.params.max_step_m is None:
-            return np.zeros(self.grid.shape, dtype=bool)
-        return self.height.steps(self.params.max_step_m)
+        (``FusionParams.max_step_m``; none when it is None), computed once per new frame
+        (the closed loop asks for it in ``to_map`` and again when it plans)."""
+        if self._steps is None:
+            self._steps = (np.zeros(self.grid.shape, dtype=bool)
+                           if self.params.max_step_m is None
+                           else self.height.steps(self.params.max_step_m))
+        return self._steps
 
     def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
         """One frame's update: (M, 2) int64 cells inside the grid, (M,) evidence (the mean
