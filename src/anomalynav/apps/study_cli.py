@@ -38,8 +38,9 @@ def table(
     pos: Annotated[str, typer.Option(help="Traversable test folder.")],
     neg: Annotated[str, typer.Option(help="Untraversable test folder.")],
     out: Annotated[Path, typer.Option(help="Study folder (results.sqlite inside).")],
-    methods: Annotated[str, typer.Option(help="all, or comma-separated method names.")
-                       ] = "all",
+    methods: Annotated[str, typer.Option(
+        help="all (the paper's eight methods and the gauss baseline), paper (the eight) or "
+             "comma-separated method names.")] = "all",
     modalities: Annotated[str, typer.Option(
         help="table1 (the paper's 13 sets in its order) or comma-separated sets.")
                           ] = "table1",

@@ -15,23 +15,25 @@ from dataclasses import dataclass
 
 from anomalynav.data.modalities import ModalitySet
 from anomalynav.errors import InputError
-from anomalynav.models.methods import METHODS
+from anomalynav.models.methods import METHODS, PAPER_METHODS
 
 #: The paper's Table I rows, in its order.
 TABLE1_MODALITIES: tuple[str, ...] = (
     "RGB", "D", "RGB+D", "RGB+G", "RGB+N", "RGB+A", "D+N", "D+A", "G+A",
     "RGB+D+N", "RGB+D+A", "RGB+G+N", "RGB+G+A")
-#: The paper's Table I columns, in its order.
+#: The paper's Table I columns, in its order, then the gauss baseline (not in the paper).
 METHOD_ORDER: tuple[str, ...] = tuple(METHODS)
 #: Column headers as the paper writes them.
 METHOD_TITLES: dict[str, str] = {
     "ae": "Autoencoder", "svdd-soft": "SVDD Soft, no pretr.", "svdd-hard": "SVDD Hard, no pretr.",
     "svdd-soft-pre": "SVDD Soft, pretr.", "svdd-hard-pre": "SVDD Hard, pretr.",
-    "nvp": "NVP, no pretr.", "nvp-pre": "NVP, pretr.", "nvp-fixed": "NVP, fixed features"}
+    "nvp": "NVP, no pretr.", "nvp-pre": "NVP, pretr.", "nvp-fixed": "NVP, fixed features",
+    "gauss": "Gauss baseline"}
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
-    """``"all"`` or a list / comma-separated string of method names -> canonical tuple.
+    """``"all"`` (the paper's eight and the gauss baseline), ``"paper"`` (the eight) or a
+    list / comma-separated string of method names -> canonical tuple.
 
     The result keeps the paper's column order whatever order the user gave.
     """
@@ -40,10 +42,12 @@ def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:
     names = [m.strip() for m in methods]
     if names == ["all"]:
         return METHOD_ORDER
+    if names == ["paper"]:
+        return PAPER_METHODS
     unknown = [m for m in names if m not in METHODS]
     if unknown or not names:
         raise InputError(f"unknown method {', '.join(unknown) or '(none given)'}; choose "
-                         f"'all' or from {', '.join(METHOD_ORDER)}")
+                         f"'all', 'paper' or from {', '.join(METHOD_ORDER)}")
     if len(set(names)) != len(names):
         raise InputError(f"method listed twice in {','.join(names)}")
     return tuple(m for m in METHOD_ORDER if m in names)

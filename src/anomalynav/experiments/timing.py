@@ -22,7 +22,7 @@ from anomalynav.experiments.grid import parse_methods
 
 #: Table III of the paper (ms on a Jetson Xavier, 15 W, 848x480, RGB+G+N), by head.
 PAPER_MS = {"ae": 9.4, "svdd": 4.6, "nvp": 42.9}
-HEAD_TITLES = {"ae": "Autoencoder", "svdd": "SVDD", "nvp": "Real-NVP"}
+HEAD_TITLES = {"ae": "Autoencoder", "svdd": "SVDD", "nvp": "Real-NVP", "gauss": "Gauss baseline"}
 DEFAULT_METHODS = ("ae", "svdd-hard", "nvp-fixed")
 
 

@@ -9,6 +9,7 @@ whole images (``score_map``, the straightforward forward used in training):
 | ``ae`` | squared reconstruction error, mean over channels: (B, H, W) |
 | ``svdd`` | ||f(x) - c||^2 (soft boundary: minus R^2): (B, H/4 - 7, W/4 - 7) |
 | ``nvp`` | -log p(f(x)) under the Real-NVP density: (B, H/4 - 7, W/4 - 7) |
+| ``gauss`` | Mahalanobis distance of per-channel patch mean, std (no encoder): (B, h, w) as nvp |
 
 For a 32x32 patch the map is one value (ae: the mean over its pixels), so ``score`` gives
 (B,). ``score_cells`` is the one dense scoring of frames: per cell of the encoder grid, the
@@ -28,12 +29,20 @@ from anomalynav.models.autoencoder import AutoEncoder, Decoder, reconstruction_e
 from anomalynav.models.cells import refine_cells
 from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 from anomalynav.models.flow import HIDDEN, SCALE_CLAMP, FlowHead
+from anomalynav.models.gauss import GaussHead
 from anomalynav.models.methods import HEADS, Head
 from anomalynav.models.svdd import NU, SVDDHead
 
 #: Keys of ``Architecture.to_dict`` beyond the common ones, per head (model.json content).
 _HEAD_KEYS: dict[str, tuple[str, ...]] = {
-    "ae": (), "svdd": ("soft", "nu"), "nvp": ("n_couplings", "hidden", "scale_clamp")}
+    "ae": (), "svdd": ("soft", "nu"), "nvp": ("n_couplings", "hidden", "scale_clamp"),
+    "gauss": ()}
+#: Keys every head records; ``gauss`` has no encoder, so only the first two.
+_COMMON_KEYS = ("in_channels", "head", "feature_dim", "negative_slope")
+
+
+def _common_keys(head: str | None) -> tuple[str, ...]:
+    return _COMMON_KEYS[:2] if head == "gauss" else _COMMON_KEYS
 
 
 def per_sample(values: torch.Tensor) -> torch.Tensor:
@@ -62,14 +71,13 @@ class Architecture:
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form: the common sizes plus those of this head only."""
         full = asdict(self)
-        keys = ("in_channels", "head", "feature_dim", "negative_slope", *_HEAD_KEYS[self.head])
+        keys = (*_common_keys(self.head), *_HEAD_KEYS[self.head])
         return {k: full[k] for k in keys}
 
     @classmethod
     def from_dict(cls, arch: dict[str, Any]) -> Architecture:
         """Inverse of ``to_dict``; InputError for a key this head does not have."""
-        allowed = {"in_channels", "head", "feature_dim", "negative_slope",
-                   *_HEAD_KEYS.get(arch.get("head"), ())}
+        allowed = {*_common_keys(arch.get("head")), *_HEAD_KEYS.get(arch.get("head"), ())}
         unknown = sorted(set(arch) - allowed)
         if unknown:
             raise InputError(f"unknown architecture keys {unknown}")
@@ -77,14 +85,18 @@ class Architecture:
 
 
 class AnomalyModel(nn.Module):
-    """Encoder + one head; ``score_map`` / ``score`` are higher for more anomalous input."""
+    """Encoder + one head (``gauss``: the head alone); ``score_map`` / ``score`` are higher
+    for more anomalous input."""
 
     def __init__(self, arch: Architecture) -> None:
         super().__init__()
         self.head = arch.head
         self.architecture: dict[str, Any] = arch.to_dict()
+        self.decoder = self.svdd = self.flow = self.gauss = None
+        if arch.head == "gauss":
+            self.gauss = GaussHead(arch.in_channels)
+            return
         self.encoder = Encoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
-        self.decoder = self.svdd = self.flow = None
         if arch.head == "ae":
             self.decoder = Decoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
         elif arch.head == "svdd":
@@ -117,6 +129,8 @@ class AnomalyModel(nn.Module):
 
     def score_map(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, H, W) -> (B, h, w) anomaly scores; see the module docstring for h, w."""
+        if self.gauss is not None:
+            return self.gauss.score_map(x)
         if self.decoder is not None:
             return reconstruction_error(x, self.decoder(self.encoder(x)))
         return self.head_score(self.encoder(x))
@@ -136,6 +150,8 @@ class AnomalyModel(nn.Module):
         ``torch.inference_mode``.
         """
         with torch.inference_mode():
+            if self.gauss is not None:  # two average pools: every cell is cheap
+                return self.gauss.score_map(x)
             y = self.encoder.dense(x)
             b, _, h, w = y.shape
             if self.decoder is not None:

@@ -1,4 +1,5 @@
-"""``Detector``: the eight anomaly detection methods of the paper's Table I, one estimator.
+"""``Detector``: the paper's eight anomaly detection methods and the gauss baseline, one
+estimator.
 
 In the style of scikit-learn / PyOD: ``__init__`` only stores hyperparameters; ``fit``
 validates its input once, trains and sets trailing-underscore state; ``score`` returns
@@ -21,6 +22,7 @@ import contextlib
 import dataclasses
 import hashlib
 import json
+import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,6 +41,7 @@ from anomalynav.metrics import evaluate_scores
 from anomalynav.models.anomaly import AnomalyModel, Architecture, per_sample
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
 from anomalynav.models.cells import cells_to_pixels
+from anomalynav.models.gauss import patch_statistics
 from anomalynav.models.methods import Method, method_spec, parse_device
 from anomalynav.models.train import (
     Stage,
@@ -148,7 +151,8 @@ class Detector:
 
     Args:
         method: one of ``METHODS``: ae, svdd-soft, svdd-hard, svdd-soft-pre,
-            svdd-hard-pre, nvp, nvp-pre, nvp-fixed.
+            svdd-hard-pre, nvp, nvp-pre, nvp-fixed (the paper's), gauss (the baseline: no
+            network, no epochs).
         modalities: e.g. ``"RGB+G+N"``; training and scoring data must have exactly these.
         preset: ``"fast"`` (default, CPU-friendly) or ``"paper"`` (see anomalynav.models.train).
         epochs, ae_epochs, batch_size, lr: override the preset. ``epochs``: the main stage
@@ -330,6 +334,8 @@ class Detector:
                                                   n_couplings=int(self.n_couplings)))
                 model = model.to(device, memory_format=torch.channels_last)
                 history: list[dict[str, Any]] = []
+                if model.gauss is not None:
+                    history += _fit_gauss(model, split, log)
                 if spec.pretrain:
                     ae = (model.autoencoder() if spec.head == "ae" else AutoEncoder(
                         model.encoder, Decoder(channels).to(
@@ -338,7 +344,7 @@ class Detector:
                                   lambda b, e, ae=ae: ae.loss(b).mean(), settings.pretrain,
                                   desc=f"{spec.name} pretrain")
                     history += _stage(stage, ae.loss, ae.loss, split, run)
-                if spec.head != "ae":
+                if spec.head in ("svdd", "nvp"):
                     history += _train_head(spec, model, settings, split, run)
         finally:
             log.close()
@@ -465,7 +471,9 @@ class Detector:
             "architecture": model.architecture,
             "score": {"ae": "mean squared reconstruction error",
                       "svdd": "||f(x) - c||^2" + (" - R^2" if self.method_.soft else ""),
-                      "nvp": "-log p(f(x))"}[model.head] + " (higher = more anomalous)",
+                      "nvp": "-log p(f(x))",
+                      "gauss": "squared Mahalanobis distance of per-channel patch mean and "
+                               "std (Ledoit-Wolf)"}[model.head] + " (higher = more anomalous)",
             "params": {k: v for k, v in self.get_params().items()
                        if k not in _STORED_ONCE},
             "training": self.settings_,
@@ -475,6 +483,8 @@ class Detector:
             desc["svdd"] = {"center": "tensor svdd.center in model.safetensors",
                             "radius": float(model.svdd.radius),
                             "radius_tensor": "svdd.radius", "nu": model.svdd.nu}
+        if model.gauss is not None:
+            desc["gauss"] = "tensors gauss.mean, gauss.precision in model.safetensors"
         if model.flow is not None:
             desc["standardisation"] = "tensors flow.mean, flow.std in model.safetensors"
         return desc
@@ -712,6 +722,25 @@ def _stage(stage: Stage, val_loss: _Scorer, score: _Scorer, split: _Split, run: 
     hooked = dataclasses.replace(stage, val_fn=val_fn if len(split.val) else None,
                                  monitor_fn=None if split.monitor is None else monitor_fn)
     return run_stage(hooked, split.train, run)
+
+
+def _fit_gauss(model: AnomalyModel, split: _Split, log: TrainLog) -> list[dict[str, Any]]:
+    """Fit the gauss head on the training split's statistics; one record: the mean
+    squared Mahalanobis distance per dimension of the training and held-out patches (and
+    the monitor AUROC, logged only)."""
+    assert model.gauss is not None
+    start = time.perf_counter()
+    model.gauss.fit(batched(lambda b: patch_statistics(b).flatten(1), split.train))
+    dim = float(model.gauss.mean.numel())
+    with torch.inference_mode():
+        losses = [float(batched(model.score, x).mean()) / dim if len(x) else None
+                  for x in (split.train, split.val)]
+        auroc = None if split.monitor is None else evaluate_scores(
+            *(batched(model.score, m).double().cpu().numpy() for m in split.monitor))["auroc"]
+    record = {"stage": "fit", "epoch": 1, "train_loss": losses[0], "val_loss": losses[1],
+              "monitor_auroc": auroc, "seconds": time.perf_counter() - start}
+    log.log(record)
+    return [record]
 
 
 def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, split: _Split,

@@ -1,4 +1,5 @@
-"""The eight methods of the paper's Table I and the device names, without importing torch.
+"""The eight methods of the paper's Table I, the trivial baseline and the device names,
+without importing torch.
 
 This is the one owner of the method list and of device parsing: ``Detector`` builds and
 validates from it, and the CLI checks its options against it before loading torch.
@@ -12,13 +13,13 @@ from typing import Literal
 
 from anomalynav.errors import InputError
 
-Head = Literal["ae", "svdd", "nvp"]
-HEADS: tuple[Head, ...] = ("ae", "svdd", "nvp")
+Head = Literal["ae", "svdd", "nvp", "gauss"]
+HEADS: tuple[Head, ...] = ("ae", "svdd", "nvp", "gauss")
 
 
 @dataclass(frozen=True)
 class Method:
-    """One column of Table I: which head, and how the encoder is trained.
+    """One column of Table I (or the ``gauss`` baseline): which head, how the encoder is trained.
 
     ``pretrain``: the encoder is first trained as an autoencoder (for ``ae`` that stage is
     the whole method). ``frozen``: the encoder is frozen after pretraining and the head is
@@ -42,7 +43,11 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("nvp", "NVP, no pretraining", "nvp", pretrain=False),
     Method("nvp-pre", "NVP, pretrained", "nvp", pretrain=True),
     Method("nvp-fixed", "NVP, fixed features", "nvp", pretrain=True, frozen=True),
+    # Not in the paper: the baseline every learned method must beat (models/gauss.py).
+    Method("gauss", "Gaussian on patch mean and std (baseline)", "gauss", pretrain=False),
 )}
+#: The paper's eight methods (Table I), in its column order.
+PAPER_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m != "gauss")
 
 #: Device specs: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N`` or ``mps``.
 _DEVICE = re.compile(r"auto|cpu|cuda(:[0-9]+)?|mps")
@@ -67,4 +72,4 @@ def parse_device(spec: object) -> str:
     return text
 
 
-__all__ = ["HEADS", "METHODS", "Head", "Method", "method_spec", "parse_device"]
+__all__ = ["HEADS", "METHODS", "PAPER_METHODS", "Head", "Method", "method_spec", "parse_device"]
