@@ -208,7 +208,7 @@ class Canvas:
                    float(np.arctan2(y1 - y0, x1 - x0)), height, hazard, material)
 
     def steps(self, cx: float, cy: float, angle: float, n: int, rise: float, run: float,
-              width: float) -> None:
+              width: float, material: Mat = Mat.CONCRETE) -> None:
         """A flight of n steps up along ``angle``, ending in a landing of depth 2 runs."""
         length = (n + 2) * run
         w, X, Y = self.window(cx, cy, np.hypot(length, width) / 2 + self.res)
@@ -219,7 +219,7 @@ class Canvas:
             return
         base = float(self.height[w][mask].max())
         top = base + rise * np.minimum(np.floor(along / run) + 1, n)
-        self._stamp(w, mask, top, Hazard.STEP, Mat.CONCRETE)
+        self._stamp(w, mask, top, Hazard.STEP, material)
 
     def rubble(self, cx: float, cy: float, radius: float) -> None:
         """A heap of rubble: a noisy mound plus a few broken slabs."""
@@ -243,7 +243,7 @@ class Canvas:
                        Mat.CONCRETE if self.rng.random() < 0.5 else Mat.BRICK)
 
     def mound(self, cx: float, cy: float, radius: float, height: float,
-              slope_deg: float = 40.0) -> None:
+              slope_deg: float = 40.0, material: Mat = Mat.DIRT) -> None:
         """An embankment with flanks of ``slope_deg``; its steep parts become SLOPE hazards
         when the world is finished (flat top and toe stay traversable)."""
         w, X, Y = self.window(cx, cy, radius + self.res)
@@ -254,7 +254,7 @@ class Canvas:
         prof = height * (3 * (prof / height) ** 2 - 2 * (prof / height) ** 3)
         mask = rr <= radius
         self.height[w][mask] += prof[mask].astype(np.float32)
-        self.material[w][mask] = Mat.DIRT
+        self.material[w][mask] = material
 
     def pole(self, cx: float, cy: float, radius: float, height: float,
              material: Mat = Mat.METAL) -> None:
@@ -265,7 +265,8 @@ class Canvas:
             self._stamp(w, mask, float(self.height[w][mask].max()) + height, Hazard.POLE,
                         material)
 
-    def vegetation(self, cx: float, cy: float, radius: float, height: float) -> None:
+    def vegetation(self, cx: float, cy: float, radius: float, height: float,
+                   material: Mat = Mat.FOLIAGE) -> None:
         """Tall vegetation: a bush or a patch of tall grass with a bumpy crown."""
         w, X, Y = self.window(cx, cy, radius * 1.4)
         rr = np.hypot(X, Y)
@@ -274,7 +275,7 @@ class Canvas:
         crown = smooth_noise(X.shape, self.rng, 0.12 / self.res)
         top = self.height[w] + height * (0.75 + 0.15 * crown) * np.sqrt(
             np.clip(1 - (rr / np.maximum(edge, 1e-6)) ** 2, 0.15, 1))
-        self._stamp(w, mask, top, Hazard.VEGETATION, Mat.FOLIAGE)
+        self._stamp(w, mask, top, Hazard.VEGETATION, material)
 
     def flat_patch(self, cx: float, cy: float, radius: float, hazard: Hazard,
                    material: Mat, *, level: bool = False, wet_only: bool = False) -> None:

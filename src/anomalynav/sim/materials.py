@@ -3,6 +3,11 @@
 Textures are 512x512 tiles with a mip pyramid, stored flat as uint8 so that a whole frame
 is sampled with one gather. The photographs (grass, gravel, brick) ship with scikit-image
 (no download); they are grey, so each material colours them with its albedo.
+
+The validation materials (``REGOLITH`` onwards, appended so the older textures, built in
+order from one random stream, stay the same) are crops of other photographs shipped with
+scikit-image and scikit-learn (``PHOTO_CROPS``); the colour ones keep their own colour
+variation around the material's albedo. Only the ``valsite`` world uses them.
 """
 
 from __future__ import annotations
@@ -14,6 +19,7 @@ from enum import IntEnum
 import cv2
 import numpy as np
 import skimage.data
+import sklearn.datasets
 
 from anomalynav.sim.noise import periodic_noise, seamless
 
@@ -39,6 +45,14 @@ class Mat(IntEnum):
     MUD = 12
     ASH = 13
     METAL = 14
+    # validation materials (``valsite`` only); appended, so the ids above never change
+    REGOLITH = 15
+    MEADOW = 16
+    LITTER = 17
+    FLOOR = 18
+    LOAM = 19
+    SLURRY = 20
+    SHRUB = 21
 
 
 @dataclass(frozen=True)
@@ -47,7 +61,8 @@ class Material:
 
     Attributes:
         albedo: mean linear R,G,B reflectance.
-        texture: scikit-image photo name or a procedural kind (noise, fine, grain, planks).
+        texture: scikit-image photo name, a ``PHOTO_CROPS`` key, or a procedural kind
+            (noise, fine, grain, planks).
         tile: metres per texture tile.
         contrast: texture modulation depth.
         gloss: specular strength when wet, 0..1.
@@ -78,8 +93,86 @@ MATERIALS: dict[Mat, Material] = {
     Mat.MUD: Material((0.11, 0.075, 0.045), "noise", 1.2, 0.5, 0.75, 0.8),
     Mat.ASH: Material((0.05, 0.045, 0.04), "noise", 1.0, 0.7, 0.1, 0.8),
     Mat.METAL: Material((0.30, 0.31, 0.33), "grain", 1.0, 0.2, 0.6, 0.9),
+    Mat.REGOLITH: Material((0.20, 0.19, 0.175), "moon", 3.0, 1.0, 0.3, 0.6),
+    Mat.MEADOW: Material((0.14, 0.16, 0.07), "meadow", 0.9, 1.0, 0.2, 0.8),
+    Mat.LITTER: Material((0.21, 0.14, 0.08), "fur", 0.9, 1.0, 0.2, 0.75),
+    Mat.FLOOR: Material((0.30, 0.28, 0.26), "floor", 1.6, 0.6, 0.55, 0.65),
+    Mat.LOAM: Material((0.15, 0.105, 0.07), "clods", 2.2, 0.9, 0.45, 0.55),
+    Mat.SLURRY: Material((0.12, 0.085, 0.055), "silt", 1.0, 0.7, 0.7, 0.8),
+    Mat.SHRUB: Material((0.09, 0.13, 0.05), "foliage", 0.5, 1.1, 0.15, 0.85),
 }
 MATERIAL_NAMES: dict[int, str] = {int(m): m.name.lower() for m in Mat}
+
+
+@dataclass(frozen=True)
+class PhotoCrop:
+    """A crop of a photograph shipped with scikit-image or scikit-learn, used as a texture.
+
+    Attributes:
+        source: ``skimage:<name>`` (``skimage.data.<name>()``) or ``sklearn:<file>``
+            (``sklearn.datasets.load_sample_image(<file>)``).
+        rows, cols: (start, stop) pixel crop; colour: keep the photo's own colour variation
+            (else it is made grey and the albedo colours it).
+    """
+
+    source: str
+    rows: tuple[int, int]
+    cols: tuple[int, int]
+    colour: bool
+
+
+#: Ground-like crops of real photographs (no download): lunar regolith, a lawn (the lower
+#: right of ``camera``), cat fur as dry leaf litter, a garage floor, stained tissue as soil
+#: clods, a cell image's smooth background as silt, and the trees of ``china.jpg``.
+PHOTO_CROPS: dict[str, PhotoCrop] = {
+    "moon": PhotoCrop("skimage:moon", (0, 512), (0, 512), False),
+    "meadow": PhotoCrop("skimage:camera", (360, 460), (412, 512), False),
+    "fur": PhotoCrop("skimage:chelsea", (0, 75), (160, 310), True),
+    "floor": PhotoCrop("skimage:stereo_motorcycle", (440, 500), (370, 540), False),
+    "clods": PhotoCrop("skimage:immunohistochemistry", (0, 512), (0, 512), False),
+    "silt": PhotoCrop("skimage:cell", (0, 300), (0, 300), False),
+    "foliage": PhotoCrop("sklearn:china.jpg", (300, 427), (520, 640), True),
+}
+
+
+def _photo(source: str) -> np.ndarray:
+    """The full photograph named by a ``PhotoCrop.source``."""
+    lib, name = source.split(":", 1)
+    if lib == "sklearn":
+        return np.asarray(sklearn.datasets.load_sample_image(name))
+    img = getattr(skimage.data, name)()
+    return np.asarray(img[0] if isinstance(img, tuple) else img)
+
+
+def _seamless_photo(img: np.ndarray) -> np.ndarray:
+    """Make (n, n, C) tile without seams, one axis at a time: cross-fade with the copy
+    shifted half a tile along that axis, whose own seam falls where the original has full
+    weight (``noise.seamless`` blends both axes at once, which leaves seams in a photo)."""
+    n = img.shape[0]
+    ramp = 1.0 - np.abs(np.linspace(-1.0, 1.0, n, dtype=np.float32))
+    w = np.clip(2.0 * ramp, 0.0, 1.0)
+    w = w * w * (3.0 - 2.0 * w)
+    out = img.astype(np.float32)
+    for axis in (0, 1):
+        wa = w[:, None, None] if axis == 0 else w[None, :, None]
+        out = wa * out + (1.0 - wa) * np.roll(out, n // 2, axis=axis)
+    return out.astype(np.float32)
+
+
+def photo_texture(kind: str) -> np.ndarray:
+    """(512, 512, C) float32 tileable texture of a ``PHOTO_CROPS`` crop, C = 3 for colour
+    crops (each channel's relative variation) else 1; luminance zero mean, unit std."""
+    crop = PHOTO_CROPS[kind]
+    img = _photo(crop.source)[slice(*crop.rows), slice(*crop.cols)].astype(np.float32)
+    if img.ndim == 2:
+        img = img[..., None]
+    if not crop.colour and img.shape[2] == 3:
+        img = img @ np.float32([[0.299], [0.587], [0.114]])
+    img = cv2.resize(img, (TEX_SIZE, TEX_SIZE), interpolation=cv2.INTER_CUBIC)
+    img = _seamless_photo(img.reshape(TEX_SIZE, TEX_SIZE, -1))
+    rel = img / img.mean(axis=(0, 1)) - 1.0
+    lum = rel.mean(axis=2, keepdims=True)
+    return ((rel - lum.mean()) / (lum.std() + 1e-6)).astype(np.float32)
 
 
 def _grey_texture(kind: str, rng: np.random.Generator) -> np.ndarray:
@@ -152,10 +245,11 @@ def texture_bank() -> TextureBank:
     pos = 0
     for m in Mat:
         spec = MATERIALS[m]
-        g = _grey_texture(spec.texture, rng)
+        g = (photo_texture(spec.texture) if spec.texture in PHOTO_CROPS
+             else _grey_texture(spec.texture, rng)[..., None])
         hue = periodic_noise(TEX_SIZE, rng, beta=3.0)[..., None] * np.float32(0.04)
         colour = np.asarray(spec.albedo, np.float32) * np.maximum(
-            1.0 + spec.contrast * 0.35 * g[..., None] + hue * np.float32([1, 0.3, -1]), 0.05)
+            1.0 + spec.contrast * 0.35 * g + hue * np.float32([1, 0.3, -1]), 0.05)
         scale[m] = colour.max()
         img = np.clip(colour / scale[m] * 255.0 + 0.5, 0, 255).astype(np.uint8)
         for level in range(MIP_LEVELS):

@@ -20,7 +20,9 @@ from anomalynav.sim.robot import Robot, walk
 from anomalynav.sim.sensor import D435, ZR300, CameraModel
 from anomalynav.sim.world import build_world
 
-WORLDS: dict[str, CameraModel] = {"base": ZR300, "site": D435}
+WORLDS: dict[str, CameraModel] = {"base": ZR300, "site": D435, "valsite": D435}
+#: Worlds walked in one fixed layout by default (world seed 0); the others vary with the seed.
+FIXED_SITES = ("site", "valsite")
 #: Stream ids that keep each use of randomness independent of the others.
 _PITCH, _WALK, _FRAME = 1, 2, 3
 
@@ -30,18 +32,23 @@ class SimSettings:
     """What to simulate, checked once on construction (``InputError`` names the bad value).
 
     Attributes:
-        world: ``base`` (park/forest/farm, ZR300-like 640x480 camera) or ``site`` (search-
-            and-rescue ground with every hazard class, D435-like 848x480 camera).
+        world: ``base`` (park/forest/farm, ZR300-like 640x480 camera), ``site`` (search-
+            and-rescue ground with every hazard class, D435-like 848x480 camera) or
+            ``valsite`` (a harder rescue ground on ground materials the other worlds never
+            use, D435-like camera; for validation sets, ``anomalynav.sim.validation``).
         condition: sun, twilight, rain, wet or fire.
         frames: number of frames (1..100000), evenly timed over one walk of the route.
         seed: sortie seed (>= 0): camera pitch, gait phase, small path offset, all noise.
         resolution: (W, H) pixels, 16..4096 each; default per world. Intrinsics scale with it.
         pitch_deg: camera pitch down (deg, -30..80); default drawn from the seed in [12, 28].
-        world_seed: the world (layout and route); default: 0 for ``site`` (one site walked
-            in every condition), ``seed`` for ``base`` (a new place per sortie).
+        world_seed: the world (layout and route); default: 0 for ``site`` and ``valsite``
+            (one site walked in every condition), ``seed`` for ``base`` (a new place per
+            sortie).
         drift: odometry drift, 0..0.5 (about the share of the distance walked that becomes
             pose error); it moves the recorded poses and footholds alike.
         noise: False for exact depth (range limits only) and noise-free colour.
+        mount: (x, y, z) metres of the camera in the body frame (x forward, z up); default
+            the robot's (0.38, 0, 0.15), i.e. about 0.63 m above the ground.
     """
 
     world: str = "site"
@@ -53,6 +60,7 @@ class SimSettings:
     world_seed: int | None = None
     drift: float = 0.0
     noise: bool = True
+    mount: tuple[float, float, float] | None = None
 
     def __post_init__(self) -> None:
         if self.world not in WORLDS:
@@ -74,13 +82,21 @@ class SimSettings:
             raise InputError(f"pitch must be between -30 and 80 degrees, got {pitch!r}")
         if not (math.isfinite(self.drift) and 0 <= self.drift <= 0.5):
             raise InputError(f"drift must be between 0 and 0.5, got {self.drift!r}")
+        mount = self.mount
+        if mount is not None and not (
+                isinstance(mount, tuple | list) and len(mount) == 3
+                and all(isinstance(v, int | float) and math.isfinite(v) for v in mount)
+                and abs(mount[0]) <= 1 and abs(mount[1]) <= 1 and -0.3 <= mount[2] <= 1):
+            raise InputError(f"mount must be (x, y, z) metres with |x|, |y| <= 1 and z in "
+                             f"-0.3..1, got {mount!r}")
 
     @property
     def world_seed_used(self) -> int:
-        """The world seed walked: ``world_seed``, else 0 for ``site`` and ``seed`` for ``base``."""
+        """The world seed walked: ``world_seed``, else 0 for ``site`` and ``valsite`` and
+        ``seed`` for ``base``."""
         if self.world_seed is not None:
             return int(self.world_seed)
-        return int(0 if self.world == "site" else self.seed)
+        return int(0 if self.world in FIXED_SITES else self.seed)
 
     @property
     def camera(self) -> CameraModel:
@@ -111,8 +127,9 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
     pitch_rng = np.random.default_rng([seed, _PITCH])
     pitch = (float(settings.pitch_deg) if settings.pitch_deg is not None
              else float(pitch_rng.uniform(12, 28)))
+    mount = {} if settings.mount is None else {"mount": tuple(map(float, settings.mount))}
     robot = Robot(speed=float(pitch_rng.uniform(0.55, 0.65)),
-                  gait_period=float(pitch_rng.uniform(0.65, 0.75)), pitch_deg=pitch)
+                  gait_period=float(pitch_rng.uniform(0.65, 0.75)), pitch_deg=pitch, **mount)
     path = walk(truth, w.route, robot, frames, np.random.default_rng([seed, _WALK]),
                 settings.drift)
     off = truth.hazard_at(path.true_foot_xyz[:, :2]) != Hazard.NONE
