@@ -364,3 +364,27 @@ def test_scores_are_always_finite(saved: tuple) -> None:
     x[1] = 3e38
     s = det.score(x)
     assert np.isfinite(s).all() and s[1] >= s[0]
+
+
+@pytest.mark.parametrize("method", ["ae", "svdd-hard"])
+def test_labelled_negatives_raise_their_scores(method: str, flat: dict) -> None:
+    """Deep SAD's term: the labelled negatives score higher, relative to the positives'
+    threshold, than after the same fit without them; the count is recorded."""
+    train = flat["RGB+G+N"][0]
+    negatives = make_patches(20, "step", seed=5, modalities="RGB+G+N")
+    fits = [Detector(method, "RGB+G+N", seed=2, epochs=8, ae_epochs=8).fit(
+        train, progress=False, negatives=negs) for negs in (None, negatives)]
+    plain, taught = fits
+    unseen = make_patches(40, "step", seed=9, modalities="RGB+G+N")
+    for x in (negatives, unseen):  # the labelled ones and other steps alike
+        ratio = [float(np.median(d.score(x))) / d.threshold_ for d in fits]
+        assert ratio[1] > 1.5 * ratio[0]
+    assert taught.train_summary_["n_negatives"] == 20
+    assert plain.train_summary_["n_negatives"] == 0
+
+
+def test_negatives_are_refused_by_one_class_only_methods(flat: dict) -> None:
+    negatives = make_patches(10, "step", seed=5, modalities="D")
+    with pytest.raises(InputError, match="positives only"):
+        Detector("nvp-fixed", "D", **TINY).fit(flat["D"][0], progress=False,
+                                                negatives=negatives)

@@ -128,3 +128,30 @@ def test_model_score_maps(head: str) -> None:
         assert model.score_map(torch.rand(2, 4, 64, 96)).shape == (2, *expected)
     rebuilt = AnomalyModel(Architecture.from_dict(model.architecture))
     assert rebuilt.state_dict().keys() == model.state_dict().keys()
+
+
+def test_photometric_augmentation_touches_rgb_only_and_is_seeded() -> None:
+    from anomalynav.models.augment import Photometric
+
+    x = torch.rand(64, 7, 32, 32)
+    aug = Photometric(gain=(0.2, 1.2), cast=0.1, noise=0.0)
+    a = aug(x, torch.Generator().manual_seed(5))
+    b = aug(x, torch.Generator().manual_seed(5))
+    torch.testing.assert_close(a, b)
+    torch.testing.assert_close(a[:, 3:], x[:, 3:])              # geometry is not light
+    assert float(a[:, :3].min()) >= 0.0 and float(a[:, :3].max()) <= 1.0
+    # Without noise each patch's RGB is scaled by its own gain x cast: the ratio of its
+    # unclipped means is within the ranges.
+    ratio = a[:, :3].mean((2, 3)) / x[:, :3].mean((2, 3))
+    assert float(ratio.min()) > 0.2 * 0.9 - 1e-4 and float(ratio.max()) < 1.2 * 1.1 + 1e-4
+    assert float(ratio.std()) > 0.1                             # patches differ
+    with pytest.raises(ValueError):
+        Photometric(gain=(1.0, 0.5))
+
+
+def test_preset_names_known_without_torch_match_the_presets() -> None:
+    from anomalynav.models.methods import DEFAULT_PRESET, PRESET_NAMES
+    from anomalynav.models.train import PRESETS
+
+    assert set(PRESETS) == set(PRESET_NAMES) and DEFAULT_PRESET in PRESETS
+    assert PRESETS["paper"].augment is None and PRESETS["fast"].augment is None

@@ -122,8 +122,9 @@ def _need_ray() -> object:
 def test_grid_order_and_seeds() -> None:
     assert parse_modality_sets("table1") == TABLE1_MODALITIES
     assert len(TABLE1_MODALITIES) == 13 and TABLE1_MODALITIES[-2] == "RGB+G+N"
-    assert parse_methods("all")[0] == "ae" and len(parse_methods("all")) == 9
-    assert parse_methods("all")[-1] == "gauss" and "gauss" not in parse_methods("paper")
+    assert parse_methods("all")[0] == "ae" and len(parse_methods("all")) == 10
+    assert parse_methods("all")[-2:] == ("gauss", "ae-gauss")
+    assert not {"gauss", "ae-gauss"} & set(parse_methods("paper"))
     assert len(parse_methods("paper")) == 8
     assert parse_methods("nvp-fixed,ae") == ("ae", "nvp-fixed")      # the paper's order
     assert parse_modality_sets("N+RGB,D") == ("RGB+N", "D")          # canonical sets

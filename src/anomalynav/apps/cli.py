@@ -18,7 +18,15 @@ import typer
 from anomalynav.apps.study_cli import study_app
 from anomalynav.atomic import check_apart
 from anomalynav.errors import InputError, Terminated, naming
-from anomalynav.models.methods import METHODS, method_spec, parse_device
+from anomalynav.models.methods import (
+    DEFAULT_METHOD,
+    DEFAULT_PRESET,
+    METHODS,
+    NEGATIVE_HEADS,
+    PRESET_NAMES,
+    method_spec,
+    parse_device,
+)
 
 if TYPE_CHECKING:
     from anomalynav.models.detector import Detector
@@ -33,7 +41,6 @@ app = typer.Typer(
 
 app.add_typer(study_app, name="study")
 
-PRESETS = ("fast", "paper")
 
 #: Options several commands share, written once.
 Progress = Annotated[bool, typer.Option(help="Show progress bars.")]
@@ -70,9 +77,14 @@ def train(
         "--train", help="Training folder under DATA_ROOT (repeatable; searched recursively).")],
     modalities: Annotated[str, typer.Option(help="Modality set, e.g. RGB+G+N, D, RGB+D+A.")
                           ] = "RGB+G+N",
-    method: Annotated[str, typer.Option(help="One of: " + ", ".join(METHODS))] = "nvp-fixed",
+    method: Annotated[str, typer.Option(
+        help="One of: " + ", ".join(METHODS) + f" (default {DEFAULT_METHOD}: chosen on the "
+             "hard validation set, docs/quality.md; nvp-fixed is the paper's best).")
+                      ] = DEFAULT_METHOD,
     preset: Annotated[str, typer.Option(
-        help="fast: CPU-friendly default; paper: the paper's 350+150 epochs, lr 1e-4.")] = "fast",
+        help="robust (default): RGB re-exposed at random, 10 epochs (chosen on the hard "
+             "validation set, docs/quality.md); fast: the earlier 30+30/100-epoch default; "
+             "paper: the paper's 350+150 epochs, lr 1e-4.")] = DEFAULT_PRESET,
     epochs: Annotated[int | None, typer.Option(help="Main-stage epochs (overrides preset).")
                       ] = None,
     ae_epochs: Annotated[int | None, typer.Option(
@@ -87,13 +99,17 @@ def train(
         help="Folder of traversable patches whose AUROC is logged (monitoring only).")] = None,
     monitor_neg: Annotated[str | None, typer.Option(
         help="Folder of untraversable patches for the monitored AUROC.")] = None,
+    negatives: Annotated[str | None, typer.Option(
+        help="Folder under DATA_ROOT of a few (10-100) labelled untraversable patches to "
+             "train on (ae and svdd methods: Deep SAD's term pushes their scores up).")
+                         ] = None,
     progress: Progress = True,
 ) -> None:
     """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
     from anomalynav.data.modalities import ModalitySet
 
     method_spec(method)
-    _choice(preset, PRESETS, "preset")
+    _choice(preset, PRESET_NAMES, "preset")
     parse_device(device)
     ms = ModalitySet.parse(modalities)
     from anomalynav.atomic import atomic_dir, check_apart, check_replaceable
@@ -103,7 +119,11 @@ def train(
     _existing_dir(data_root, "data root")
     if (monitor_pos is None) != (monitor_neg is None):
         raise InputError("--monitor-pos and --monitor-neg go together")
-    inputs = [f for f in (*train_folders, monitor_pos, monitor_neg) if f is not None]
+    if negatives is not None and method_spec(method).head not in NEGATIVE_HEADS:
+        raise InputError(f"--negatives is used by the ae and svdd methods (Deep SAD); "
+                         f"{method} is trained on positives only")
+    inputs = [f for f in (*train_folders, monitor_pos, monitor_neg, negatives)
+              if f is not None]
     check_apart(out, data_root, "data root", inside_ok=True)
     for folder in inputs:
         check_apart(out, data_root / folder, "training or monitor folder")
@@ -114,12 +134,16 @@ def train(
     if monitor_pos is not None and monitor_neg is not None:
         monitor = (load_anna(data_root, [monitor_pos], modalities=ms, progress=progress),
                    load_anna(data_root, [monitor_neg], modalities=ms, progress=progress))
+    negative_set = None if negatives is None else load_anna(
+        data_root, [negatives], modalities=ms, progress=progress)
     det = Detector(method=method, modalities=str(ms), preset=preset, epochs=epochs,
                    ae_epochs=ae_epochs, batch_size=batch_size, lr=lr, seed=seed, device=device)
     with naming(data_root), atomic_dir(out) as tmp:
-        det.fit(train_set, monitor=monitor, log_dir=tmp / "logs", progress=progress)
+        det.fit(train_set, monitor=monitor, log_dir=tmp / "logs", progress=progress,
+                negatives=negative_set)
         det.save(tmp)
-    typer.echo(f"trained {method} on {ms} ({len(train_set)} patches) in "
+    with_negs = "" if negative_set is None else f" and {len(negative_set)} negatives"
+    typer.echo(f"trained {method} on {ms} ({len(train_set)} patches{with_negs}) in "
                f"{time.perf_counter() - t0:.1f} s; threshold {det.threshold_:.4g}; "
                f"model in {out}")
 
@@ -187,8 +211,9 @@ def _resolution(text: str | None) -> tuple[int, int] | None:
 @app.command()
 def simulate(
     out: Annotated[Path, typer.Option("--out", help="Sortie folder to write.")],
-    world: Annotated[str, typer.Option(help="base (park/forest/farm) or site (rescue ground).")
-                     ] = "site",
+    world: Annotated[str, typer.Option(
+        help="base (park/forest/farm), site (rescue ground) or valsite (the validation set's "
+             "ground: materials and hazards no other world has).")] = "site",
     condition: Annotated[str, typer.Option(help="sun, twilight, rain, wet or fire.")] = "sun",
     frames: Annotated[int, typer.Option(help="Number of frames.")] = 100,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same files.")] = 0,

@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from anomalynav.errors import InputError, Terminated
+from anomalynav.models.methods import DEFAULT_PRESET
 
 if TYPE_CHECKING:
     from anomalynav.experiments.settings import StudySettings
@@ -54,7 +55,8 @@ def table(
         help="Train on a seeded subsample of this many patches.")] = None,
     threads: Annotated[int | None, typer.Option(
         help="Torch threads per run (default: CPUs // jobs).")] = None,
-    preset: Annotated[str, typer.Option(help="fast or paper.")] = "fast",
+    preset: Annotated[str, typer.Option(help="robust (default), fast or paper.")
+                      ] = DEFAULT_PRESET,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     seed: Annotated[int, typer.Option(help="Study seed.")] = 0,
     progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,

@@ -28,7 +28,7 @@ METHOD_TITLES: dict[str, str] = {
     "ae": "Autoencoder", "svdd-soft": "SVDD Soft, no pretr.", "svdd-hard": "SVDD Hard, no pretr.",
     "svdd-soft-pre": "SVDD Soft, pretr.", "svdd-hard-pre": "SVDD Hard, pretr.",
     "nvp": "NVP, no pretr.", "nvp-pre": "NVP, pretr.", "nvp-fixed": "NVP, fixed features",
-    "gauss": "Gauss baseline"}
+    "gauss": "Gauss baseline", "ae-gauss": "AE x Gauss"}
 
 
 def parse_methods(methods: str | Sequence[str]) -> tuple[str, ...]:

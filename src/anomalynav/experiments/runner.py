@@ -27,6 +27,7 @@ from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
 from anomalynav.experiments.db import EvalResult
 from anomalynav.experiments.grid import RunKey
+from anomalynav.models.methods import DEFAULT_PRESET
 
 
 @dataclass(frozen=True)
@@ -66,7 +67,7 @@ class DataSpec:
 class TrainConfig:
     """Detector settings shared by every run of a study (see ``anomalynav.models.train``)."""
 
-    preset: str = "fast"
+    preset: str = DEFAULT_PRESET
     epochs: int | None = None
     ae_epochs: int | None = None
     device: str = "auto"

@@ -28,7 +28,7 @@ from anomalynav.errors import InputError
 from anomalynav.experiments.db import ResultsDB, open_study_db
 from anomalynav.experiments.grid import METHOD_ORDER, METHOD_TITLES, TABLE1_MODALITIES
 from anomalynav.experiments.incremental import render_incremental
-from anomalynav.models.methods import METHODS
+from anomalynav.models.methods import METHODS, PAPER_METHODS
 from anomalynav.viz.figures import auroc_css, auroc_rgb
 from anomalynav.viz.html import Cell, Section, Table, render_html
 
@@ -138,7 +138,11 @@ def findings(t: Table1) -> list[tuple[str, str, str]]:
     """
     def check(cells: Mapping[tuple[str, str], float]) -> tuple[str, str, str]:
         rows = [r for r in t.rows if any((r, c) in cells for c in t.cols)]
-        cols = [c for c in t.cols if any((r, c) in cells for r in t.rows)]
+        # The paper's claims are about its eight methods: the baselines beside them do not
+        # enter these checks (they have their own column in the tables).
+        cols = [c for c in t.cols if c in PAPER_METHODS
+                and any((r, c) in cells for r in t.rows)]
+        cells = {k: v for k, v in cells.items() if k[1] in cols}
         row_mean = {r: _mean(cells[(r, c)] for c in cols if (r, c) in cells) for r in rows}
         col_mean = {c: _mean(cells[(r, c)] for r in rows if (r, c) in cells) for c in cols}
         if "RGB" in row_mean and len(row_mean) > 1:

@@ -10,6 +10,7 @@ whole images (``score_map``, the straightforward forward used in training):
 | ``svdd`` | ||f(x) - c||^2 (soft boundary: minus R^2): (B, H/4 - 7, W/4 - 7) |
 | ``nvp`` | -log p(f(x)) under the Real-NVP density: (B, H/4 - 7, W/4 - 7) |
 | ``gauss`` | Mahalanobis distance of per-channel patch mean, std (no encoder): (B, h, w) as nvp |
+| ``ae`` + gauss | ``ae-gauss``: log(error / e50) + log(distance / d50) per cell: (B, h, w) as nvp |
 
 For a 32x32 patch the map is one value (ae: the mean over its pixels), so ``score`` gives
 (B,). ``score_cells`` is the one dense scoring of frames: per cell of the encoder grid, the
@@ -35,7 +36,7 @@ from anomalynav.models.svdd import NU, SVDDHead
 
 #: Keys of ``Architecture.to_dict`` beyond the common ones, per head (model.json content).
 _HEAD_KEYS: dict[str, tuple[str, ...]] = {
-    "ae": (), "svdd": ("soft", "nu"), "nvp": ("n_couplings", "hidden", "scale_clamp"),
+    "ae": ("fuse_gauss",), "svdd": ("soft", "nu"), "nvp": ("n_couplings", "hidden", "scale_clamp"),
     "gauss": ()}
 #: Keys every head records; ``gauss`` has no encoder, so only the first two.
 _COMMON_KEYS = ("in_channels", "head", "feature_dim", "negative_slope")
@@ -63,6 +64,8 @@ class Architecture:
     n_couplings: int = 6
     hidden: int = HIDDEN
     scale_clamp: float = SCALE_CLAMP
+    #: ``ae`` only: also score with a gauss head and fuse the two (``ae-gauss``).
+    fuse_gauss: bool = False
 
     def __post_init__(self) -> None:
         if self.head not in HEADS:
@@ -93,12 +96,17 @@ class AnomalyModel(nn.Module):
         self.head = arch.head
         self.architecture: dict[str, Any] = arch.to_dict()
         self.decoder = self.svdd = self.flow = self.gauss = None
-        if arch.head == "gauss":
+        self.fused = arch.head == "ae" and arch.fuse_gauss
+        if arch.head == "gauss" or self.fused:
             self.gauss = GaussHead(arch.in_channels)
+        if arch.head == "gauss":
             return
         self.encoder = Encoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
         if arch.head == "ae":
             self.decoder = Decoder(arch.in_channels, arch.feature_dim, arch.negative_slope)
+            if self.fused:
+                #: held-out positives' median (ae error, gauss distance): the fusion's units.
+                self.register_buffer("fusion_ref", torch.ones(2))
         elif arch.head == "svdd":
             self.svdd = SVDDHead(arch.feature_dim, soft=arch.soft, nu=arch.nu)
         else:
@@ -128,16 +136,34 @@ class AnomalyModel(nn.Module):
         raise ValueError("the ae head has no score on embeddings")
 
     def score_map(self, x: torch.Tensor) -> torch.Tensor:
-        """(B, C, H, W) -> (B, h, w) anomaly scores; see the module docstring for h, w."""
-        if self.gauss is not None:
+        """(B, C, H, W) -> (B, h, w) anomaly scores; see the module docstring for h, w
+        (``ae-gauss``: the fused cell scores, as ``score_cells``)."""
+        if self.head == "gauss":
             return self.gauss.score_map(x)
+        if self.fused:
+            return self.score_cells(x)
         if self.decoder is not None:
             return reconstruction_error(x, self.decoder(self.encoder(x)))
         return self.head_score(self.encoder(x))
 
     def score(self, x: torch.Tensor) -> torch.Tensor:
         """(B, C, 32, 32) patches -> (B,) anomaly scores."""
+        if self.fused:
+            return self.fuse(*self.components(x))
         return per_sample(self.score_map(x))
+
+    def components(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``ae-gauss``: the (B,) reconstruction errors and gauss distances of patches."""
+        assert self.fused and self.decoder is not None
+        error = per_sample(reconstruction_error(x, self.decoder(self.encoder(x))))
+        return error, per_sample(self.gauss.score_map(x))
+
+    def fuse(self, error: torch.Tensor, distance: torch.Tensor) -> torch.Tensor:
+        """log(error / e50) + log(distance / d50): the product of the two scores, each in
+        units of its held-out positives' median, so neither dominates by its scale."""
+        tiny = torch.finfo(error.dtype).tiny
+        return (torch.log(error.clamp_min(tiny) / self.fusion_ref[0])
+                + torch.log(distance.clamp_min(tiny) / self.fusion_ref[1]))
 
     def score_cells(self, x: torch.Tensor, step: int = 1) -> torch.Tensor:
         """Cell scores (B, h, w) of a (B, C, H, W) float32 frame batch (H, W >= 32).
@@ -150,10 +176,12 @@ class AnomalyModel(nn.Module):
         ``torch.inference_mode``.
         """
         with torch.inference_mode():
-            if self.gauss is not None:  # two average pools: every cell is cheap
+            if self.head == "gauss":  # two average pools: every cell is cheap
                 return self.gauss.score_map(x)
             y = self.encoder.dense(x)
             b, _, h, w = y.shape
+            if self.fused:
+                return self.fuse(self.decoder.cell_errors(x, y), self.gauss.score_map(x))
             if self.decoder is not None:
                 return self.decoder.cell_errors(x, y)
             if step > 1:

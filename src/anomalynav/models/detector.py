@@ -39,10 +39,18 @@ from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json
 from anomalynav.metrics import evaluate_scores
 from anomalynav.models.anomaly import AnomalyModel, Architecture, per_sample
+from anomalynav.models.augment import Photometric
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
 from anomalynav.models.cells import cells_to_pixels
 from anomalynav.models.gauss import patch_statistics
-from anomalynav.models.methods import Method, method_spec, parse_device
+from anomalynav.models.methods import (
+    DEFAULT_METHOD,
+    DEFAULT_PRESET,
+    NEGATIVE_HEADS,
+    Method,
+    method_spec,
+    parse_device,
+)
 from anomalynav.models.train import (
     Stage,
     StageRun,
@@ -112,6 +120,8 @@ class _Split:
     train: torch.Tensor
     val: torch.Tensor
     monitor: tuple[torch.Tensor, ...] | None
+    #: labelled untraversable patches for the Deep SAD term (None: one-class training).
+    negatives: torch.Tensor | None = None
 
 
 def _scores(model: AnomalyModel, device: torch.device, x: torch.Tensor | np.ndarray
@@ -152,9 +162,10 @@ class Detector:
     Args:
         method: one of ``METHODS``: ae, svdd-soft, svdd-hard, svdd-soft-pre,
             svdd-hard-pre, nvp, nvp-pre, nvp-fixed (the paper's), gauss (the baseline: no
-            network, no epochs).
+            network, no epochs), ae-gauss (the default: ae's error times gauss's distance).
         modalities: e.g. ``"RGB+G+N"``; training and scoring data must have exactly these.
-        preset: ``"fast"`` (default, CPU-friendly) or ``"paper"`` (see anomalynav.models.train).
+        preset: ``"robust"`` (default: photometric augmentation, a short schedule), ``"fast"``
+            (the earlier default) or ``"paper"`` (see anomalynav.models.train).
         epochs, ae_epochs, batch_size, lr: override the preset. ``epochs``: the main stage
             (for ``nvp-fixed`` the flow on cached features); ``ae_epochs``: the autoencoder
             stage, i.e. the pretraining of ``-pre`` / ``nvp-fixed`` and the whole of ``ae``.
@@ -172,10 +183,11 @@ class Detector:
     after ``fit`` only).
     """
 
-    def __init__(self, method: str = "nvp-fixed", modalities: str | ModalitySet = "RGB+G+N", *,
-                 preset: str = "fast", epochs: int | None = None, ae_epochs: int | None = None,
-                 batch_size: int | None = None, lr: float | None = None, seed: int = 0,
-                 device: str = "auto", n_couplings: int = 6, val_fraction: float = 0.1,
+    def __init__(self, method: str = DEFAULT_METHOD, modalities: str | ModalitySet = "RGB+G+N", *,
+                 preset: str = DEFAULT_PRESET, epochs: int | None = None,
+                 ae_epochs: int | None = None, batch_size: int | None = None,
+                 lr: float | None = None, seed: int = 0, device: str = "auto",
+                 n_couplings: int = 6, val_fraction: float = 0.1,
                  threshold_quantile: float = 0.95) -> None:
         self.method = method
         self.modalities = modalities
@@ -266,11 +278,17 @@ class Detector:
 
     # ------------------------------------------------------------------ training
     def fit(self, train: PatchSet, monitor: tuple[PatchSet, PatchSet] | None = None,
-            log_dir: str | Path | None = None, progress: bool = True) -> Detector:
+            log_dir: str | Path | None = None, progress: bool = True, *,
+            negatives: PatchSet | None = None) -> Detector:
         """Train on traversable patches; set the threshold from a held-out share of them.
 
         Args:
             train: positive (traversable) patches with this detector's modalities.
+            negatives: optional labelled untraversable patches (a handful: 10-100). The ae
+                and svdd methods add Deep SAD's term (Ruff et al., ICLR 2020), ``ETA`` /
+                (score + ``EPS``) averaged over them, to the stage that trains the score,
+                which pushes their reconstruction error or distance up; the threshold is
+                still a quantile of held-out positives. Other methods refuse them.
             monitor: optional (positive, negative) patch sets whose AUROC under each stage's
                 own score (pretraining: reconstruction error) is logged per epoch
                 (TensorBoard / JSONL / ``history_`` only; it never selects anything).
@@ -289,18 +307,29 @@ class Detector:
                 raise InputError("monitor must be a (positive, negative) pair of PatchSets")
             monitor = (self._check_patches(monitor[0], modalities, "monitor positives"),
                        self._check_patches(monitor[1], modalities, "monitor negatives"))
+        if negatives is not None:
+            if spec.head not in NEGATIVE_HEADS:
+                raise InputError(f"labelled negatives are used by the ae and svdd methods "
+                                 f"(Deep SAD); {spec.name} is trained on positives only")
+            negatives = self._check_patches(negatives, modalities, "negatives")
         device = _device(self.device)
         train_idx, val_idx = _heldout_split(len(train), self.val_fraction, self.seed)
         x_all = train.x
         split = _Split(_as_model_input(x_all[train_idx], device),
                        _as_model_input(x_all[val_idx], device),
                        None if monitor is None else tuple(_as_model_input(m.x, device)
-                                                          for m in monitor))
-        model, history = self._train(spec, settings, split, device, TrainLog(log_dir),
-                                     progress)
+                                                          for m in monitor),
+                       None if negatives is None else _as_model_input(negatives.x, device))
+        augment = settings.augment if modalities.channel_names[0] == "R" else None
+        model, history = self._train(spec, settings, augment, split, device,
+                                     TrainLog(log_dir), progress)
         model.eval()
         model.requires_grad_(False)
         held = split.val if len(val_idx) else split.train
+        if model.fused:
+            with torch.inference_mode():
+                parts = [batched(lambda b, i=i: model.components(b)[i], held) for i in (0, 1)]
+                model.fusion_ref.copy_(torch.stack([p.median() for p in parts]))
         scores = _scores(model, device, held)
         threshold_info = {
             "rule": ("quantile of held-out training (positive) scores" if len(val_idx)
@@ -315,14 +344,20 @@ class Detector:
             {"n_patches": len(train), "n_train": len(train_idx),
              "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
              "modalities": str(modalities),
-             "centre_depth_m": _centre_depth_quantiles(train)}))
+             "centre_depth_m": _centre_depth_quantiles(train),
+             "n_negatives": 0 if negatives is None else len(negatives),
+             **({} if negatives is None else {
+                 "negatives_sha256": _names_hash(negatives.names),
+                 "negatives_rule": f"Deep SAD: + {ETA} * mean r^2 / (score + {EPS} r), r "
+                                   f"the batch's mean positive score"})}))
         self.val_index_ = val_idx
         return self
 
-    def _train(self, spec: Method, settings: TrainSettings, split: _Split,
-               device: torch.device, log: TrainLog, progress: bool
+    def _train(self, spec: Method, settings: TrainSettings, augment: Photometric | None,
+               split: _Split, device: torch.device, log: TrainLog, progress: bool
                ) -> tuple[AnomalyModel, list[dict[str, Any]]]:
-        """Build and train the model of ``spec`` under a forked, seeded torch RNG."""
+        """Build and train the model of ``spec`` under a forked, seeded torch RNG;
+        ``augment`` re-exposes the RGB channels of every training batch (None: off)."""
         fork = ([torch.cuda.current_device() if device.index is None else device.index]
                 if device.type == "cuda" else [])
         channels = int(split.train.shape[1])
@@ -330,8 +365,10 @@ class Detector:
             with torch.random.fork_rng(devices=fork):
                 torch.manual_seed(self.seed)
                 run = StageRun(torch.Generator().manual_seed(self.seed), log, progress)
+                jitter = _Jitter(augment, run.generator)
                 model = AnomalyModel(Architecture(channels, spec.head, soft=spec.soft,
-                                                  n_couplings=int(self.n_couplings)))
+                                                  n_couplings=int(self.n_couplings),
+                                                  fuse_gauss=spec.fuse_gauss))
                 model = model.to(device, memory_format=torch.channels_last)
                 history: list[dict[str, Any]] = []
                 if model.gauss is not None:
@@ -340,12 +377,15 @@ class Detector:
                     ae = (model.autoencoder() if spec.head == "ae" else AutoEncoder(
                         model.encoder, Decoder(channels).to(
                             device, memory_format=torch.channels_last)))
+                    negs = split.negatives if spec.head == "ae" else None
                     stage = Stage("pretrain", ae.parameters(),
-                                  lambda b, e, ae=ae: ae.loss(b).mean(), settings.pretrain,
+                                  lambda b, e, ae=ae, negs=negs: _ae_loss(ae, b, negs,
+                                                                          jitter),
+                                  settings.pretrain,
                                   desc=f"{spec.name} pretrain")
                     history += _stage(stage, ae.loss, ae.loss, split, run)
                 if spec.head in ("svdd", "nvp"):
-                    history += _train_head(spec, model, settings, split, run)
+                    history += _train_head(spec, model, settings, split, run, jitter)
         finally:
             log.close()
         return model, history
@@ -469,7 +509,9 @@ class Detector:
             "channel_names": list(ms.channel_names),
             "preprocessing": self.preprocessing_.to_dict(),
             "architecture": model.architecture,
-            "score": {"ae": "mean squared reconstruction error",
+            "score": {"ae": ("log(error / e50) + log(gauss distance / d50), e50 and d50 the "
+                             "held-out positives' medians (tensor fusion_ref)" if model.fused
+                             else "mean squared reconstruction error"),
                       "svdd": "||f(x) - c||^2" + (" - R^2" if self.method_.soft else ""),
                       "nvp": "-log p(f(x))",
                       "gauss": "squared Mahalanobis distance of per-channel patch mean and "
@@ -611,6 +653,9 @@ def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
                          f"method's {spec.head!r}")
     if spec.head == "svdd" and arch.get("soft") is not spec.soft:
         raise InputError(f"architecture soft={arch.get('soft')!r} does not fit {spec.name}")
+    if spec.head == "ae" and bool(arch.get("fuse_gauss", False)) is not spec.fuse_gauss:
+        raise InputError(f"architecture fuse_gauss={arch.get('fuse_gauss')!r} does not fit "
+                         f"{spec.name}")
     if arch.get("in_channels") != modalities.n_channels:
         raise InputError(f"architecture has {arch.get('in_channels')!r} input channels, "
                          f"modalities {modalities} have {modalities.n_channels}")
@@ -724,19 +769,69 @@ def _stage(stage: Stage, val_loss: _Scorer, score: _Scorer, split: _Split, run: 
     return run_stage(hooked, split.train, run)
 
 
+@dataclass(frozen=True, eq=False)
+class _Jitter:
+    """A training batch, re-exposed by ``augment`` (identity when None), and the training
+    set with ``augment.copies`` re-exposed copies for the flow on cached features. The
+    gauss statistics are fitted unaugmented: on the validation set the re-exposed copies
+    lowered the gauss AUROC in rain (0.855 against 0.869)."""
+
+    augment: Photometric | None
+    generator: torch.Generator
+
+    def __call__(self, batch: torch.Tensor) -> torch.Tensor:
+        return batch if self.augment is None else self.augment(batch, self.generator)
+
+    def features(self, fn: _Scorer, x: torch.Tensor) -> torch.Tensor:
+        """``fn`` (batch -> (B, D)) of ``x`` and of each re-exposed copy, concatenated."""
+        copies = 0 if self.augment is None else self.augment.copies
+        return torch.cat([batched(fn, x), *(batched(lambda b: fn(self(b)), x)
+                                            for _ in range(copies))])
+
+
+#: Deep SAD's weight and offset for labelled negatives (``NEGATIVE_HEADS`` use them).
+ETA = 1.0
+EPS = 1e-6
+
+
+def sad_term(reference: torch.Tensor, score: _Scorer, negatives: torch.Tensor | None,
+             jitter: _Jitter) -> torch.Tensor | float:
+    """Deep SAD's term for labelled anomalies: ETA * mean r^2 / (score + EPS r) over the
+    (re-exposed) ``negatives``, r the positives' mean score (detached) so that the term has
+    the loss's scale: it equals r when a negative scores like the average positive and
+    falls as negatives score higher (bounded, unlike -score). ``score``: batch -> (B,),
+    non-negative. 0 without negatives."""
+    if negatives is None:
+        return 0.0
+    r = reference.detach().clamp_min(EPS)
+    return ETA * (r * r / (score(jitter(negatives)) + EPS * r)).mean()
+
+
+def _ae_loss(ae: AutoEncoder, batch: torch.Tensor, negatives: torch.Tensor | None,
+             jitter: _Jitter) -> torch.Tensor:
+    """Mean reconstruction error of the re-exposed batch, plus Deep SAD's term."""
+    errors = ae.loss(jitter(batch))
+    return errors.mean() + sad_term(errors.mean(), ae.loss, negatives, jitter)
+
+
 def _fit_gauss(model: AnomalyModel, split: _Split, log: TrainLog) -> list[dict[str, Any]]:
     """Fit the gauss head on the training split's statistics; one record: the mean
     squared Mahalanobis distance per dimension of the training and held-out patches (and
     the monitor AUROC, logged only)."""
     assert model.gauss is not None
     start = time.perf_counter()
-    model.gauss.fit(batched(lambda b: patch_statistics(b).flatten(1), split.train))
-    dim = float(model.gauss.mean.numel())
+    gauss = model.gauss
+    gauss.fit(batched(lambda b: patch_statistics(b).flatten(1), split.train))
+    dim = float(gauss.mean.numel())
+
+    def distance(b: torch.Tensor) -> torch.Tensor:
+        return per_sample(gauss.score_map(b))
+
     with torch.inference_mode():
-        losses = [float(batched(model.score, x).mean()) / dim if len(x) else None
+        losses = [float(batched(distance, x).mean()) / dim if len(x) else None
                   for x in (split.train, split.val)]
         auroc = None if split.monitor is None else evaluate_scores(
-            *(batched(model.score, m).double().cpu().numpy() for m in split.monitor))["auroc"]
+            *(batched(distance, m).double().cpu().numpy() for m in split.monitor))["auroc"]
     record = {"stage": "fit", "epoch": 1, "train_loss": losses[0], "val_loss": losses[1],
               "monitor_auroc": auroc, "seconds": time.perf_counter() - start}
     log.log(record)
@@ -744,7 +839,7 @@ def _fit_gauss(model: AnomalyModel, split: _Split, log: TrainLog) -> list[dict[s
 
 
 def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, split: _Split,
-                run: StageRun) -> list[dict[str, Any]]:
+                run: StageRun, jitter: _Jitter) -> list[dict[str, Any]]:
     """Main stage of the svdd / nvp methods (with a trainable or frozen encoder).
 
     A frozen encoder embeds the training, held-out and monitor patches once; the head is
@@ -756,7 +851,8 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, spli
         model.encoder.requires_grad_(False)
         def encode(x: torch.Tensor) -> torch.Tensor:
             return batched(lambda b: model.encoder(b).flatten(1), x)
-        split = _Split(encode(split.train), encode(split.val),
+        split = _Split(jitter.features(lambda b: model.encoder(b).flatten(1), split.train),
+                       encode(split.val),
                        None if split.monitor is None else tuple(encode(m)
                                                                 for m in split.monitor))
         embed: _Scorer = torch.nn.Identity()
@@ -769,9 +865,16 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, spli
         model.flow.set_standardisation(y0)
     warmup = settings.svdd_warmup_epochs
 
+    def neg_distance(x: torch.Tensor) -> torch.Tensor:
+        assert model.svdd is not None
+        return per_sample(model.svdd.distance(embed(x)))
+
     def loss_fn(batch: torch.Tensor, epoch: int) -> torch.Tensor:
-        y = embed(batch)
+        y = embed(batch if spec.frozen else jitter(batch))
         loss = per_sample(model.head_loss(y)).mean()
+        if model.svdd is not None and split.negatives is not None:
+            loss = loss + sad_term(per_sample(model.svdd.distance(y)).mean(), neg_distance,
+                                   split.negatives, jitter)
         if model.svdd is not None and epoch >= warmup:
             model.svdd.update_radius(model.svdd.distance(y))
         return loss

@@ -23,7 +23,8 @@ class Method:
 
     ``pretrain``: the encoder is first trained as an autoencoder (for ``ae`` that stage is
     the whole method). ``frozen``: the encoder is frozen after pretraining and the head is
-    trained on its cached features.
+    trained on its cached features. ``fuse_gauss``: the autoencoder's error is fused with
+    the gauss baseline's distance (``ae-gauss``). ``paper``: a column of Table I.
     """
 
     name: str
@@ -32,6 +33,8 @@ class Method:
     pretrain: bool
     frozen: bool = False
     soft: bool = False
+    fuse_gauss: bool = False
+    paper: bool = True
 
 
 METHODS: dict[str, Method] = {m.name: m for m in (
@@ -44,10 +47,23 @@ METHODS: dict[str, Method] = {m.name: m for m in (
     Method("nvp-pre", "NVP, pretrained", "nvp", pretrain=True),
     Method("nvp-fixed", "NVP, fixed features", "nvp", pretrain=True, frozen=True),
     # Not in the paper: the baseline every learned method must beat (models/gauss.py).
-    Method("gauss", "Gaussian on patch mean and std (baseline)", "gauss", pretrain=False),
+    Method("gauss", "Gaussian on patch mean and std (baseline)", "gauss", pretrain=False,
+           paper=False),
+    # Not in the paper: the default, chosen on the hard validation set (docs/quality.md).
+    Method("ae-gauss", "Autoencoder x Gauss baseline", "ae", pretrain=True, fuse_gauss=True,
+           paper=False),
 )}
+#: Heads that can also learn from a few labelled negatives (Deep SAD's term).
+NEGATIVE_HEADS: tuple[Head, ...] = ("ae", "svdd")
 #: The paper's eight methods (Table I), in its column order.
-PAPER_METHODS: tuple[str, ...] = tuple(m for m in METHODS if m != "gauss")
+PAPER_METHODS: tuple[str, ...] = tuple(m for m, spec in METHODS.items() if spec.paper)
+
+#: Training presets (``anomalynav.models.train.PRESETS``) and the default one, chosen on the
+#: hard validation set (docs/quality.md): ``robust`` re-exposes RGB and trains briefly.
+PRESET_NAMES: tuple[str, ...] = ("robust", "fast", "paper")
+DEFAULT_PRESET = "robust"
+#: The default method, chosen on the same set (the paper's best, nvp-fixed, one flag away).
+DEFAULT_METHOD = "ae-gauss"
 
 #: Device specs: ``auto`` (CUDA when available), ``cpu``, ``cuda``, ``cuda:N`` or ``mps``.
 _DEVICE = re.compile(r"auto|cpu|cuda(:[0-9]+)?|mps")
@@ -72,4 +88,5 @@ def parse_device(spec: object) -> str:
     return text
 
 
-__all__ = ["HEADS", "METHODS", "PAPER_METHODS", "Head", "Method", "method_spec", "parse_device"]
+__all__ = ["DEFAULT_METHOD", "DEFAULT_PRESET", "HEADS", "METHODS", "NEGATIVE_HEADS",
+           "PAPER_METHODS", "PRESET_NAMES", "Head", "Method", "method_spec", "parse_device"]

@@ -12,10 +12,19 @@ Presets (``PRESETS``):
 
 - ``paper``: FACTS.md section 2 exactly. Adam lr 1e-4, batch 200; pretraining 350 epochs
   (lr x0.1 at 250), main training 150 epochs (x0.1 at 100), SVDD warm-up 10 epochs.
-- ``fast`` (default): the same schedule shape, compressed for 2 CPU cores. With lr 1e-3 and
-  batch 64 (about 3x the paper's updates per epoch at 10x the step size) the autoencoder
-  converges in ~30 epochs instead of 350, and the encoder-training stages in ~30 instead of
-  150; the flow on cached 128-d features costs ~0.3 s per epoch, so it keeps 100 epochs.
+- ``robust`` (default): 8 autoencoder / encoder epochs, 20 flow epochs, with photometric
+  augmentation (``models.augment.Photometric``: RGB re-exposed, tinted and noised per patch;
+  4 re-exposed copies beside the originals for the flow on cached features; the gauss
+  statistics are fitted unaugmented, which measured better there). Chosen on
+  the hard validation set (docs/quality.md): sun-only training then holds at twilight and
+  in rain, the schedule fits 60 s on 2 cores for 3,000 patches (~6 s per autoencoder
+  epoch), and longer training generalised worse there (ae, 30 epochs: mean AUROC 0.869
+  against 0.920 with 10).
+- ``fast`` (the earlier default): the same schedule shape, compressed for 2 CPU cores.
+  With lr 1e-3 and batch 64 (about 3x the paper's updates per epoch at 10x the step size)
+  the autoencoder converges in ~30 epochs instead of 350, and the encoder-training stages
+  in ~30 instead of 150; the flow on cached 128-d features costs ~0.3 s per epoch, so it
+  keeps 100 epochs.
   Milestones and the SVDD warm-up keep the paper's fractions of each stage (5/7, 2/3,
   1/15). Tuned on tests/synthetic.py data: nvp-fixed RGB+G+N on 1,500 patches reached a
   held-out AE error of 0.0038 and AUROC 0.996 (flat vs steps/walls) in 62 s, against 0.0035
@@ -37,6 +46,7 @@ from torch import nn
 from tqdm.auto import tqdm
 
 from anomalynav.errors import InputError
+from anomalynav.models.augment import Photometric
 
 #: Bounds on the schedule: far beyond any real run, they refuse typos like 10**30.
 MAX_EPOCHS = 1_000_000
@@ -74,12 +84,15 @@ class Preset:
     ae_milestone: float = 250 / 350
     milestone: float = 100 / 150
     svdd_warmup: float = 10 / 150
+    augment: Photometric | None = None
 
 
 PRESETS: dict[str, Preset] = {
     "paper": Preset("paper", lr=1e-4, batch_size=200, ae_epochs=350, epochs=150,
                     fixed_epochs=150),
     "fast": Preset("fast", lr=1e-3, batch_size=64, ae_epochs=30, epochs=30, fixed_epochs=100),
+    "robust": Preset("robust", lr=1e-3, batch_size=64, ae_epochs=8, epochs=8,
+                     fixed_epochs=20, augment=Photometric()),
 }
 
 
@@ -91,6 +104,8 @@ class TrainSettings:
     pretrain: Schedule
     main: Schedule
     svdd_warmup_epochs: int
+    #: photometric augmentation of the RGB channels (None: off).
+    augment: Photometric | None = None
 
     def to_dict(self) -> dict[str, Any]:
         """JSON-ready form."""
@@ -128,7 +143,8 @@ def resolve_settings(preset: str, *, frozen_encoder: bool, epochs: int | None = 
                          f"most {MAX_BATCH}")
     return TrainSettings(preset=preset, pretrain=_schedule(ae_n, p.ae_milestone, lr, bs),
                          main=_schedule(main_epochs, p.milestone, lr, bs),
-                         svdd_warmup_epochs=round(p.svdd_warmup * main_epochs))
+                         svdd_warmup_epochs=round(p.svdd_warmup * main_epochs),
+                         augment=p.augment)
 
 
 class TrainLog:
