@@ -7,6 +7,8 @@ walks it again.
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import numpy as np
 
 from anomalynav.data.sortie import Hazard
@@ -24,41 +26,53 @@ ROADSIDE = ("rubble", "box", "steps", "pole", "bush", "puddle", "wall", "mud", "
             "wet_puddle", "curb", "mound", "rubble", "box", "bush", "wet_puddle")
 
 
+#: How a world sizes and stamps its object kinds: footprint(kind, rng) -> size, and
+#: place(canvas, kind, x, y, heading, size).
+Objects = tuple[Callable[[str, np.random.Generator], dict[str, float]], Callable[..., None]]
+SITE_OBJECTS: Objects = (footprint, place)
+
+
 def roadside(c: Canvas, kinds: tuple[str, ...], spacing: tuple[float, float],
-             reach: float) -> None:
-    """Place objects of ``kinds`` in turn beside the route, ``reach`` metres out at most."""
+             reach: float, *, objects: Objects = SITE_OBJECTS, start_m: float = 4.0,
+             margin: float = 0.3) -> None:
+    """Place objects of ``kinds`` in turn beside the route, from ``start_m`` metres along
+    it, ``reach`` metres out at most and ``margin`` metres clear of the route's clearance
+    and of other hazards."""
+    size_of, stamp = objects
     rng = c.rng
     route = c.route
     tangent = np.gradient(route, axis=0)
-    s_idx = int(4.0 / c.res)
+    s_idx = int(start_m / c.res)
     k = 0
     while s_idx < len(route) - int(2.0 / c.res):
         kind = kinds[k % len(kinds)]
-        size = footprint(kind, rng)
+        size = size_of(kind, rng)
         tx, ty = tangent[s_idx] / np.linalg.norm(tangent[s_idx])
         heading = float(np.arctan2(ty, tx))
         side = rng.choice([-1.0, 1.0])
         for attempt in range(8):
-            d = rng.uniform(CLEARANCE + size["r"] + 0.3, CLEARANCE + size["r"] + reach)
+            d = rng.uniform(CLEARANCE + size["r"] + margin, CLEARANCE + size["r"] + reach)
             sgn = side if attempt % 2 == 0 else -side
             x, y = route[s_idx] + sgn * d * np.array([-ty, tx])
-            if c.free(x, y, size["r"]):
-                place(c, kind, x, y, heading, size)
+            if c.free(x, y, size["r"], gap=margin):
+                stamp(c, kind, x, y, heading, size)
                 k += 1
                 break
         s_idx += int(rng.uniform(*spacing) / c.res)
 
 
-def scatter(c: Canvas, kinds: tuple[str, ...], n: int, clearance: float) -> None:
+def scatter(c: Canvas, kinds: tuple[str, ...], n: int, clearance: float, *,
+            objects: Objects = SITE_OBJECTS) -> None:
     """Up to n attempts at placing random objects of ``kinds`` anywhere free."""
+    size_of, stamp = objects
     rng = c.rng
     sx, sy = c.size
     for _ in range(n):
         kind = str(rng.choice(kinds))
-        size = footprint(kind, rng)
+        size = size_of(kind, rng)
         x, y = rng.uniform(1, sx - 1), rng.uniform(1, sy - 1)
         if c.free(x, y, size["r"], clearance=clearance):
-            place(c, kind, x, y, rng.uniform(0, np.pi), size)
+            stamp(c, kind, x, y, rng.uniform(0, np.pi), size)
 
 
 def _buildings(c: Canvas, n: int) -> None:

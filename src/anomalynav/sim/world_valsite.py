@@ -15,9 +15,10 @@ from typing import Any
 import numpy as np
 
 from anomalynav.data.sortie import Hazard
-from anomalynav.sim.canvas import CLEARANCE, Canvas, World
+from anomalynav.sim.canvas import Canvas, World
 from anomalynav.sim.materials import Mat
 from anomalynav.sim.objects import footprint, place
+from anomalynav.sim.world_site import Objects, roadside, scatter
 
 SIZE = (40.0, 32.0)
 ROUTE = np.array([(4.0, 5.0), (11.0, 4.5), (18.0, 7.5), (26.0, 5.5), (34.0, 8.0),
@@ -132,41 +133,8 @@ def hard_place(c: Canvas, kind: str, x: float, y: float, heading: float,
         _place_low(c, kind, x, y, heading, size)
 
 
-def _roadside(c: Canvas, kinds: tuple[str, ...], spacing: tuple[float, float],
-              reach: float) -> None:
-    """Place objects of ``kinds`` in turn beside the route, ``reach`` metres out at most."""
-    rng = c.rng
-    route = c.route
-    tangent = np.gradient(route, axis=0)
-    s_idx = int(3.0 / c.res)
-    k = 0
-    while s_idx < len(route) - int(2.0 / c.res):
-        kind = kinds[k % len(kinds)]
-        size = hard_footprint(kind, rng)
-        tx, ty = tangent[s_idx] / np.linalg.norm(tangent[s_idx])
-        heading = float(np.arctan2(ty, tx))
-        side = rng.choice([-1.0, 1.0])
-        for attempt in range(8):
-            d = rng.uniform(CLEARANCE + size["r"] + 0.15, CLEARANCE + size["r"] + reach)
-            sgn = side if attempt % 2 == 0 else -side
-            x, y = route[s_idx] + sgn * d * np.array([-ty, tx])
-            if c.free(x, y, size["r"], gap=0.15):
-                hard_place(c, kind, x, y, heading, size)
-                k += 1
-                break
-        s_idx += int(rng.uniform(*spacing) / c.res)
-
-
-def _scatter(c: Canvas, kinds: tuple[str, ...], n: int, clearance: float) -> None:
-    """Up to n attempts at placing random objects of ``kinds`` anywhere free."""
-    rng = c.rng
-    sx, sy = c.size
-    for _ in range(n):
-        kind = str(rng.choice(kinds))
-        size = hard_footprint(kind, rng)
-        x, y = rng.uniform(1, sx - 1), rng.uniform(1, sy - 1)
-        if c.free(x, y, size["r"], clearance=clearance):
-            hard_place(c, kind, x, y, rng.uniform(0, np.pi), size)
+#: The validation world's object kinds: lower and ground-coloured (``hard_place``).
+VALSITE_OBJECTS: Objects = (hard_footprint, hard_place)
 
 
 def _buildings(c: Canvas, n: int) -> None:
@@ -210,8 +178,9 @@ def build_valsite(seed: int) -> World:
             c.flat_patch(fx + dx, fy + dy, rng.uniform(0.9, 1.2), Hazard.FIRE, Mat.ASH)
             break
     _buildings(c, 30)
-    _roadside(c, ROADSIDE, spacing=(0.9, 1.8), reach=2.5)
-    _scatter(c, SCATTER, 700, clearance=1.1)
+    roadside(c, ROADSIDE, spacing=(0.9, 1.8), reach=2.5, objects=VALSITE_OBJECTS,
+             start_m=3.0, margin=0.15)
+    scatter(c, SCATTER, 700, clearance=1.1, objects=VALSITE_OBJECTS)
     # anything traversable not laid as validation ground (wet-puddle hollows) is loam
     stray = (c.hazard == Hazard.NONE) & ~np.isin(c.material, np.array(VAL_GROUND, np.uint8))
     c.material[stray] = Mat.LOAM
