@@ -388,3 +388,20 @@ def test_negatives_are_refused_by_one_class_only_methods(flat: dict) -> None:
     with pytest.raises(InputError, match="positives only"):
         Detector("nvp-fixed", "D", **TINY).fit(flat["D"][0], progress=False,
                                                 negatives=negatives)
+
+
+def test_ae_gauss_fuses_both_scores_in_units_of_held_out_medians(flat: dict) -> None:
+    train = flat["RGB+G+N"][0]
+    det = Detector("ae-gauss", "RGB+G+N", seed=1, **TINY).fit(train, progress=False)
+    model = det.model_
+    held = torch.from_numpy(train.subset(det.val_index_).x)
+    with torch.inference_mode():
+        error, distance = model.components(held)
+    np.testing.assert_allclose(model.fusion_ref.numpy(),
+                               [float(error.median()), float(distance.median())], rtol=1e-6)
+    x = torch.from_numpy(flat["RGB+G+N"][1].x)
+    with torch.inference_mode():
+        e, d = model.components(x)
+    expected = np.log(e.numpy() / model.fusion_ref[0].item()) + np.log(
+        d.numpy() / model.fusion_ref[1].item())
+    np.testing.assert_allclose(det.score(flat["RGB+G+N"][1]), expected, rtol=1e-4, atol=1e-5)
