@@ -2,8 +2,8 @@
 
 Training data come from ``base`` sorties (park/forest/farm, positives only: footholds);
 test data from one ``site`` sortie per condition (positives from footholds, negatives from
-the simulator's ground truth). Three models are compared: nvp-fixed on RGB+G+N (the
-paper's best), the autoencoder on RGB+G+N, and nvp-fixed on RGB alone. The first model then
+the simulator's ground truth). Three models are compared on RGB+G+N: ae-gauss (the
+default), nvp-fixed (the paper's best) and gauss (the trivial baseline). The first model then
 maps the sunny site sortie and plans along stretches of the robot's route, checked against
 the ground-truth hazard map.
 """

@@ -22,8 +22,9 @@ class DemoConfig:
     map_frames: int = 150
     test_limit: int = 400
     seed: int = 0
-    models: tuple[tuple[str, str], ...] = (("nvp-fixed", "RGB+G+N"), ("ae", "RGB+G+N"),
-                                           ("nvp-fixed", "RGB"))
+    #: The default detector first (it maps and navigates), the paper's best, the baseline.
+    models: tuple[tuple[str, str], ...] = (("ae-gauss", "RGB+G+N"), ("nvp-fixed", "RGB+G+N"),
+                                           ("gauss", "RGB+G+N"))
 
 
 __all__ = ["CONDITIONS", "DemoConfig"]
