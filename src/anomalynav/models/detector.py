@@ -1,5 +1,5 @@
-"""``Detector``: the paper's eight anomaly detection methods and the gauss baseline, one
-estimator.
+"""``Detector``: the paper's eight anomaly detection methods, the gauss baseline and the
+ae-gauss default, one estimator.
 
 In the style of scikit-learn / PyOD: ``__init__`` only stores hyperparameters; ``fit``
 validates its input once, trains and sets trailing-underscore state; ``score`` returns
@@ -285,10 +285,10 @@ class Detector:
         Args:
             train: positive (traversable) patches with this detector's modalities.
             negatives: optional labelled untraversable patches (a handful: 10-100). The ae
-                and svdd methods add Deep SAD's term (Ruff et al., ICLR 2020), ``ETA`` /
-                (score + ``EPS``) averaged over them, to the stage that trains the score,
-                which pushes their reconstruction error or distance up; the threshold is
-                still a quantile of held-out positives. Other methods refuse them.
+                and svdd methods add Deep SAD's term (Ruff et al., ICLR 2020; ``sad_term``)
+                to the stage that trains the score, which pushes their reconstruction
+                error or distance up; the threshold is still a quantile of held-out
+                positives. Other methods refuse them.
             monitor: optional (positive, negative) patch sets whose AUROC under each stage's
                 own score (pretraining: reconstruction error) is logged per epoch
                 (TensorBoard / JSONL / ``history_`` only; it never selects anything).
