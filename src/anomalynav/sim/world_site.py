@@ -75,18 +75,21 @@ def scatter(c: Canvas, kinds: tuple[str, ...], n: int, clearance: float, *,
             stamp(c, kind, x, y, rng.uniform(0, np.pi), size)
 
 
-def _buildings(c: Canvas, n: int) -> None:
+def buildings(c: Canvas, n: int, *, clearance: float = 1.5, pad: Mat = Mat.CONCRETE,
+              wall: Callable[[np.random.Generator], Mat] = lambda rng: Mat.BRICK) -> None:
+    """Up to n attempts at a building on a ``pad`` of floor, ``clearance`` metres off the
+    route; ``wall(rng)`` picks each one's material."""
     rng = c.rng
     sx, sy = c.size
     for _ in range(n):
         length, width = rng.uniform(3.0, 6.0), rng.uniform(2.5, 4.5)
         x, y = rng.uniform(2, sx - 2), rng.uniform(2, sy - 2)
         r = float(np.hypot(length, width)) / 2
-        if c.free(x, y, r, clearance=1.5):
+        if c.free(x, y, r, clearance=clearance):
             angle = rng.choice([0.0, np.pi / 2]) + rng.uniform(-0.15, 0.15)
             pad_w, px, py = c.window(x, y, r + 0.8)
-            c.material[pad_w][c.rect_mask(px, py, length + 1.6, width + 1.6, angle)] = Mat.CONCRETE
-            c.block(x, y, length, width, angle, rng.uniform(2.5, 4.0), Hazard.WALL, Mat.BRICK)
+            c.material[pad_w][c.rect_mask(px, py, length + 1.6, width + 1.6, angle)] = pad
+            c.block(x, y, length, width, angle, rng.uniform(2.5, 4.0), Hazard.WALL, wall(rng))
 
 
 def build_site(seed: int) -> World:
@@ -109,7 +112,7 @@ def build_site(seed: int) -> World:
         if c.free(fx + dx, fy + dy, 1.0, clearance=1.2):
             c.flat_patch(fx + dx, fy + dy, rng.uniform(1.0, 1.2), Hazard.FIRE, Mat.ASH)
             break
-    _buildings(c, 40)
+    buildings(c, 40)
     roadside(c, ROADSIDE, spacing=(1.2, 2.2), reach=3.0)
     scatter(c, ("rubble", "box", "bush", "tree", "pole", "wall", "mud", "puddle"), 600,
             clearance=1.2)

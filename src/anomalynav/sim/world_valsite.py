@@ -18,7 +18,7 @@ from anomalynav.data.sortie import Hazard
 from anomalynav.sim.canvas import Canvas, World
 from anomalynav.sim.materials import Mat
 from anomalynav.sim.objects import footprint, place
-from anomalynav.sim.world_site import Objects, roadside, scatter
+from anomalynav.sim.world_site import Objects, buildings, roadside, scatter
 
 SIZE = (40.0, 32.0)
 ROUTE = np.array([(4.0, 5.0), (11.0, 4.5), (18.0, 7.5), (26.0, 5.5), (34.0, 8.0),
@@ -137,20 +137,8 @@ def hard_place(c: Canvas, kind: str, x: float, y: float, heading: float,
 VALSITE_OBJECTS: Objects = (hard_footprint, hard_place)
 
 
-def _buildings(c: Canvas, n: int) -> None:
-    """Up to n attempts at a building (brick or concrete) on a concrete-floor pad."""
-    rng = c.rng
-    sx, sy = c.size
-    for _ in range(n):
-        length, width = rng.uniform(3.0, 6.0), rng.uniform(2.5, 4.5)
-        x, y = rng.uniform(2, sx - 2), rng.uniform(2, sy - 2)
-        r = float(np.hypot(length, width)) / 2
-        if c.free(x, y, r, clearance=1.3):
-            angle = rng.choice([0.0, np.pi / 2]) + rng.uniform(-0.15, 0.15)
-            pad_w, px, py = c.window(x, y, r + 0.8)
-            c.material[pad_w][c.rect_mask(px, py, length + 1.6, width + 1.6, angle)] = Mat.FLOOR
-            c.block(x, y, length, width, angle, rng.uniform(2.5, 4.0), Hazard.WALL,
-                    Mat.BRICK if rng.random() < 0.5 else Mat.CONCRETE)
+def _brick_or_concrete(rng: np.random.Generator) -> Mat:
+    return Mat.BRICK if rng.random() < 0.5 else Mat.CONCRETE
 
 
 def _ground(c: Canvas) -> None:
@@ -177,7 +165,7 @@ def build_valsite(seed: int) -> World:
             _ring(c, fx + dx, fy + dy, 2.0, Mat.LOAM)
             c.flat_patch(fx + dx, fy + dy, rng.uniform(0.9, 1.2), Hazard.FIRE, Mat.ASH)
             break
-    _buildings(c, 30)
+    buildings(c, 30, clearance=1.3, pad=Mat.FLOOR, wall=_brick_or_concrete)
     roadside(c, ROADSIDE, spacing=(0.9, 1.8), reach=2.5, objects=VALSITE_OBJECTS,
              start_m=3.0, margin=0.15)
     scatter(c, SCATTER, 700, clearance=1.1, objects=VALSITE_OBJECTS)
