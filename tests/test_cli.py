@@ -324,3 +324,14 @@ def test_demo_refuses_an_out_folder_that_is_not_its_own(target: str, tmp_path: P
     before = _tree(tmp_path)
     _expect_error(["demo", "--out", str(out), "--no-progress"], capsys, str(out))
     assert _tree(tmp_path) == before
+
+
+def test_train_with_negatives_records_them_and_one_class_methods_refuse(
+        dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    run = tmp_path / "svdd"
+    assert main(_train_argv(dataset, run, method="svdd-hard", negatives="val/sun_neg")) == 0
+    desc = json.loads((run / "model.json").read_text())
+    assert desc["training_data"]["n_negatives"] == 60
+    _expect_error(_train_argv(dataset, tmp_path / "nvp", method="nvp-fixed",
+                              negatives="val/sun_neg"), capsys, "positives only")
+    assert not (tmp_path / "nvp").exists()

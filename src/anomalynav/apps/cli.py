@@ -22,8 +22,8 @@ from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
     METHODS,
-    NEGATIVE_HEADS,
     PRESET_NAMES,
+    check_negatives,
     method_spec,
     parse_device,
 )
@@ -119,9 +119,8 @@ def train(
     _existing_dir(data_root, "data root")
     if (monitor_pos is None) != (monitor_neg is None):
         raise InputError("--monitor-pos and --monitor-neg go together")
-    if negatives is not None and method_spec(method).head not in NEGATIVE_HEADS:
-        raise InputError(f"--negatives is used by the ae and svdd methods (Deep SAD); "
-                         f"{method} is trained on positives only")
+    if negatives is not None:
+        check_negatives(method_spec(method))
     inputs = [f for f in (*train_folders, monitor_pos, monitor_neg, negatives)
               if f is not None]
     check_apart(out, data_root, "data root", inside_ok=True)

@@ -46,8 +46,8 @@ from anomalynav.models.gauss import patch_statistics
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
-    NEGATIVE_HEADS,
     Method,
+    check_negatives,
     method_spec,
     parse_device,
 )
@@ -308,9 +308,7 @@ class Detector:
             monitor = (self._check_patches(monitor[0], modalities, "monitor positives"),
                        self._check_patches(monitor[1], modalities, "monitor negatives"))
         if negatives is not None:
-            if spec.head not in NEGATIVE_HEADS:
-                raise InputError(f"labelled negatives are used by the ae and svdd methods "
-                                 f"(Deep SAD); {spec.name} is trained on positives only")
+            check_negatives(spec)
             negatives = self._check_patches(negatives, modalities, "negatives")
         device = _device(self.device)
         train_idx, val_idx = _heldout_split(len(train), self.val_fraction, self.seed)
@@ -789,7 +787,7 @@ class _Jitter:
                                             for _ in range(copies))])
 
 
-#: Deep SAD's weight and offset for labelled negatives (``NEGATIVE_HEADS`` use them).
+#: Deep SAD's weight and offset for labelled negatives (``methods.NEGATIVE_HEADS``).
 ETA = 1.0
 EPS = 1e-6
 

@@ -76,6 +76,13 @@ def method_spec(name: str) -> Method:
     return METHODS[name]
 
 
+def check_negatives(spec: Method) -> None:
+    """InputError unless ``spec`` can learn from labelled negatives (``NEGATIVE_HEADS``)."""
+    if spec.head not in NEGATIVE_HEADS:
+        raise InputError(f"labelled negatives are used by the ae and svdd methods (Deep "
+                         f"SAD); {spec.name} is trained on positives only")
+
+
 def parse_device(spec: object) -> str:
     """Check a device spec (``auto``, ``cpu``, ``cuda``, ``cuda:N``, ``mps``) and return it.
 
@@ -89,4 +96,5 @@ def parse_device(spec: object) -> str:
 
 
 __all__ = ["DEFAULT_METHOD", "DEFAULT_PRESET", "HEADS", "METHODS", "NEGATIVE_HEADS",
-           "PAPER_METHODS", "PRESET_NAMES", "Head", "Method", "method_spec", "parse_device"]
+           "PAPER_METHODS", "PRESET_NAMES", "Head", "Method", "check_negatives", "method_spec",
+           "parse_device"]
