@@ -326,8 +326,8 @@ class Detector:
         held = split.val if len(val_idx) else split.train
         if model.fused:
             with torch.inference_mode():
-                parts = [batched(lambda b, i=i: model.components(b)[i], held) for i in (0, 1)]
-                model.fusion_ref.copy_(torch.stack([p.median() for p in parts]))
+                pairs = batched(lambda b: torch.stack(model.components(b), dim=1), held)
+                model.fusion_ref.copy_(pairs.median(dim=0).values)
         scores = _scores(model, device, held)
         threshold_info = {
             "rule": ("quantile of held-out training (positive) scores" if len(val_idx)
@@ -847,10 +847,12 @@ def _train_head(spec: Method, model: AnomalyModel, settings: TrainSettings, spli
     """
     if spec.frozen:
         model.encoder.requires_grad_(False)
+        def rows(b: torch.Tensor) -> torch.Tensor:
+            return model.encoder(b).flatten(1)
+
         def encode(x: torch.Tensor) -> torch.Tensor:
-            return batched(lambda b: model.encoder(b).flatten(1), x)
-        split = _Split(jitter.features(lambda b: model.encoder(b).flatten(1), split.train),
-                       encode(split.val),
+            return batched(rows, x)
+        split = _Split(jitter.features(rows, split.train), encode(split.val),
                        None if split.monitor is None else tuple(encode(m)
                                                                 for m in split.monitor))
         embed: _Scorer = torch.nn.Identity()
