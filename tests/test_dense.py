@@ -96,7 +96,7 @@ def test_dense_map_equals_patch_scores_at_cell_centres(head: str, method: str) -
         torch.testing.assert_close(model.score_cells(x), ref, rtol=2e-4, atol=1e-3)
 
 
-@pytest.mark.parametrize("head", ["nvp", "svdd"])
+@pytest.mark.parametrize("head", ["nvp", "svdd", "ae"])
 def test_cell_step_scores_every_nth_cell_exactly_and_interpolates_between(head: str) -> None:
     model = random_model(head)
     rng = np.random.default_rng(2)
@@ -110,7 +110,7 @@ def test_cell_step_scores_every_nth_cell_exactly_and_interpolates_between(head: 
     h = full.shape[1]
     if h % 2 == 0:  # the last row beyond the last scored one holds it
         torch.testing.assert_close(coarse[:, -1], coarse[:, -2])
-    det = wrap(model, "nvp-fixed" if head == "nvp" else "svdd-soft")
+    det = wrap(model, {"nvp": "nvp-fixed", "svdd": "svdd-soft", "ae": "ae"}[head])
     stack = x[0].numpy()
     assert det.score_image(stack, cell_step=2).shape == stack.shape[1:]
     with pytest.raises(InputError, match="cell_step"):

@@ -169,28 +169,25 @@ class AnomalyModel(nn.Module):
         """Cell scores (B, h, w) of a (B, C, H, W) float32 frame batch (H, W >= 32).
 
         Cell (i, j) scores the 32x32 patch at rows 4i.., columns 4j.. and equals ``score``
-        of that patch (to float32 rounding). With ``step`` > 1 the svdd / nvp heads score
-        only every ``step``-th cell along each axis (the rest are interpolated by
-        ``cells.refine_cells``), the head being most of the cost; the autoencoder always
-        scores every cell. Fast dense paths of the modules; runs under
-        ``torch.inference_mode``.
+        of that patch (to float32 rounding). With ``step`` > 1 the heads score only every
+        ``step``-th cell along each axis (the rest are interpolated by
+        ``cells.refine_cells``), the head being most of the cost; ``gauss`` (two average
+        pools) and the gauss half of ``ae-gauss`` always score every cell. Fast dense paths
+        of the modules; runs under ``torch.inference_mode``.
         """
         with torch.inference_mode():
-            if self.head == "gauss":  # two average pools: every cell is cheap
+            if self.head == "gauss":
                 return self.gauss.score_map(x)
             y = self.encoder.dense(x)
             b, _, h, w = y.shape
-            if self.fused:
-                return self.fuse(self.decoder.cell_errors(x, y), self.gauss.score_map(x))
-            if self.decoder is not None:
-                return self.decoder.cell_errors(x, y)
-            if step > 1:
-                y = y[:, :, ::step, ::step]
-            rows = feature_rows(y)
+            y = y[:, :, ::step, ::step]
             hs, ws = y.shape[2], y.shape[3]
-            if self.svdd is not None:
-                coarse = self.svdd.score_rows(rows).reshape(b, hs, ws)
+            if self.decoder is not None:
+                coarse = self.decoder.cell_errors(x, y, step=step)
+            elif self.svdd is not None:
+                coarse = self.svdd.score_rows(feature_rows(y)).reshape(b, hs, ws)
             else:
                 assert self.flow is not None
-                coarse = self.flow.nll_rows(rows).reshape(b, hs, ws)
-            return coarse if step == 1 else refine_cells(coarse, h, w, step)
+                coarse = self.flow.nll_rows(feature_rows(y)).reshape(b, hs, ws)
+            cells = coarse if step == 1 else refine_cells(coarse, h, w, step)
+            return self.fuse(cells, self.gauss.score_map(x)) if self.fused else cells

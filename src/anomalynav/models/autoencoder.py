@@ -93,8 +93,8 @@ class Decoder(nn.Module):
         return (w1, w2.contiguous(), w3.contiguous(memory_format=torch.channels_last),
                 w4.contiguous(memory_format=torch.channels_last), float(net[1].negative_slope))
 
-    def cell_errors(self, x: torch.Tensor, y: torch.Tensor, block: int = AE_BLOCK
-                    ) -> torch.Tensor:
+    def cell_errors(self, x: torch.Tensor, y: torch.Tensor, block: int = AE_BLOCK,
+                    step: int = 1) -> torch.Tensor:
         """Per-cell patch reconstruction error (B, h, w), the dense form of the ``ae`` score.
 
         Every cell's embedding is decoded on its own to a 32x32 patch and compared with the
@@ -102,18 +102,21 @@ class Decoder(nn.Module):
         without autograd.
 
         Args:
-            x: (B, C, H, W) float32 input; y: its (B, 128, h, w) encoder map.
+            x: (B, C, H, W) float32 input; y: its (B, 128, h, w) encoder map, or every
+                ``step``-th cell of it along each axis (``y[:, :, ::step, ::step]``).
+            step: the cell step of ``y``: its cells lie ``4 step`` px apart in ``x``.
         """
         w1, w2, w3, w4, slope = self._cell_plan()
         b, _, hh, ww = y.shape
         vec = feature_rows(y)
         # The last layer's output stays in pixel_unshuffle order (4C, 16, 16); the targets
-        # are cut from the pixel-unshuffled frame, whose 16x16 windows at stride 2 are
-        # exactly the unshuffled 32x32 patches at stride 4.
-        xu = F.pixel_unshuffle(x[:, :, :STRIDE * (hh - 1) + PATCH, :STRIDE * (ww - 1) + PATCH],
+        # are cut from the pixel-unshuffled frame, whose 16x16 windows at stride 2 step are
+        # exactly the unshuffled 32x32 patches at stride 4 step.
+        stride = STRIDE * step
+        xu = F.pixel_unshuffle(x[:, :, :stride * (hh - 1) + PATCH, :stride * (ww - 1) + PATCH],
                                2)
-        half, step = PATCH // 2, STRIDE // 2
-        windows = xu.unfold(2, half, step).unfold(3, half, step)      # (B, 4C, h, w, 16, 16)
+        half = PATCH // 2
+        windows = xu.unfold(2, half, stride // 2).unfold(3, half, stride // 2)  # (B,4C,h,w,16,16)
         windows = windows.permute(0, 2, 3, 1, 4, 5).reshape(b * hh * ww, xu.shape[1], half,
                                                             half)
         out = torch.empty(vec.shape[0], dtype=x.dtype, device=x.device)

@@ -450,9 +450,9 @@ class Detector:
             stack: (C, H, W) float32 frame stack made by this model's pre-processing
                 (``frame_input``), finite, H and W >= 32.
             valid: optional (H, W) bool mask; False pixels become NaN.
-            cell_step: score every n-th cell along each axis (svdd and nvp heads) and
-                interpolate the rest: about n^2 times faster, for maps whose cells are
-                coarser than 4 n px (at 2 m a D435 cell of stride 8 is 4 cm).
+            cell_step: score every n-th cell along each axis and interpolate the rest
+                (the learned heads; gauss scores all): about n^2 times faster, for maps
+                whose cells are coarser than 4 n px (at 2 m a D435 cell of stride 8 is 4 cm).
         Returns:
             (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
         """
