@@ -34,6 +34,21 @@ def test_encoder_decoder_patch_shapes(channels: int) -> None:
     assert AutoEncoder(Encoder(channels), Decoder(channels)).loss(x).shape == (5,)
 
 
+def test_decoder_forward_equals_its_layer_stack_values_and_gradients() -> None:
+    torch.manual_seed(0)
+    dec = Decoder(7)
+    with torch.no_grad():
+        for p in dec.parameters():
+            p.mul_(3.0)  # out of tanh's linear range, so a wrong fold would show
+    y = torch.randn(2, 128, 3, 4, requires_grad=True)
+    fast, ref = dec(y), dec.net(y)
+    assert fast.shape == ref.shape == (2, 7, 40, 44)
+    torch.testing.assert_close(fast, ref, rtol=1e-4, atol=1e-4)
+    (g_fast,) = torch.autograd.grad(fast.square().sum(), dec.net[5].weight)
+    (g_ref,) = torch.autograd.grad(ref.square().sum(), dec.net[5].weight)
+    torch.testing.assert_close(g_fast, g_ref, rtol=1e-4, atol=1e-5 * float(g_ref.abs().max()))
+
+
 def test_fully_convolutional_on_an_image() -> None:
     torch.manual_seed(0)
     enc, dec = Encoder(7), Decoder(7)

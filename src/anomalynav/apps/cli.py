@@ -82,7 +82,7 @@ def train(
              "hard validation set, docs/quality.md; nvp-fixed is the paper's best).")
                       ] = DEFAULT_METHOD,
     preset: Annotated[str, typer.Option(
-        help="robust (default): RGB re-exposed at random, 10 epochs (chosen on the hard "
+        help="robust (default): RGB re-exposed at random, 8 epochs (chosen on the hard "
              "validation set, docs/quality.md); fast: the earlier 30+30/100-epoch default; "
              "paper: the paper's 350+150 epochs, lr 1e-4.")] = DEFAULT_PRESET,
     epochs: Annotated[int | None, typer.Option(help="Main-stage epochs (overrides preset).")

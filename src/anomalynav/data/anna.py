@@ -197,6 +197,10 @@ def _run_chunks(n: int, work: Callable[[int, int], int], progress: bool, desc: s
     """
     total = 0
     errors: list[tuple[int, BaseException]] = []
+    # One thread per core: a 32x32 PNG decodes in ~0.1 ms and the Python around it holds
+    # the GIL, so the pool's default (cores + 4) was 1.6x slower on 2 cores.
+    workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                          else os.cpu_count() or 1)
     with tqdm(total=n, unit="patch", desc=desc, disable=None if progress else True) as bar, \
             ThreadPoolExecutor(max_workers=workers) as pool:
         futures: dict[Future[int], int] = {
@@ -229,7 +233,7 @@ def load_anna(root: str | os.PathLike[str],
             come folder by folder, each sorted by path.
         modalities: what ``PatchSet.x`` stacks (all raw arrays are loaded regardless).
         progress: show a tqdm bar (only on a terminal).
-        workers: reader threads (default: the thread pool's default); cv2 releases the GIL.
+        workers: reader threads (default: one per core this process may use).
     Returns:
         The raw patches (``normals_window``: ``recorded_normals_window``). NaN and +-inf
         in the float files are set to 0 (= invalid); other values are kept bit for bit,
