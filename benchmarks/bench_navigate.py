@@ -13,7 +13,8 @@ untraversable, hazard cells marked traversable) when the map records them.
 
 The model is trained once into ``--work`` (cached), as a robot would have it: positives
 only, from the footholds of simulated ``base`` sorties (park/forest/farm, never a site
-world) walked in each of the conditions; or pass ``--run``. Issue 13's acceptance: >= 90 %
+world) walked in each of the conditions, with the default method (``--method``); or pass
+``--run``. Issue 13's acceptance: >= 90 %
 success in sun, >= 80 % in twilight and rain, 0 footholds on hazards in every run, mean
 length <= 1.3 x the true shortest path.
 
@@ -38,6 +39,7 @@ from anomalynav.data.artifacts import load_map
 from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.models.detector import Detector
+from anomalynav.models.methods import DEFAULT_METHOD
 from anomalynav.navigation.closed_loop import NavigateSettings, start_is_clear
 from anomalynav.navigation.navigate import navigate
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
@@ -50,10 +52,10 @@ from anomalynav.sim.world_site import SIZE
 TRAIN_CONDITIONS = ("sun", "twilight", "rain")
 
 
-def train_model(work: Path, per_condition: int, frames: int) -> Path:
-    """Simulate base sorties in each training condition, extract footholds, train nvp-fixed
-    RGB+G+N (cached in ``work/model``)."""
-    run = work / "model"
+def train_model(work: Path, per_condition: int, frames: int, method: str) -> Path:
+    """Simulate base sorties in each training condition, extract footholds, train ``method``
+    on RGB+G+N with the default preset (cached in ``work/model-<method>``)."""
+    run = work / f"model-{method}"
     if (run / "model.json").exists():
         return run
     names = []
@@ -67,7 +69,7 @@ def train_model(work: Path, per_condition: int, frames: int) -> Path:
                 extract_sortie(sortie, patches, ExtractSettings(seed=0), progress=False)
             names.append(f"{name}/pos")
     train = load_anna(work / "patches", names, modalities="RGB+G+N", progress=False)
-    det = Detector(method="nvp-fixed", modalities="RGB+G+N", seed=0)
+    det = Detector(method=method, modalities="RGB+G+N", seed=0)
     det.fit(train, log_dir=None, progress=True)
     det.save(run)
     return run
@@ -216,6 +218,8 @@ def main() -> None:
     ap.add_argument("--worlds", default="0-9", help="site world seeds, e.g. 0-9 or 0,3,5")
     ap.add_argument("--conditions", default="sun,twilight,rain")
     ap.add_argument("--run", type=Path, help="a trained model (default: train one in --work)")
+    ap.add_argument("--method", default=DEFAULT_METHOD,
+                    help=f"method trained when no --run is given (default {DEFAULT_METHOD})")
     ap.add_argument("--train-sorties", type=int, default=1, help="base sorties per condition")
     ap.add_argument("--train-frames", type=int, default=60)
     ap.add_argument("--upper-bound", default="sun,rain",
@@ -225,7 +229,7 @@ def main() -> None:
     args = ap.parse_args()
     t0 = time.perf_counter()
     args.work.mkdir(parents=True, exist_ok=True)
-    run = args.run or train_model(args.work, args.train_sorties, args.train_frames)
+    run = args.run or train_model(args.work, args.train_sorties, args.train_frames, args.method)
     defaults = NavigateSettings()
     pairs = [pick_pair(w, defaults.footprint_m, defaults.start_clear_m)
              for w in _worlds(args.worlds)]
