@@ -36,8 +36,8 @@ from torch import nn
 
 from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.models.anomaly import AnomalyModel, Architecture
+from anomalynav.models.cells import feature_map_size
 from anomalynav.models.detector import Detector, FittedState
-from anomalynav.models.encoder import feature_map_size
 from anomalynav.models.flow import FLOW_BLOCK
 from anomalynav.models.methods import METHODS
 

@@ -15,9 +15,8 @@ from anomalynav.data.modalities import ModalitySet
 from anomalynav.data.sortie import Hazard
 from anomalynav.errors import InputError
 from anomalynav.models.anomaly import AnomalyModel, Architecture
-from anomalynav.models.cells import cell_centres, cells_to_pixels
+from anomalynav.models.cells import cell_centres, cells_to_pixels, feature_map_size
 from anomalynav.models.detector import Detector
-from anomalynav.models.encoder import feature_map_size
 from anomalynav.pipeline.infer import (
     PixelEvaluation,
     infer_frames,

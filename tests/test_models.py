@@ -9,7 +9,8 @@ import torch
 
 from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
-from anomalynav.models.encoder import Encoder, feature_map_size
+from anomalynav.models.cells import feature_map_size
+from anomalynav.models.encoder import Encoder
 from anomalynav.models.flow import FlowHead, RealNVP
 from anomalynav.models.svdd import SVDDHead
 

@@ -27,7 +27,6 @@ from torch import nn
 
 from anomalynav.errors import InputError
 from anomalynav.models.autoencoder import AutoEncoder, Decoder, reconstruction_error
-from anomalynav.models.cells import refine_cells
 from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 from anomalynav.models.flow import HIDDEN, SCALE_CLAMP, FlowHead
 from anomalynav.models.gauss import GaussHead
@@ -44,6 +43,21 @@ _COMMON_KEYS = ("in_channels", "head", "feature_dim", "negative_slope")
 
 def _common_keys(head: str | None) -> tuple[str, ...]:
     return _COMMON_KEYS[:2] if head == "gauss" else _COMMON_KEYS
+
+
+def refine_cells(coarse: torch.Tensor, h: int, w: int, step: int) -> torch.Tensor:
+    """(B, h, w) cells from (B, ceil(h / step), ceil(w / step)) scores of every ``step``-th
+    cell: exact there, linear in between, the last scored cell held beyond it."""
+    def weights(n: int, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        t = torch.clamp(torch.arange(n, dtype=torch.float32) / step, max=m - 1.0)
+        i0 = torch.clamp(torch.floor(t).long(), max=max(m - 2, 0))
+        return i0, torch.clamp(i0 + 1, max=m - 1), (t - i0).clamp(0.0, 1.0)
+
+    r0, r1, a = weights(h, coarse.shape[1])
+    c0, c1, b = weights(w, coarse.shape[2])
+    a, b = a.to(coarse), b.to(coarse)
+    rows = coarse[:, r0] * (1 - a)[None, :, None] + coarse[:, r1] * a[None, :, None]
+    return rows[:, :, c0] * (1 - b)[None, None, :] + rows[:, :, c1] * b[None, None, :]
 
 
 def per_sample(values: torch.Tensor) -> torch.Tensor:
@@ -171,7 +185,7 @@ class AnomalyModel(nn.Module):
         Cell (i, j) scores the 32x32 patch at rows 4i.., columns 4j.. and equals ``score``
         of that patch (to float32 rounding). With ``step`` > 1 the heads score only every
         ``step``-th cell along each axis (the rest are interpolated by
-        ``cells.refine_cells``), the head being most of the cost; ``gauss`` (two average
+        ``refine_cells``), the head being most of the cost; ``gauss`` (two average
         pools) and the gauss half of ``ae-gauss`` always score every cell. Fast dense paths
         of the modules; runs under ``torch.inference_mode``.
         """

@@ -21,14 +21,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from anomalynav.models.encoder import (
-    FEATURE_DIM,
-    NEGATIVE_SLOPE,
-    PATCH,
-    STRIDE,
-    Encoder,
-    feature_rows,
-)
+from anomalynav.models.cells import PATCH, STRIDE
+from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 
 #: Cells decoded per block by ``Decoder.cell_errors``.
 AE_BLOCK = 256

@@ -16,14 +16,23 @@ up to 3 more where H or W is not a multiple of 4) are NaN: unknown.
 from __future__ import annotations
 
 import numpy as np
-import torch
 
-from anomalynav.models.encoder import PATCH, STRIDE, feature_map_size
-
+#: Side of the training patches; the encoder's receptive field.
+PATCH = 32
+#: Total down-sampling of the encoder (two max-pools of 2).
+STRIDE = 4
 #: Pixel offset of a cell's centre from the top-left corner of its receptive field.
 CENTRE_OFFSET = PATCH // 2
 
-__all__ = ["CENTRE_OFFSET", "cell_centres", "cells_to_pixels", "refine_cells"]
+__all__ = ["CENTRE_OFFSET", "PATCH", "STRIDE", "cell_centres", "cells_to_pixels",
+           "feature_map_size"]
+
+
+def feature_map_size(height: int, width: int) -> tuple[int, int]:
+    """Size (h, w) of the encoder's output (its cell grid) for an H x W input."""
+    def one(n: int) -> int:
+        return ((n - 4) // 2 - 4) // 2 - 4
+    return one(height), one(width)
 
 
 def cell_centres(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
@@ -63,17 +72,3 @@ def cells_to_pixels(cells: np.ndarray, height: int, width: int) -> np.ndarray:
                                                       + top[:, c1] * b[None, :])
     return out
 
-
-def refine_cells(coarse: torch.Tensor, h: int, w: int, step: int) -> torch.Tensor:
-    """(B, h, w) cells from (B, ceil(h / step), ceil(w / step)) scores of every ``step``-th
-    cell: exact there, linear in between, the last scored cell held beyond it."""
-    def weights(n: int, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        t = torch.clamp(torch.arange(n, dtype=torch.float32) / step, max=m - 1.0)
-        i0 = torch.clamp(torch.floor(t).long(), max=max(m - 2, 0))
-        return i0, torch.clamp(i0 + 1, max=m - 1), (t - i0).clamp(0.0, 1.0)
-
-    r0, r1, a = weights(h, coarse.shape[1])
-    c0, c1, b = weights(w, coarse.shape[2])
-    a, b = a.to(coarse), b.to(coarse)
-    rows = coarse[:, r0] * (1 - a)[None, :, None] + coarse[:, r1] * a[None, :, None]
-    return rows[:, :, c0] * (1 - b)[None, None, :] + rows[:, :, c1] * b[None, None, :]

@@ -22,10 +22,6 @@ from torch import nn
 FEATURE_DIM = 128
 #: Slope of the leaky ReLUs (PyTorch's default, as in Deep SVDD).
 NEGATIVE_SLOPE = 0.01
-#: Side of the training patches; the encoder's receptive field.
-PATCH = 32
-#: Total down-sampling of the encoder (two max-pools of 2).
-STRIDE = 4
 
 
 def feature_rows(y: torch.Tensor) -> torch.Tensor:
@@ -34,13 +30,6 @@ def feature_rows(y: torch.Tensor) -> torch.Tensor:
     Free (a view) for a channels-last map.
     """
     return y.permute(0, 2, 3, 1).reshape(-1, y.shape[1])
-
-
-def feature_map_size(height: int, width: int) -> tuple[int, int]:
-    """Size (h, w) of the encoder's output for an H x W input."""
-    def one(n: int) -> int:
-        return ((n - 4) // 2 - 4) // 2 - 4
-    return one(height), one(width)
 
 
 class Encoder(nn.Module):

@@ -18,7 +18,7 @@ import torch.nn.functional as F
 from sklearn.covariance import LedoitWolf
 from torch import nn
 
-from anomalynav.models.encoder import PATCH, STRIDE
+from anomalynav.models.cells import PATCH, STRIDE
 
 
 def patch_statistics(x: torch.Tensor) -> torch.Tensor:

@@ -39,8 +39,8 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
+from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.detector import Detector
-from anomalynav.models.encoder import PATCH, STRIDE
 
 __all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
            "model_record", "overlay", "score_maps"]
