@@ -56,10 +56,21 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
 
 
 def _load_detector(run_dir: Path, device: str | None) -> Detector:
-    """The run's Detector on ``--device`` (default: the device it records)."""
-    from anomalynav.models.detector import Detector
+    """The run's Detector on ``--device`` (default: the device it records), or an exported
+    .onnx file on ONNX Runtime (``models.runtime.load_model``)."""
+    from anomalynav.models.runtime import load_model
 
-    return Detector.load(run_dir, device=None if device is None else parse_device(device))
+    return load_model(run_dir, device=None if device is None else parse_device(device))
+
+
+def _model_path(path: Path) -> Path:
+    """A run folder written by 'train' or an .onnx file written by 'export-model'."""
+    if path.suffix == ".onnx":
+        if not path.is_file():
+            raise InputError("ONNX model file does not exist" if not path.exists()
+                             else "ONNX model is not a file", path)
+        return path
+    return _existing_dir(path, "run")
 
 
 def _existing_dir(path: Path, what: str) -> Path:
@@ -149,7 +160,8 @@ def train(
 
 @app.command()
 def evaluate(
-    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    run_dir: Annotated[Path, typer.Argument(
+        help="Run folder written by 'train', or a model.onnx written by 'export-model'.")],
     data_root: Annotated[Path, typer.Argument(help="Root of an ANNA-layout patch dataset.")],
     pos: Annotated[str, typer.Option(help="Folder of traversable (positive) test patches.")],
     neg: Annotated[str, typer.Option(help="Folder of untraversable (negative) test patches.")],
@@ -165,7 +177,7 @@ def evaluate(
     from anomalynav.metrics import evaluate_scores
     from anomalynav.viz.figures import EVALUATE_ROC, roc_figure
 
-    _existing_dir(run_dir, "run")
+    _model_path(run_dir)
     _existing_dir(data_root, "data root")
     det = _load_detector(run_dir, device)
     for path in (json_path, roc):
@@ -193,6 +205,26 @@ def evaluate(
         with atomic_file(json_path) as tmp:
             tmp.write_text(json.dumps(result, indent=2) + "\n")
         typer.echo(f"metrics: {json_path}")
+
+
+@app.command("export-model")
+def export_model(
+    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    to: Annotated[Path, typer.Option("--to", help="ONNX file to write, e.g. model.onnx.")],
+) -> None:
+    """Export a trained run as one ONNX graph (frames and patches -> cell scores), its
+    threshold and pre-processing in the metadata: score with ONNX Runtime, without torch."""
+    _existing_dir(run_dir, "run")
+    if to.suffix != ".onnx":
+        raise InputError("the ONNX file's name must end in .onnx", to)
+    if to.is_dir():
+        raise InputError("is a folder; give the name of the file to write", to)
+    from anomalynav.models.export import export_onnx
+
+    det = _load_detector(run_dir, "cpu")
+    export_onnx(det, to)
+    typer.echo(f"{det.method} {det.modalities} exported to {to} "
+               f"({to.stat().st_size / 1e6:.1f} MB); score with: anomalynav infer {to} SORTIE")
 
 
 def _resolution(text: str | None) -> tuple[int, int] | None:
@@ -314,7 +346,8 @@ def _xy(text: str, what: str) -> tuple[float, float]:
 
 @app.command()
 def infer(
-    run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
+    run_dir: Annotated[Path, typer.Argument(
+        help="Run folder written by 'train', or a model.onnx written by 'export-model'.")],
     sortie: Annotated[Path, typer.Argument(help="Sortie folder.")],
     out: Annotated[Path, typer.Option("--out", help="Output folder (scores, overlays).")],
     threshold: Annotated[float | None, typer.Option(
@@ -327,7 +360,7 @@ def infer(
     progress: Progress = True,
 ) -> None:
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
-    _existing_dir(run_dir, "run")
+    _model_path(run_dir)
     _existing_dir(sortie, "sortie")
     from anomalynav.pipeline.infer import infer_sortie
 
@@ -346,7 +379,8 @@ def infer(
 def map_(
     inputs: Annotated[list[Path], typer.Argument(
         help="An 'infer' output folder (its score maps are fused, no network is run), or a "
-             "run folder written by 'train' and a sortie folder (scored on the fly).")],
+             "run folder written by 'train' (or a model.onnx written by 'export-model') and "
+             "a sortie folder (scored on the fly).")],
     out: Annotated[Path, typer.Option("--out", help="Map folder (PNG, arrays, nav2 map).")],
     resolution: Annotated[float, typer.Option(help="Cell size in metres.")] = 0.1,
     every: Annotated[int, typer.Option(help="Fuse every N-th frame.")] = 1,
@@ -389,7 +423,7 @@ def map_(
         check_apart(out, inputs[0], "infer output")
     elif len(inputs) == 2:
         run_dir, sortie = inputs
-        _existing_dir(run_dir, "run")
+        _model_path(run_dir)
         _existing_dir(sortie, "sortie")
     else:
         raise InputError("give an infer output folder, or a run folder and a sortie folder",
@@ -482,7 +516,8 @@ def plan(
 @app.command()
 def navigate(
     run_dir: Annotated[Path | None, typer.Argument(
-        help="Run folder written by 'train' (omit with --truth-labels).")] = None,
+        help="Run folder written by 'train' or a model.onnx written by 'export-model' "
+             "(omit with --truth-labels).")] = None,
     out: Annotated[Path, typer.Option("--out", help="Folder to write (sortie/, map/, "
                                       "path.csv, navigate.json, navigate.png).")] = Path(
         "navigate-output"),
@@ -527,7 +562,7 @@ def navigate(
             frame_interval_s=frame_interval, time_limit_s=time_limit, footprint_m=footprint,
             costs=CostModel(unknown_cost=unknown_cost))
     if run_dir is not None:
-        _existing_dir(run_dir, "run")
+        _model_path(run_dir)
     result = run_navigation(run_dir, out, settings,
                             device=None if device is None else str(parse_device(device)),
                             progress=progress)
@@ -580,6 +615,10 @@ def demo(
     run_demo(out, DemoConfig(seed=seed), progress=progress)
 
 
+#: Packages of the ``train`` extra (pyproject.toml): absent from a runtime install.
+TRAIN_MODULES = ("torch", "safetensors", "tensorboard", "onnx")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: run the CLI, turning bad input into one line and exit code 2.
 
@@ -598,6 +637,13 @@ def main(argv: list[str] | None = None) -> int:
         print("anomalynav: terminated (SIGTERM); no partial output was left",
               file=sys.stderr)
         return 128 + signal.SIGTERM
+    except ModuleNotFoundError as exc:
+        package = (exc.name or "").partition(".")[0]
+        if package not in TRAIN_MODULES:
+            raise
+        print(f"anomalynav: error: this command needs {package}, which the torch-free "
+              f"runtime install lacks: pip install 'anomalynav[train]'", file=sys.stderr)
+        return 2
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:

@@ -28,7 +28,7 @@ from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feat
 AE_BLOCK = 256
 
 
-def _fused_up_convt(weight: torch.Tensor) -> torch.Tensor:
+def fused_up_convt(weight: torch.Tensor) -> torch.Tensor:
     """Weights of ConvT(stride 2, k+1) equal to nearest-x2 up-sampling then ConvT(k).
 
     ``out[o] = sum_q x[q] (w[o - 2q] + w[o - 2q - 1])``, so the fused kernel is the 2x2 box
@@ -38,7 +38,7 @@ def _fused_up_convt(weight: torch.Tensor) -> torch.Tensor:
     return w + w.roll(1, 2) + w.roll(1, 3) + w.roll(1, 2).roll(1, 3)
 
 
-def _subpixel(weight: torch.Tensor) -> torch.Tensor:
+def subpixel(weight: torch.Tensor) -> torch.Tensor:
     """Conv weights (4 Cout, Cin, 3, 3) with ``pixel_shuffle(conv2d(x, g, padding=2), 2)``
     equal to ``conv_transpose2d(x, weight, stride=2)`` for a (Cin, Cout, 6, 6) kernel.
 
@@ -81,8 +81,8 @@ class Decoder(nn.Module):
         net = self.net
         slope = net[1].negative_slope
         v = F.leaky_relu(net[2](F.leaky_relu(net[0](y), slope)), slope)
-        v = F.leaky_relu(F.conv_transpose2d(v, _fused_up_convt(net[5].weight), stride=2), slope)
-        return torch.tanh(F.conv_transpose2d(v, _fused_up_convt(net[8].weight), stride=2))
+        v = F.leaky_relu(F.conv_transpose2d(v, fused_up_convt(net[5].weight), stride=2), slope)
+        return torch.tanh(F.conv_transpose2d(v, fused_up_convt(net[8].weight), stride=2))
 
     def _cell_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
                                   float]:
@@ -91,8 +91,8 @@ class Decoder(nn.Module):
         net = self.net
         w1 = net[0].weight.detach()[:, :, 0, 0].contiguous()               # (D, 128)
         w2 = net[2].weight.detach().reshape(net[2].weight.shape[0], -1)     # (128, 64*5*5)
-        w3 = _fused_up_convt(net[5].weight.detach())                        # (64, 32, 6, 6)
-        w4 = _subpixel(_fused_up_convt(net[8].weight.detach()))             # (4C, 32, 3, 3)
+        w3 = fused_up_convt(net[5].weight.detach())                        # (64, 32, 6, 6)
+        w4 = subpixel(fused_up_convt(net[8].weight.detach()))             # (4C, 32, 3, 3)
         return (w1, w2.contiguous(), w3.contiguous(memory_format=torch.channels_last),
                 w4.contiguous(memory_format=torch.channels_last), float(net[1].negative_slope))
 

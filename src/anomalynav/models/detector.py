@@ -41,8 +41,9 @@ from anomalynav.metrics import evaluate_scores
 from anomalynav.models.anomaly import AnomalyModel, Architecture, per_sample
 from anomalynav.models.augment import Photometric
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
-from anomalynav.models.cells import cells_to_pixels
+from anomalynav.models.description import checked_threshold
 from anomalynav.models.gauss import patch_statistics
+from anomalynav.models.inputs import checked_patches, checked_stack, finite_scores, frame_scores
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
@@ -129,9 +130,7 @@ def _scores(model: AnomalyModel, device: torch.device, x: torch.Tensor | np.ndar
     """(N,) float64 patch scores; one that overflowed (NaN, +inf) is the most anomalous."""
     with torch.inference_mode():
         out = batched(lambda b: model.score(_as_model_input(b, device)), torch.as_tensor(x))
-    big = np.finfo(np.float64).max
-    return np.nan_to_num(out.double().cpu().numpy().reshape(-1), nan=big, posinf=big,
-                         neginf=-big)
+    return finite_scores(out.double().cpu().numpy())
 
 
 def _as_model_input(data: torch.Tensor | np.ndarray, device: torch.device) -> torch.Tensor:
@@ -255,26 +254,8 @@ class Detector:
             raise RuntimeError("this Detector is not fitted: call fit() or Detector.load()")
 
     def _input(self, x: PatchSet | np.ndarray) -> np.ndarray:
-        """Validate scoring input against the model: (N, C, 32, 32) float32, finite."""
-        ms: ModalitySet = self.modalities_
-        expects = f"model expects {ms} ({ms.n_channels} channels)"
-        if isinstance(x, PatchSet):
-            if x.modalities != ms:
-                raise InputError(f"{expects}, data has {x.modalities} "
-                                 f"({x.modalities.n_channels}); use "
-                                 f"patches.with_modalities({str(ms)!r})")
-            arr = x.x
-        else:
-            arr = np.asarray(x, dtype=np.float32)
-            if arr.ndim != 4 or arr.shape[2:] != (PATCH_SIZE, PATCH_SIZE):
-                raise InputError(f"{expects}: an (N, {ms.n_channels}, {PATCH_SIZE}, "
-                                 f"{PATCH_SIZE}) array, data has shape {arr.shape}")
-            if arr.shape[1] != ms.n_channels:
-                raise InputError(f"{expects} ({', '.join(ms.channel_names)}), data has "
-                                 f"{arr.shape[1]} channels")
-        if not np.isfinite(arr).all():
-            raise InputError("data contains NaN or infinite values (invalid pixels must be 0)")
-        return arr
+        """Validate scoring input against the model (``inputs.checked_patches``)."""
+        return checked_patches(x, self.modalities_)
 
     # ------------------------------------------------------------------ training
     def fit(self, train: PatchSet, monitor: tuple[PatchSet, PatchSet] | None = None,
@@ -457,28 +438,10 @@ class Detector:
             (H, W) float32 anomaly scores (higher = more anomalous), NaN = unknown.
         """
         self._check_fitted()
-        ms: ModalitySet = self.modalities_
-        arr = np.asarray(stack, dtype=np.float32)
-        if arr.ndim != 3 or arr.shape[0] != ms.n_channels:
-            raise InputError(f"model expects a ({ms.n_channels}, H, W) stack of {ms}, got "
-                             f"shape {arr.shape}")
-        _, height, width = arr.shape
-        if height < PATCH_SIZE or width < PATCH_SIZE:
-            raise InputError(f"frame of {width}x{height} px is smaller than one "
-                             f"{PATCH_SIZE}x{PATCH_SIZE} patch")
-        if valid is not None and np.shape(valid) != (height, width):
-            raise InputError(f"valid mask has shape {np.shape(valid)}, expected "
-                             f"{(height, width)}")
-        if not np.isfinite(arr).all():
-            raise InputError("stack contains NaN or infinite values (invalid pixels must be 0)")
+        arr = checked_stack(stack, self.modalities_, valid, cell_step)
         x = _as_model_input(arr[None], self.device_)
-        if not isinstance(cell_step, int) or not 1 <= cell_step <= 8:
-            raise InputError(f"cell_step must be an integer from 1 to 8, got {cell_step!r}")
         cells = self.model_.score_cells(x, cell_step)[0].float().cpu().numpy()
-        out = cells_to_pixels(cells, height, width)
-        if valid is not None:
-            out[~np.asarray(valid, dtype=bool)] = np.nan
-        return out
+        return frame_scores(cells, arr.shape[1:], valid)
 
     def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
                     K: np.ndarray | None, R_world_camera: np.ndarray | None
@@ -497,7 +460,9 @@ class Detector:
         return self.preprocessing_.frame_input(rgb, depth, K, R_world_camera)
 
     # ------------------------------------------------------------------ persistence
-    def _description(self) -> dict[str, Any]:
+    def description(self) -> dict[str, Any]:
+        """What model.json records of this fitted model (beside its tensors' hash)."""
+        self._check_fitted()
         model: AnomalyModel = self.model_
         ms: ModalitySet = self.modalities_
         desc: dict[str, Any] = {
@@ -545,7 +510,7 @@ class Detector:
         with atomic_file(folder / MODEL_TENSORS) as tmp:
             save_file(tensors, str(tmp), metadata={"format": FORMAT})
             digest = _sha256(tmp)
-        desc = {**self._description(), "tensors_sha256": digest}
+        desc = {**self.description(), "tensors_sha256": digest}
         with atomic_file(folder / MODEL_JSON) as tmp:
             tmp.write_text(json.dumps(desc, indent=1, allow_nan=False) + "\n", encoding="utf-8")
         return folder
@@ -565,7 +530,7 @@ class Detector:
             cls(method=spec.name, modalities=str(preprocessing.modalities),
                 **params)._check_params()
             model = _checked_model(desc, spec, preprocessing.modalities)
-            threshold_value, threshold = _checked_threshold(desc["threshold"])
+            threshold_value, threshold = checked_threshold(desc["threshold"])
             extras = {key: _checked_type(desc, key, kind) for key, kind in
                       (("training", dict), ("history", list), ("training_data", dict))}
         except InputError as exc:
@@ -666,22 +631,6 @@ def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
             raise InputError(f"architecture.{key} must be an integer of at most "
                              f"{_ARCH_MAX[key]}, got {value!r}")
     return AnomalyModel(Architecture.from_dict(arch))
-
-
-def _checked_threshold(threshold: Any) -> tuple[float, dict[str, Any]]:
-    """(threshold value, the rest of the record); the value and its quantiles are finite."""
-    if not isinstance(threshold, dict):
-        raise InputError("'threshold' must be a JSON object")
-    info = dict(threshold)
-    value = finite_number(info.pop("value", None), "threshold.value")
-    quantiles = info.get("score_quantiles", {})
-    if not isinstance(quantiles, dict):
-        raise InputError("threshold.score_quantiles must be a JSON object")
-    for key, q in quantiles.items():
-        finite_number(q, f"threshold.score_quantiles.{key}")
-    if "q50" in quantiles and "q95" in quantiles and quantiles["q95"] < quantiles["q50"]:
-        raise InputError("threshold.score_quantiles: q95 is below q50")
-    return value, info
 
 
 #: Quantiles of the held-out scores recorded in ``threshold_info_`` (their spread sets the

@@ -165,11 +165,11 @@ def navigate(run: str | Path | None, out: str | Path,
     """
     from tqdm import tqdm
 
-    from anomalynav.models.detector import Detector
+    from anomalynav.models.runtime import load_model
 
     out = Path(out)
     check_replaceable(out, "navigate.json", NAVIGATE_FORMAT, "a navigate folder")
-    det = None if run is None else (Detector.load(run, device=device), str(run))
+    det = None if run is None else (load_model(run, device=device), str(run))
     t0 = time.perf_counter()
     with atomic_dir(out) as tmp:
         cam = D435

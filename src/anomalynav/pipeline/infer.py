@@ -16,7 +16,7 @@ import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -40,7 +40,10 @@ from anomalynav.data.sortie import (
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
 from anomalynav.models.cells import PATCH, STRIDE
-from anomalynav.models.detector import Detector
+from anomalynav.models.runtime import load_model
+
+if TYPE_CHECKING:  # the ONNX runtime path never imports torch
+    from anomalynav.models.detector import Detector
 
 __all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
            "model_record", "overlay", "score_maps"]
@@ -237,7 +240,8 @@ def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie
 # --------------------------------------------------------------------------------------------
 
 def _detector(det: Detector | str | Path) -> Detector:
-    return det if isinstance(det, Detector) else Detector.load(det)
+    """A fitted model as given, or loaded from a run folder or an exported .onnx file."""
+    return load_model(det) if isinstance(det, (str, Path)) else det
 
 
 def model_record(det: Detector, run: str | Path | None = None) -> ModelRecord:

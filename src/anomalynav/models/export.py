@@ -1,0 +1,188 @@
+"""Export a fitted ``Detector`` as one ONNX graph that scores patches and whole frames.
+
+The graph takes the stacked, scaled modality image ``x`` (1, C, H, W) float32 (what
+``Detector.frame_input`` makes; H, W >= 32, any size) and returns ``cells`` (1, h, w): the
+anomaly score of the 32x32 patch of every cell of the encoder grid (stride 4,
+``anomalynav.models.cells``), exactly what ``AnomalyModel.score_cells`` gives. A 32x32 input
+is one cell, so the same graph scores patches (call it once per patch, or on a frame).
+
+| head | in the graph |
+|---|---|
+| ``gauss`` | window mean and std by separable average pools, Mahalanobis distance |
+| ``svdd``, ``nvp`` | the encoder's map, then ``||y - c||^2 (- R^2)`` or ``-log p(y)`` per cell |
+| ``ae`` (+ gauss) | the encoder's map, then an ONNX ``Loop`` over the rows of cells: each cell's
+  embedding decoded to its own 32x32 patch and compared with the frame's window there, so
+  memory stays that of one row (the fused score adds ``log(d / d50)`` of the gauss head) |
+
+Everything a user needs beside the graph travels in its metadata (key ``anomalynav``, JSON):
+the model description of model.json (method, modalities, pre-processing, threshold and the
+held-out score quantiles that set the map's probability ramp, training depths), the input
+and output names and the cell geometry; ``anomalynav.models.runtime`` reads it without
+torch. The export checks itself: the ONNX Runtime scores of a few patches and of a small
+frame must equal torch's, or nothing is written.
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import tempfile
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from anomalynav.atomic import atomic_file
+from anomalynav.errors import InputError
+from anomalynav.models.anomaly import AnomalyModel
+from anomalynav.models.autoencoder import fused_up_convt, subpixel
+from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
+from anomalynav.models.detector import Detector
+from anomalynav.models.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
+
+__all__ = ["OPSET", "DenseScores", "export_onnx", "metadata"]
+
+OPSET = 18
+INPUT, OUTPUT = "x", "cells"
+#: Keys of model.json not carried into the graph (training curves; the tensors' hash).
+_NOT_CARRIED = ("history", "tensors_sha256")
+#: Largest relative score difference, ONNX Runtime vs torch, the export accepts.
+PARITY_RTOL = 1e-4
+
+
+def _row_errors_eager(x: torch.Tensor, y: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor,
+                s3: torch.Tensor, s4: torch.Tensor, slope: float) -> torch.Tensor:
+    """(1, h, w) per-cell reconstruction errors, one row of cells per loop step (an ONNX
+    ``Loop``): the GEMMs and sub-pixel convolutions of ``Decoder.cell_errors``, compared in
+    pixel-unshuffled space with windows cut by strided slices (no gather)."""
+    h, w = y.shape[2], y.shape[3]
+    xu = F.pixel_unshuffle(x[:, :, :4 * (h - 1) + 32, :4 * (w - 1) + 32], 2)
+    cu = xu.shape[1]
+    rows: list[torch.Tensor] = []
+    for i in range(h):
+        band = xu[0, :, 2 * i:2 * i + 16, :].reshape(cu, 16, w + 7, 2)
+        win = torch.stack([band[:, :, k:k + w, :] for k in range(8)], dim=2)
+        win = win.permute(3, 0, 1, 2, 4).reshape(w, cu, 16, 16)
+        v = F.leaky_relu(y[0, :, i, :].t() @ w1, slope)
+        v = F.leaky_relu(v @ w2, slope).reshape(w, 64, 5, 5)
+        v = F.leaky_relu(F.pixel_shuffle(F.conv2d(v, s3, padding=2), 2), slope)
+        v = torch.tanh(F.conv2d(v, s4, padding=2))
+        rows.append((v - win).square().mean(dim=(1, 2, 3)))
+    return torch.stack(rows).unsqueeze(0)
+
+
+with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; its exporter
+    warnings.simplefilter("ignore", DeprecationWarning)  # still needs it for the Loop
+    _row_errors = torch.jit.script(_row_errors_eager)
+
+
+class DenseScores(nn.Module):
+    """The exported graph: (1, C, H, W) float32 -> (1, h, w) cell scores of ``model``."""
+
+    def __init__(self, model: AnomalyModel) -> None:
+        super().__init__()
+        self.model = model
+        if model.decoder is not None:
+            net = model.decoder.net
+            self.slope = float(net[1].negative_slope)
+            self.register_buffer("w1", net[0].weight.detach()[:, :, 0, 0].clone())
+            self.register_buffer("w2", net[2].weight.detach().reshape(
+                net[2].weight.shape[0], -1).clone())
+            self.register_buffer("s3", subpixel(fused_up_convt(net[5].weight.detach())))
+            self.register_buffer("s4", subpixel(fused_up_convt(net[8].weight.detach())))
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        """Cell scores of a frame (or of one 32x32 patch: (1, 1, 1))."""
+        m = self.model
+        if m.head == "gauss":
+            return m.gauss.score_map(x)
+        y = m.encoder(x)
+        if m.decoder is None:
+            return m.head_score(y)
+        err = _row_errors(x, y, self.w1, self.w2, self.s3, self.s4, self.slope)
+        return m.fuse(err, m.gauss.score_map(x)) if m.fused else err
+
+
+def metadata(det: Detector) -> dict[str, Any]:
+    """The JSON carried in the graph: model.json's description and the graph's interface."""
+    description = {k: v for k, v in det.description().items() if k not in _NOT_CARRIED}
+    return {
+        "format": ONNX_FORMAT, "format_version": ONNX_FORMAT_VERSION,
+        "input": {"name": INPUT, "shape": ["1", "C", "H", "W"], "dtype": "float32",
+                  "what": "the stacked, scaled modalities of one frame or patch "
+                          "(Preprocessing.frame_input), invalid pixels 0; H, W >= 32"},
+        "output": {"name": OUTPUT, "shape": ["1", "h", "w"], "dtype": "float32",
+                   "what": "anomaly score (higher = more anomalous) of the 32x32 patch of "
+                           "each cell: rows 4i..4i+31, columns 4j..4j+31, centre pixel "
+                           "(4j + 16, 4i + 16)"},
+        "cells": {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET},
+        "model": description}
+
+
+def _export_graph(graph: DenseScores, channels: int, path: Path) -> None:
+    """torch.onnx (TorchScript exporter: it turns the scripted row loop into an ONNX Loop)."""
+    example = torch.zeros(1, channels, 2 * PATCH, 2 * PATCH)
+    with warnings.catch_warnings():
+        # torch 2.13 marks this exporter deprecated in favour of the dynamo one, which
+        # cannot export the row loop and is ~3x slower to run here.
+        warnings.simplefilter("ignore", (DeprecationWarning, FutureWarning, UserWarning))
+        torch.onnx.export(graph, (example,), str(path), dynamo=False, opset_version=OPSET,
+                          input_names=[INPUT], output_names=[OUTPUT],
+                          dynamic_axes={INPUT: {2: "H", 3: "W"}, OUTPUT: {1: "h", 2: "w"}})
+
+
+def _parity_inputs(channels: int, seed: int = 0) -> list[np.ndarray]:
+    """Three random patches and one small odd-sized frame, values in the stack's range."""
+    rng = np.random.default_rng(seed)
+    shapes = [(PATCH, PATCH)] * 3 + [(PATCH + 27, PATCH + 41)]
+    return [rng.uniform(-1, 1, (1, channels, h, w)).astype(np.float32) for h, w in shapes]
+
+
+def _check_parity(graph: DenseScores, path: Path, channels: int) -> float:
+    """Largest relative difference of ONNX Runtime's cell scores from torch's; InputError
+    above ``PARITY_RTOL`` (relative to the scores' spread)."""
+    import onnxruntime as ort
+
+    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    worst = 0.0
+    for x in _parity_inputs(channels):
+        expected = graph.model.score_cells(torch.from_numpy(x)).numpy()
+        got = session.run([OUTPUT], {INPUT: x})[0]
+        if got.shape != expected.shape:
+            raise InputError(f"exported graph gives cells of shape {got.shape}, torch "
+                             f"{expected.shape}", path)
+        scale = max(float(np.abs(expected).max()), 1e-6)
+        worst = max(worst, float(np.abs(got - expected).max()) / scale)
+    if worst > PARITY_RTOL:
+        raise InputError(f"exported graph differs from torch by {worst:.2g} (relative), "
+                         f"more than {PARITY_RTOL:g}", path)
+    return worst
+
+
+def export_onnx(det: Detector, to: str | Path) -> Path:
+    """Write ``det`` as one ONNX graph with its metadata to ``to`` (atomically); returns it.
+
+    The graph is checked against torch before it is renamed into place (``PARITY_RTOL``).
+    """
+    import onnx
+
+    meta = metadata(det)
+    to = Path(to)
+    model = copy.deepcopy(det.model_).to("cpu", memory_format=torch.contiguous_format).eval()
+    graph = DenseScores(model).eval()
+    channels = det.modalities_.n_channels
+    with tempfile.TemporaryDirectory() as tmp:
+        raw = Path(tmp) / "graph.onnx"
+        _export_graph(graph, channels, raw)
+        proto = onnx.load(str(raw))
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = ONNX_META_KEY, json.dumps(meta, allow_nan=False)
+        proto.producer_name = "anomalynav"
+        with atomic_file(to) as out:
+            onnx.save(proto, str(out))
+            _check_parity(graph, out, channels)
+    return to

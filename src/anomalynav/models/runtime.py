@@ -1,0 +1,153 @@
+"""Score with an exported model on ONNX Runtime: no torch (``pip install anomalynav[runtime]``).
+
+``OnnxDetector`` reads a graph written by ``anomalynav export-model`` (``models.export``)
+and answers like a fitted ``Detector`` where the stages after training ask: ``score`` of
+patches, ``score_image`` of a frame stack, ``frame_input`` of a raw frame, ``threshold_``
+and the description recorded at training. Inputs are checked, scores made finite and
+cells placed on pixels by the same functions as the torch backend (``models.inputs``), so
+``infer``, ``map`` and ``navigate`` accept either.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from anomalynav.data.modalities import ModalitySet, Preprocessing
+from anomalynav.data.patchset import PatchSet
+from anomalynav.errors import InputError
+from anomalynav.models.description import checked_threshold
+from anomalynav.models.inputs import checked_patches, checked_stack, finite_scores, frame_scores
+from anomalynav.models.methods import Method, method_spec
+
+__all__ = ["ONNX_FORMAT", "ONNX_FORMAT_VERSION", "ONNX_META_KEY", "ONNX_SUFFIX",
+           "OnnxDetector", "load_model"]
+
+#: File suffix that selects this backend wherever a model is given.
+ONNX_SUFFIX = ".onnx"
+#: ``format`` and version of the JSON an exported graph carries, and its metadata key.
+ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY = "anomalynav.onnx", 1, "anomalynav"
+
+
+def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
+    """The graph's ``anomalynav`` JSON, checked for its format."""
+    raw = session.get_modelmeta().custom_metadata_map.get(ONNX_META_KEY)
+    if raw is None:
+        raise InputError("ONNX model has no anomalynav metadata (not written by "
+                         "anomalynav export-model)", path)
+    try:
+        meta = json.loads(raw)
+    except json.JSONDecodeError as exc:
+        raise InputError(f"anomalynav metadata is not valid JSON ({exc.msg})", path) from None
+    if not isinstance(meta, dict) or meta.get("format") != ONNX_FORMAT:
+        raise InputError(f"anomalynav metadata has format {meta.get('format')!r}, "
+                         f"expected {ONNX_FORMAT!r}", path)
+    if meta.get("format_version") != ONNX_FORMAT_VERSION:
+        raise InputError(f"ONNX model format version {meta.get('format_version')!r} is not "
+                         f"supported (this anomalynav reads {ONNX_FORMAT_VERSION})", path)
+    return meta
+
+
+class OnnxDetector:
+    """A fitted detector from an exported ONNX graph; ``OnnxDetector.load(path)``.
+
+    Attributes (as ``Detector``): ``method``, ``modalities``, ``method_``, ``modalities_``,
+    ``preprocessing_``, ``threshold_``, ``threshold_info_``, ``train_summary_``; and
+    ``path_``, ``threads_``, ``description_`` (model.json's description at export).
+    """
+
+    def __init__(self, session: Any, meta: dict[str, Any], path: Path, threads: int) -> None:
+        model = meta["model"]
+        self.session_, self.path_, self.threads_ = session, path, threads
+        self.method_: Method = method_spec(model["method"])
+        self.modalities_: ModalitySet = ModalitySet.parse(model["modalities"])
+        #: The names, as ``Detector``'s hyperparameters of the same name.
+        self.method, self.modalities = self.method_.name, str(self.modalities_)
+        self.preprocessing_ = Preprocessing.from_dict(model["preprocessing"])
+        self.threshold_, self.threshold_info_ = checked_threshold(model["threshold"])
+        self.train_summary_: dict[str, Any] = dict(model.get("training_data") or {})
+        self.description_: dict[str, Any] = model
+        self._input, self._output = meta["input"]["name"], meta["output"]["name"]
+
+    @classmethod
+    def load(cls, path: str | Path, threads: int | None = None) -> OnnxDetector:
+        """Open ``path`` on ONNX Runtime's CPU provider with ``threads`` intra-op threads
+        (default: one per core this process may use); InputError naming it if unusable."""
+        import onnxruntime as ort
+
+        path = Path(path)
+        if not path.is_file():
+            raise InputError("missing ONNX model file", path)
+        if threads is None:
+            threads = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
+                       else os.cpu_count() or 1)
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = threads
+        options.log_severity_level = 3
+        try:
+            session = ort.InferenceSession(str(path), options,
+                                           providers=["CPUExecutionProvider"])
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            raise InputError(f"not a loadable ONNX model ({str(exc).splitlines()[0]})",
+                             path) from None
+        meta = _read_metadata(session, path)
+        try:
+            return cls(session, meta, path, threads)
+        except InputError as exc:
+            raise InputError(f"bad anomalynav metadata ({exc.problem})", path) from None
+        except (KeyError, TypeError, ValueError) as exc:
+            raise InputError(f"bad anomalynav metadata ({type(exc).__name__}: {exc})",
+                             path) from None
+
+    def __repr__(self) -> str:
+        return f"OnnxDetector({self.method_.name}, {self.modalities_}, {self.path_})"
+
+    def _cells(self, x: np.ndarray) -> np.ndarray:
+        """(1, C, H, W) float32 -> (h, w) cell scores."""
+        return self.session_.run([self._output], {self._input: x})[0][0]
+
+    def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64."""
+        arr = checked_patches(x, self.modalities_)
+        out = [self._cells(np.ascontiguousarray(p[None]))[0, 0] for p in arr]
+        return finite_scores(np.asarray(out, dtype=np.float64))
+
+    def predict(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """(N,) bool: True = anomalous (score above ``threshold_``)."""
+        return self.score(x) > self.threshold_
+
+    def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None, *,
+                    cell_step: int = 1) -> np.ndarray:
+        """(H, W) float32 per-pixel anomaly map of a (C, H, W) stack, NaN = unknown, as
+        ``Detector.score_image``. The graph scores every cell: ``cell_step`` is checked
+        and otherwise ignored (the map is exact, not interpolated)."""
+        arr = checked_stack(stack, self.modalities_, valid, cell_step)
+        return frame_scores(self._cells(np.ascontiguousarray(arr[None])), arr.shape[1:], valid)
+
+    def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
+                    K: np.ndarray | None, R_world_camera: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(C, H, W) float32 stack and (H, W) validity of a raw frame, by the recorded
+        pre-processing (``Preprocessing.frame_input``)."""
+        return self.preprocessing_.frame_input(rgb, depth, K, R_world_camera)
+
+
+def load_model(path: str | Path, device: str | None = None) -> Any:
+    """A fitted model: an exported ``.onnx`` file on ONNX Runtime (CPU, no torch), or a run
+    folder as a torch ``Detector`` on ``device`` (default: the one it records).
+
+    Both answer ``score``, ``score_image``, ``frame_input`` and ``threshold_`` alike.
+    """
+    path = Path(path)
+    if path.suffix == ONNX_SUFFIX:
+        if device not in (None, "auto", "cpu"):
+            raise InputError(f"an ONNX model scores on the CPU (ONNX Runtime), not on "
+                             f"{device!r}; drop --device", path)
+        return OnnxDetector.load(path)
+    from anomalynav.models.detector import Detector
+
+    return Detector.load(path, device=device)

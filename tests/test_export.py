@@ -1,0 +1,173 @@
+"""ONNX export and the torch-free runtime: every method's graph scores patches and frames as
+torch does, its metadata makes it a complete model, and the runtime path never imports torch."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from frames import wrap, write_sortie
+
+from anomalynav.apps.cli import main
+from anomalynav.errors import InputError
+from anomalynav.models.anomaly import AnomalyModel, Architecture
+from anomalynav.models.detector import Detector
+from anomalynav.models.export import export_onnx
+from anomalynav.models.methods import METHODS
+from anomalynav.models.runtime import ONNX_META_KEY, OnnxDetector, load_model
+
+#: Scored on a whole 848x480 frame too: one method per distinct graph (the others share one
+#: of these; ae-gauss is ae's graph plus gauss's, ~15 s more on a frame).
+FULL_FRAME = ("gauss", "svdd-soft", "svdd-hard", "nvp-fixed", "ae")
+
+
+def fitted(method: str, seed: int = 0) -> Detector:
+    """A Detector of ``method`` with small random weights and a non-trivial head state."""
+    spec = METHODS[method]
+    torch.manual_seed(seed)
+    model = AnomalyModel(Architecture(7, spec.head, soft=spec.soft, n_couplings=3,
+                                      fuse_gauss=spec.fuse_gauss))
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(torch.randn_like(p) * 0.05)
+        if model.flow is not None:
+            model.flow.mean.normal_()
+            model.flow.std.uniform_(0.5, 2.0)
+        if model.svdd is not None:
+            model.svdd.center.normal_()
+            model.svdd.radius.fill_(0.4)
+        if model.gauss is not None:
+            a = torch.randn(14, 14) * 0.3
+            model.gauss.precision.copy_(a @ a.T + torch.eye(14))
+            model.gauss.mean.normal_(0.0, 0.2)
+        if model.fused:
+            model.fusion_ref.copy_(torch.tensor([0.3, 12.0]))
+    return wrap(model, method)
+
+
+def _decisions_agree(a: np.ndarray, b: np.ndarray, threshold: float) -> float:
+    ok = np.isfinite(a)
+    assert (ok == np.isfinite(b)).all()
+    return float(np.mean((a[ok] > threshold) == (b[ok] > threshold)))
+
+
+@pytest.mark.parametrize("method", list(METHODS))
+def test_exported_graph_scores_patches_and_frames_as_torch(method: str, tmp_path: Path) -> None:
+    det = fitted(method)
+    path = export_onnx(det, tmp_path / "model.onnx")
+    onnx.checker.check_model(str(path))
+    rt = OnnxDetector.load(path, threads=1)
+    assert (rt.method, rt.modalities, rt.threshold_) == (method, "RGB+G+N", det.threshold_)
+    rng = np.random.default_rng(3)
+    patches = rng.uniform(-1, 1, (6, 7, 32, 32)).astype(np.float32)
+    expected = det.score(patches)
+    np.testing.assert_allclose(rt.score(patches), expected, rtol=1e-4,
+                               atol=1e-4 * np.abs(expected).max())
+    size = (480, 848) if method in FULL_FRAME else (75, 93)
+    stack = rng.uniform(-1, 1, (7, *size)).astype(np.float32)
+    valid = np.ones(size, bool)
+    valid[:40, :60] = False
+    ref, got = det.score_image(stack, valid), rt.score_image(stack, valid)
+    finite = np.isfinite(ref)
+    scale = np.abs(ref[finite]).max()
+    assert np.abs(got[finite] - ref[finite]).max() <= 1e-4 * scale
+    assert _decisions_agree(got, ref, float(np.median(ref[finite]))) >= 0.9999
+
+
+def test_metadata_makes_the_graph_a_complete_model(tmp_path: Path) -> None:
+    det = fitted("nvp-fixed")
+    det.threshold_info_ = {"score_quantiles": {"q50": -1.0, "q95": 2.5}}
+    path = export_onnx(det, tmp_path / "m.onnx")
+    meta = json.loads({p.key: p.value for p in onnx.load(str(path)).metadata_props}
+                      [ONNX_META_KEY])
+    assert meta["cells"] == {"patch": 32, "stride": 4, "centre_offset": 16}
+    assert meta["model"]["preprocessing"] == det.preprocessing_.to_dict()
+    rt = load_model(path)
+    assert isinstance(rt, OnnxDetector)
+    assert rt.threshold_info_["score_quantiles"] == {"q50": -1.0, "q95": 2.5}
+    assert rt.preprocessing_ == det.preprocessing_
+    with pytest.raises(InputError, match="CPU"):
+        load_model(path, device="cuda")
+
+
+def test_bad_onnx_files_are_one_line_errors(tmp_path: Path) -> None:
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not a graph")
+    with pytest.raises(InputError, match="not a loadable ONNX model"):
+        OnnxDetector.load(junk)
+    plain = tmp_path / "plain.onnx"
+    path = export_onnx(fitted("gauss"), tmp_path / "g.onnx")
+    proto = onnx.load(str(path))
+    del proto.metadata_props[:]
+    onnx.save(proto, str(plain))
+    with pytest.raises(InputError, match="no anomalynav metadata"):
+        OnnxDetector.load(plain)
+    with pytest.raises(InputError, match="missing"):
+        OnnxDetector.load(tmp_path / "absent.onnx")
+
+
+def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]) -> None:
+    run = fitted("svdd-soft").save(tmp_path / "run")
+    assert main(["export-model", str(run), "--to", str(tmp_path / "m.onnx")]) == 0
+    assert OnnxDetector.load(tmp_path / "m.onnx").method == "svdd-soft"
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp left"
+    for argv, needle in (([str(run), "--to", str(tmp_path / "m.txt")], "must end in .onnx"),
+                         ([str(tmp_path / "nope"), "--to", str(tmp_path / "x.onnx")],
+                          "does not exist")):
+        capsys.readouterr()
+        assert main(["export-model", *argv]) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and needle in err, err
+
+
+#: Makes torch look not installed: what a runtime install (no train extra) is.
+BLOCK_TORCH = """
+import importlib.abc, sys
+class _NoTorch(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path, target=None):
+        if name == "torch" or name.startswith("torch."):
+            raise ModuleNotFoundError(f"No module named {name!r} (blocked)", name=name)
+sys.meta_path.insert(0, _NoTorch())
+"""
+
+
+def test_runtime_path_never_imports_torch(tmp_path: Path) -> None:
+    det = fitted("ae-gauss")
+    model = export_onnx(det, tmp_path / "m.onnx")
+    det.save(tmp_path / "run")
+    sortie = write_sortie(tmp_path / "sortie", n_frames=2)
+    script = BLOCK_TORCH + textwrap.dedent(f"""
+        from anomalynav.apps.cli import main
+        rc = main(["infer", {str(model)!r}, {str(sortie)!r}, "--out", {str(tmp_path / "inf")!r},
+                   "--no-progress"])
+        assert rc == 0, rc
+        rc = main(["map", {str(tmp_path / "inf")!r}, "--out", {str(tmp_path / "map")!r},
+                   "--no-progress"])
+        assert rc == 0, rc
+        assert "torch" not in sys.modules
+        rc = main(["export-model", {str(tmp_path / "run")!r}, "--to", "x.onnx"])
+        assert rc == 2, rc
+    """)
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    # A command that needs torch says what to install, in one line.
+    assert done.stderr.strip().splitlines()[-1].endswith("pip install 'anomalynav[train]'")
+    assert (tmp_path / "map" / "map.json").is_file()
+    from anomalynav.data.sortie import read_sortie
+    from anomalynav.pipeline.infer import infer_frames
+
+    _, _, ref = next(infer_frames(det, read_sortie(sortie), frames=[1]))
+    got = np.load(tmp_path / "inf" / "scores" / "000001.npy", allow_pickle=False)
+    finite = np.isfinite(ref)
+    assert (finite == np.isfinite(got)).all()
+    np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-4,
+                               atol=1e-4 * np.abs(ref[finite]).max())
