@@ -106,14 +106,15 @@ class OnnxDetector:
     def __repr__(self) -> str:
         return f"OnnxDetector({self.method_.name}, {self.modalities_}, {self.path_})"
 
-    def _cells(self, x: np.ndarray) -> np.ndarray:
-        """(1, C, H, W) float32 -> (h, w) cell scores."""
+    def score_cells(self, x: np.ndarray) -> np.ndarray:
+        """The graph itself: (1, C, H, W) float32 stack -> (h, w) float32 cell scores
+        (unchecked; ``score_image`` checks and places them on pixels)."""
         return self.session_.run([self._output], {self._input: x})[0][0]
 
     def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64."""
         arr = checked_patches(x, self.modalities_)
-        out = [self._cells(np.ascontiguousarray(p[None]))[0, 0] for p in arr]
+        out = [self.score_cells(np.ascontiguousarray(p[None]))[0, 0] for p in arr]
         return finite_scores(np.asarray(out, dtype=np.float64))
 
     def predict(self, x: PatchSet | np.ndarray) -> np.ndarray:
@@ -126,7 +127,7 @@ class OnnxDetector:
         ``Detector.score_image``. The graph scores every cell: ``cell_step`` is checked
         and otherwise ignored (the map is exact, not interpolated)."""
         arr = checked_stack(stack, self.modalities_, valid, cell_step)
-        return frame_scores(self._cells(np.ascontiguousarray(arr[None])), arr.shape[1:], valid)
+        return frame_scores(self.score_cells(np.ascontiguousarray(arr[None])), arr.shape[1:], valid)
 
     def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
                     K: np.ndarray | None, R_world_camera: np.ndarray | None
