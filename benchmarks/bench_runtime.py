@@ -36,11 +36,11 @@ from bench_inference import matmul_gflops, random_model, wrap
 
 from anomalynav.data.grid import GridGeometry
 from anomalynav.data.sortie import read_sortie
+from anomalynav.deploy.export import export_onnx
+from anomalynav.deploy.runtime import OnnxDetector
 from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.cells import cells_to_pixels
-from anomalynav.models.export import export_onnx
 from anomalynav.models.methods import METHODS
-from anomalynav.models.runtime import OnnxDetector
 from anomalynav.pipeline.mapping import FusionGrid, ScoreRamp
 from anomalynav.sim import SimSettings, simulate_sortie
 

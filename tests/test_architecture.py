@@ -28,6 +28,7 @@ LAYERS: tuple[str | set[str], ...] = (
     {"experiments", "navigation"},
     {"ros", "sim"},
     "pipeline",
+    "deploy",
     {"models", "viz"},
     "data",
 )

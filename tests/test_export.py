@@ -16,12 +16,12 @@ import torch
 from frames import wrap, write_sortie
 
 from anomalynav.apps.cli import main
+from anomalynav.deploy.export import export_onnx
+from anomalynav.deploy.runtime import ONNX_META_KEY, OnnxDetector, load_model
 from anomalynav.errors import InputError
 from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.detector import Detector
-from anomalynav.models.export import export_onnx
 from anomalynav.models.methods import METHODS
-from anomalynav.models.runtime import ONNX_META_KEY, OnnxDetector, load_model
 
 #: Scored on a whole 848x480 frame too: one method per distinct graph (the others share one
 #: of these; ae-gauss is ae's graph plus gauss's, ~15 s more on a frame).

@@ -57,8 +57,8 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
 
 def _load_detector(run_dir: Path, device: str | None) -> Detector:
     """The run's Detector on ``--device`` (default: the device it records), or an exported
-    .onnx file on ONNX Runtime (``models.runtime.load_model``)."""
-    from anomalynav.models.runtime import load_model
+    .onnx file on ONNX Runtime (``deploy.runtime.load_model``)."""
+    from anomalynav.deploy.runtime import load_model
 
     return load_model(run_dir, device=None if device is None else parse_device(device))
 
@@ -219,7 +219,7 @@ def export_model(
         raise InputError("the ONNX file's name must end in .onnx", to)
     if to.is_dir():
         raise InputError("is a folder; give the name of the file to write", to)
-    from anomalynav.models.export import export_onnx
+    from anomalynav.deploy.export import export_onnx
 
     det = _load_detector(run_dir, "cpu")
     export_onnx(det, to)

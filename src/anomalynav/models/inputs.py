@@ -1,6 +1,6 @@
 """What a detector accepts and returns, checked once for every backend (torch or ONNX).
 
-No torch here: the torch ``Detector`` and the torch-free ``anomalynav.models.runtime``
+No torch here: the torch ``Detector`` and the torch-free ``anomalynav.deploy.runtime``
 validate patches and frame stacks, make scores finite and place cell scores on pixels the
 same way, so both backends answer alike.
 """

@@ -165,7 +165,7 @@ def navigate(run: str | Path | None, out: str | Path,
     """
     from tqdm import tqdm
 
-    from anomalynav.models.runtime import load_model
+    from anomalynav.deploy.runtime import load_model
 
     out = Path(out)
     check_replaceable(out, "navigate.json", NAVIGATE_FORMAT, "a navigate folder")

@@ -37,10 +37,10 @@ from anomalynav.data.sortie import (
     Sortie,
     read_sortie,
 )
+from anomalynav.deploy.runtime import load_model
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
 from anomalynav.models.cells import PATCH, STRIDE
-from anomalynav.models.runtime import load_model
 
 if TYPE_CHECKING:  # the ONNX runtime path never imports torch
     from anomalynav.models.detector import Detector

@@ -17,7 +17,7 @@ is one cell, so the same graph scores patches (call it once per patch, or on a f
 Everything a user needs beside the graph travels in its metadata (key ``anomalynav``, JSON):
 the model description of model.json (method, modalities, pre-processing, threshold and the
 held-out score quantiles that set the map's probability ramp, training depths), the input
-and output names and the cell geometry; ``anomalynav.models.runtime`` reads it without
+and output names and the cell geometry; ``anomalynav.deploy.runtime`` reads it without
 torch. The export checks itself: the ONNX Runtime scores of a few patches and of a small
 frame must equal torch's, or nothing is written.
 """
@@ -37,12 +37,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from anomalynav.atomic import atomic_file
+from anomalynav.deploy.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
 from anomalynav.errors import InputError
 from anomalynav.models.anomaly import AnomalyModel
 from anomalynav.models.autoencoder import fused_up_convt, subpixel
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.detector import Detector
-from anomalynav.models.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
 
 __all__ = ["OPSET", "DenseScores", "export_onnx", "metadata"]
 

@@ -1,6 +1,6 @@
 """Score with an exported model on ONNX Runtime: no torch (``pip install anomalynav[runtime]``).
 
-``OnnxDetector`` reads a graph written by ``anomalynav export-model`` (``models.export``)
+``OnnxDetector`` reads a graph written by ``anomalynav export-model`` (``deploy.export``)
 and answers like a fitted ``Detector`` where the stages after training ask: ``score`` of
 patches, ``score_image`` of a frame stack, ``frame_input`` of a raw frame, ``threshold_``
 and the description recorded at training. Inputs are checked, scores made finite and
