@@ -3,7 +3,7 @@
 A simulated D435 frame (848x480, site world, sun) goes in as RGB + depth; out come the
 dense score map and the map update. Per method (random weights of the paper's sizes: the
 weights do not change the speed) and per backend, with 1 and 2 threads, the median over
-``--reps`` frames of each stage:
+``--reps`` frames of each stage (after two warm-ups):
 
 - modalities: RGB+G+N stack from RGB, depth, K and the camera's attitude (FALS normals;
   the same code for both backends, torch-free);
@@ -23,16 +23,14 @@ from __future__ import annotations
 
 import argparse
 import json
-import statistics
 import tempfile
-import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
-from bench_inference import matmul_gflops, random_model, wrap
+from bench_inference import matmul_gflops, random_model, timed, wrap
 
 from anomalynav.data.grid import GridGeometry
 from anomalynav.data.sortie import read_sortie
@@ -48,14 +46,8 @@ STAGES = ("modalities", "network", "upsampling", "projection + fusion")
 
 
 def median_ms(fn: Callable[[], object], reps: int) -> float:
-    """Median wall time of ``reps`` calls after one warm-up, in ms."""
-    fn()
-    times = []
-    for _ in range(reps):
-        t0 = time.perf_counter()
-        fn()
-        times.append(time.perf_counter() - t0)
-    return 1e3 * statistics.median(times)
+    """Median wall time of ``reps`` calls after two warm-ups, in ms."""
+    return 1e3 * timed(fn, reps)[0]
 
 
 def fitted(method: str) -> Any:

@@ -26,10 +26,11 @@ def wrap(model: AnomalyModel, method: str, modalities: str = MODS,
     return Detector.from_fitted(state, device="cpu")
 
 
-def random_model(head: str, channels: int = 7, seed: int = 0) -> AnomalyModel:
-    """A model of the given head with small random weights and random head state."""
+def random_model(head: str, channels: int = 7, seed: int = 0, **arch: bool) -> AnomalyModel:
+    """A model of the given head with small random weights and random head state
+    (``arch``: ``soft``, ``fuse_gauss`` of its ``Architecture``)."""
     torch.manual_seed(seed)
-    m = AnomalyModel(Architecture(channels, head, n_couplings=3))
+    m = AnomalyModel(Architecture(channels, head, n_couplings=3, **arch))
     with torch.no_grad():
         for p in m.parameters():
             p.add_(torch.randn_like(p) * 0.05)

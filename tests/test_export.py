@@ -13,13 +13,12 @@ import numpy as np
 import onnx
 import pytest
 import torch
-from frames import wrap, write_sortie
+from frames import random_model, wrap, write_sortie
 
 from anomalynav.apps.cli import main
 from anomalynav.deploy.export import export_onnx
 from anomalynav.deploy.runtime import ONNX_META_KEY, OnnxDetector, load_model
 from anomalynav.errors import InputError
-from anomalynav.models.anomaly import AnomalyModel, Architecture
 from anomalynav.models.detector import Detector
 from anomalynav.models.methods import METHODS
 
@@ -31,17 +30,9 @@ FULL_FRAME = ("gauss", "svdd-soft", "svdd-hard", "nvp-fixed", "ae")
 def fitted(method: str, seed: int = 0) -> Detector:
     """A Detector of ``method`` with small random weights and a non-trivial head state."""
     spec = METHODS[method]
-    torch.manual_seed(seed)
-    model = AnomalyModel(Architecture(7, spec.head, soft=spec.soft, n_couplings=3,
-                                      fuse_gauss=spec.fuse_gauss))
+    model = random_model(spec.head, seed=seed, soft=spec.soft, fuse_gauss=spec.fuse_gauss)
     with torch.no_grad():
-        for p in model.parameters():
-            p.add_(torch.randn_like(p) * 0.05)
-        if model.flow is not None:
-            model.flow.mean.normal_()
-            model.flow.std.uniform_(0.5, 2.0)
         if model.svdd is not None:
-            model.svdd.center.normal_()
             model.svdd.radius.fill_(0.4)
         if model.gauss is not None:
             a = torch.randn(14, 14) * 0.3
