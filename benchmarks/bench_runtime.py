@@ -51,12 +51,12 @@ def median_ms(fn: Callable[[], object], reps: int) -> float:
 
 
 def fitted(method: str) -> Any:
-    """A Detector of ``method`` (paper sizes, random weights; ae-gauss's units set)."""
+    """A Detector of ``method`` (paper sizes, random weights; ae-gauss: untrained fusion
+    units, which do not change the speed)."""
     spec = METHODS[method]
-    model = random_model(spec.head)
     if spec.fuse_gauss:
-        model = AnomalyModel(Architecture(7, "ae", fuse_gauss=True)).eval()
-    return wrap(model, method)
+        return wrap(AnomalyModel(Architecture(7, "ae", fuse_gauss=True)).eval(), method)
+    return wrap(random_model(spec.head), method)
 
 
 def stage_times(det: Any, network: Callable[[np.ndarray], np.ndarray], frame: Any, K: np.ndarray,

@@ -33,7 +33,7 @@ LAYERS: tuple[str | set[str], ...] = (
     "data",
 )
 #: Foundations at the top level of the package: imported by every layer, importing none.
-FOUNDATIONS = ("errors", "atomic", "camera", "jsonfile", "pngfile", "metrics")
+FOUNDATIONS = ("errors", "atomic", "camera", "cores", "jsonfile", "pngfile", "metrics")
 
 MAX_LINES = 80
 MAX_PARAMS = 8

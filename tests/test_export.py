@@ -14,8 +14,10 @@ import onnx
 import pytest
 import torch
 from frames import random_model, wrap, write_sortie
+from synthetic import make_patches
 
 from anomalynav.apps.cli import main
+from anomalynav.data.anna import write_anna
 from anomalynav.deploy.export import export_onnx
 from anomalynav.deploy.runtime import ONNX_META_KEY, OnnxDetector, load_model
 from anomalynav.errors import InputError
@@ -59,16 +61,15 @@ def test_exported_graph_scores_patches_and_frames_as_torch(method: str, tmp_path
     rng = np.random.default_rng(3)
     patches = rng.uniform(-1, 1, (6, 7, 32, 32)).astype(np.float32)
     expected = det.score(patches)
-    np.testing.assert_allclose(rt.score(patches), expected, rtol=1e-4,
-                               atol=1e-4 * np.abs(expected).max())
+    np.testing.assert_allclose(rt.score(patches), expected, rtol=0,
+                               atol=1e-4 * np.ptp(expected))
     size = (480, 848) if method in FULL_FRAME else (75, 93)
     stack = rng.uniform(-1, 1, (7, *size)).astype(np.float32)
     valid = np.ones(size, bool)
     valid[:40, :60] = False
     ref, got = det.score_image(stack, valid), rt.score_image(stack, valid)
     finite = np.isfinite(ref)
-    scale = np.abs(ref[finite]).max()
-    assert np.abs(got[finite] - ref[finite]).max() <= 1e-4 * scale
+    assert np.abs(got[finite] - ref[finite]).max() <= 1e-4 * np.ptp(ref[finite])
     assert _decisions_agree(got, ref, float(np.median(ref[finite]))) >= 0.9999
 
 
@@ -102,6 +103,18 @@ def test_bad_onnx_files_are_one_line_errors(tmp_path: Path) -> None:
         OnnxDetector.load(plain)
     with pytest.raises(InputError, match="missing"):
         OnnxDetector.load(tmp_path / "absent.onnx")
+    meta = json.loads(next(p.value for p in onnx.load(str(path)).metadata_props))
+    for value, needle in ((json.dumps([1, 2]), "not an object"),
+                          (json.dumps({**meta, "model": {**meta["model"], "modalities": "RGB",
+                                                         "preprocessing": {
+                                                             **meta["model"]["preprocessing"],
+                                                             "modalities": "RGB"}}}),
+                           "graph input has shape")):
+        proto = onnx.load(str(path))
+        proto.metadata_props[0].value = value
+        onnx.save(proto, str(plain))
+        with pytest.raises(InputError, match=needle):
+            OnnxDetector.load(plain)
 
 
 def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
@@ -119,12 +132,13 @@ def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
         assert len(err.splitlines()) == 1 and needle in err, err
 
 
-#: Makes torch look not installed: what a runtime install (no train extra) is.
+#: Makes the train extra (torch, safetensors, tensorboard, onnx) look not installed: what a
+#: runtime install is.
 BLOCK_TORCH = """
 import importlib.abc, sys
 class _NoTorch(importlib.abc.MetaPathFinder):
     def find_spec(self, name, path, target=None):
-        if name == "torch" or name.startswith("torch."):
+        if name.partition(".")[0] in ("torch", "safetensors", "tensorboard", "onnx"):
             raise ModuleNotFoundError(f"No module named {name!r} (blocked)", name=name)
 sys.meta_path.insert(0, _NoTorch())
 """
@@ -135,8 +149,13 @@ def test_runtime_path_never_imports_torch(tmp_path: Path) -> None:
     model = export_onnx(det, tmp_path / "m.onnx")
     det.save(tmp_path / "run")
     sortie = write_sortie(tmp_path / "sortie", n_frames=2)
+    write_anna(tmp_path / "anna" / "pos", make_patches(12, "flat", seed=1))
+    write_anna(tmp_path / "anna" / "neg", make_patches(12, "step", seed=2))
     script = BLOCK_TORCH + textwrap.dedent(f"""
         from anomalynav.apps.cli import main
+        rc = main(["evaluate", {str(model)!r}, {str(tmp_path / "anna")!r}, "--pos", "pos",
+                   "--neg", "neg", "--no-progress"])
+        assert rc == 0, rc
         rc = main(["infer", {str(model)!r}, {str(sortie)!r}, "--out", {str(tmp_path / "inf")!r},
                    "--no-progress"])
         assert rc == 0, rc
@@ -144,7 +163,8 @@ def test_runtime_path_never_imports_torch(tmp_path: Path) -> None:
                    "--no-progress"])
         assert rc == 0, rc
         assert "torch" not in sys.modules
-        rc = main(["export-model", {str(tmp_path / "run")!r}, "--to", "x.onnx"])
+        rc = main(["export-model", {str(tmp_path / "run")!r}, "--to",
+                   {str(tmp_path / "x.onnx")!r}])
         assert rc == 2, rc
     """)
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True,

@@ -29,7 +29,7 @@ from anomalynav.models.methods import (
 )
 
 if TYPE_CHECKING:
-    from anomalynav.models.detector import Detector
+    from anomalynav.models.inputs import ScoringModel
     from anomalynav.pipeline.planning import CostModel
 
 app = typer.Typer(
@@ -55,7 +55,7 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
     return value
 
 
-def _load_detector(run_dir: Path, device: str | None) -> Detector:
+def _load_detector(run_dir: Path, device: str | None) -> ScoringModel:
     """The run's Detector on ``--device`` (default: the device it records), or an exported
     .onnx file on ONNX Runtime (``deploy.runtime.load_model``)."""
     from anomalynav.deploy.runtime import load_model
@@ -65,7 +65,9 @@ def _load_detector(run_dir: Path, device: str | None) -> Detector:
 
 def _model_path(path: Path) -> Path:
     """A run folder written by 'train' or an .onnx file written by 'export-model'."""
-    if path.suffix == ".onnx":
+    from anomalynav.deploy.runtime import ONNX_SUFFIX
+
+    if path.suffix == ONNX_SUFFIX:
         if not path.is_file():
             raise InputError("ONNX model file does not exist" if not path.exists()
                              else "ONNX model is not a file", path)
@@ -214,8 +216,10 @@ def export_model(
 ) -> None:
     """Export a trained run as one ONNX graph (frames and patches -> cell scores), its
     threshold and pre-processing in the metadata: score with ONNX Runtime, without torch."""
+    from anomalynav.deploy.runtime import ONNX_SUFFIX
+
     _existing_dir(run_dir, "run")
-    if to.suffix != ".onnx":
+    if to.suffix != ONNX_SUFFIX:
         raise InputError("the ONNX file's name must end in .onnx", to)
     if to.is_dir():
         raise InputError("is a folder; give the name of the file to write", to)

@@ -35,6 +35,7 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir
+from anomalynav.cores import usable_cores
 from anomalynav.data.modalities import DEFAULT_WINDOW, MAX_RANGE_M, ModalitySet, invalid_raw
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
@@ -199,8 +200,8 @@ def _run_chunks(n: int, work: Callable[[int, int], int], progress: bool, desc: s
     errors: list[tuple[int, BaseException]] = []
     # One thread per core: a 32x32 PNG decodes in ~0.1 ms and the Python around it holds
     # the GIL, so the pool's default (cores + 4) was 1.6x slower on 2 cores.
-    workers = workers or (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                          else os.cpu_count() or 1)
+    if workers is None:
+        workers = usable_cores()
     with tqdm(total=n, unit="patch", desc=desc, disable=None if progress else True) as bar, \
             ThreadPoolExecutor(max_workers=workers) as pool:
         futures: dict[Future[int], int] = {

@@ -40,7 +40,7 @@ from anomalynav.atomic import atomic_file
 from anomalynav.deploy.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
 from anomalynav.errors import InputError
 from anomalynav.models.anomaly import AnomalyModel
-from anomalynav.models.autoencoder import fused_up_convt, subpixel
+from anomalynav.models.autoencoder import subpixel
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.detector import Detector
 
@@ -48,8 +48,8 @@ __all__ = ["OPSET", "DenseScores", "export_onnx", "metadata"]
 
 OPSET = 18
 INPUT, OUTPUT = "x", "cells"
-#: Keys of model.json not carried into the graph (training curves; the tensors' hash).
-_NOT_CARRIED = ("history", "tensors_sha256")
+#: Keys of model.json's description not carried into the graph (the training curves).
+_NOT_CARRIED = ("history",)
 #: Largest relative score difference, ONNX Runtime vs torch, the export accepts.
 PARITY_RTOL = 1e-4
 
@@ -87,13 +87,11 @@ class DenseScores(nn.Module):
         super().__init__()
         self.model = model
         if model.decoder is not None:
-            net = model.decoder.net
-            self.slope = float(net[1].negative_slope)
-            self.register_buffer("w1", net[0].weight.detach()[:, :, 0, 0].clone())
-            self.register_buffer("w2", net[2].weight.detach().reshape(
-                net[2].weight.shape[0], -1).clone())
-            self.register_buffer("s3", subpixel(fused_up_convt(net[5].weight.detach())))
-            self.register_buffer("s4", subpixel(fused_up_convt(net[8].weight.detach())))
+            w1, w2, w3, s4, self.slope = model.decoder.cell_plan()
+            self.register_buffer("w1", w1.clone())
+            self.register_buffer("w2", w2.clone())
+            self.register_buffer("s3", subpixel(w3.contiguous()))
+            self.register_buffer("s4", s4.contiguous())
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Cell scores of a frame (or of one 32x32 patch: (1, 1, 1))."""
@@ -142,24 +140,27 @@ def _parity_inputs(channels: int, seed: int = 0) -> list[np.ndarray]:
     return [rng.uniform(-1, 1, (1, channels, h, w)).astype(np.float32) for h, w in shapes]
 
 
-def _check_parity(graph: DenseScores, path: Path, channels: int) -> float:
-    """Largest relative difference of ONNX Runtime's cell scores from torch's; InputError
-    above ``PARITY_RTOL`` (relative to the scores' spread)."""
+def _check_parity(graph: DenseScores, written: Path, to: Path, channels: int) -> float:
+    """Largest difference of ONNX Runtime's cell scores (graph file ``written``) from
+    torch's, relative to the spread of torch's scores; InputError naming ``to`` above
+    ``PARITY_RTOL``."""
     import onnxruntime as ort
 
-    session = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-    worst = 0.0
+    session = ort.InferenceSession(str(written), providers=["CPUExecutionProvider"])
+    pairs = []
     for x in _parity_inputs(channels):
         expected = graph.model.score_cells(torch.from_numpy(x)).numpy()
         got = session.run([OUTPUT], {INPUT: x})[0]
         if got.shape != expected.shape:
             raise InputError(f"exported graph gives cells of shape {got.shape}, torch "
-                             f"{expected.shape}", path)
-        scale = max(float(np.abs(expected).max()), 1e-6)
-        worst = max(worst, float(np.abs(got - expected).max()) / scale)
+                             f"{expected.shape}", to)
+        pairs.append((got.ravel(), expected.ravel()))
+    got, expected = (np.concatenate(v) for v in zip(*pairs, strict=True))
+    spread = max(float(np.ptp(expected)), 1e-6 * max(float(np.abs(expected).max()), 1.0))
+    worst = float(np.abs(got - expected).max()) / spread
     if worst > PARITY_RTOL:
-        raise InputError(f"exported graph differs from torch by {worst:.2g} (relative), "
-                         f"more than {PARITY_RTOL:g}", path)
+        raise InputError(f"exported graph differs from torch by {worst:.2g} of the scores' "
+                         f"spread, more than {PARITY_RTOL:g}", to)
     return worst
 
 
@@ -184,5 +185,5 @@ def export_onnx(det: Detector, to: str | Path) -> Path:
         proto.producer_name = "anomalynav"
         with atomic_file(to) as out:
             onnx.save(proto, str(out))
-            _check_parity(graph, out, channels)
+            _check_parity(graph, out, to, channels)
     return to

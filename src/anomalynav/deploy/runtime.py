@@ -11,17 +11,23 @@ cells placed on pixels by the same functions as the torch backend (``models.inpu
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from anomalynav.cores import usable_cores
 from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
 from anomalynav.models.description import checked_threshold
-from anomalynav.models.inputs import checked_patches, checked_stack, finite_scores, frame_scores
+from anomalynav.models.inputs import (
+    ScoringModel,
+    checked_patches,
+    checked_stack,
+    finite_scores,
+    frame_scores,
+)
 from anomalynav.models.methods import Method, method_spec
 
 __all__ = ["ONNX_FORMAT", "ONNX_FORMAT_VERSION", "ONNX_META_KEY", "ONNX_SUFFIX",
@@ -43,7 +49,10 @@ def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
         meta = json.loads(raw)
     except json.JSONDecodeError as exc:
         raise InputError(f"anomalynav metadata is not valid JSON ({exc.msg})", path) from None
-    if not isinstance(meta, dict) or meta.get("format") != ONNX_FORMAT:
+    if not isinstance(meta, dict):
+        raise InputError(f"anomalynav metadata is a JSON {type(meta).__name__}, not an "
+                         f"object", path)
+    if meta.get("format") != ONNX_FORMAT:
         raise InputError(f"anomalynav metadata has format {meta.get('format')!r}, "
                          f"expected {ONNX_FORMAT!r}", path)
     if meta.get("format_version") != ONNX_FORMAT_VERSION:
@@ -72,6 +81,17 @@ class OnnxDetector:
         self.train_summary_: dict[str, Any] = dict(model.get("training_data") or {})
         self.description_: dict[str, Any] = model
         self._input, self._output = meta["input"]["name"], meta["output"]["name"]
+        inputs, outputs = session.get_inputs(), session.get_outputs()
+        if [i.name for i in inputs] != [self._input] or self._output not in [
+                o.name for o in outputs]:
+            raise InputError(f"graph inputs {[i.name for i in inputs]} / outputs "
+                             f"{[o.name for o in outputs]} are not the metadata's "
+                             f"{self._input!r} / {self._output!r}")
+        channels = inputs[0].shape[1]
+        if len(inputs[0].shape) != 4 or channels != self.modalities_.n_channels:
+            raise InputError(f"graph input has shape {inputs[0].shape}, modalities "
+                             f"{self.modalities_} need (1, {self.modalities_.n_channels}, "
+                             f"H, W)")
 
     @classmethod
     def load(cls, path: str | Path, threads: int | None = None) -> OnnxDetector:
@@ -83,8 +103,7 @@ class OnnxDetector:
         if not path.is_file():
             raise InputError("missing ONNX model file", path)
         if threads is None:
-            threads = (len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity")
-                       else os.cpu_count() or 1)
+            threads = usable_cores()
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.log_severity_level = 3
@@ -125,7 +144,8 @@ class OnnxDetector:
                     cell_step: int = 1) -> np.ndarray:
         """(H, W) float32 per-pixel anomaly map of a (C, H, W) stack, NaN = unknown, as
         ``Detector.score_image``. The graph scores every cell: ``cell_step`` is checked
-        and otherwise ignored (the map is exact, not interpolated)."""
+        and otherwise ignored (the map is exact, not interpolated; ``navigate``'s step-2
+        scoring therefore costs the full frame with an ONNX model)."""
         arr = checked_stack(stack, self.modalities_, valid, cell_step)
         return frame_scores(self.score_cells(np.ascontiguousarray(arr[None])), arr.shape[1:], valid)
 
@@ -137,7 +157,7 @@ class OnnxDetector:
         return self.preprocessing_.frame_input(rgb, depth, K, R_world_camera)
 
 
-def load_model(path: str | Path, device: str | None = None) -> Any:
+def load_model(path: str | Path, device: str | None = None) -> ScoringModel:
     """A fitted model: an exported ``.onnx`` file on ONNX Runtime (CPU, no torch), or a run
     folder as a torch ``Detector`` on ``device`` (default: the one it records).
 

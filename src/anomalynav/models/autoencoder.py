@@ -84,7 +84,7 @@ class Decoder(nn.Module):
         v = F.leaky_relu(F.conv_transpose2d(v, fused_up_convt(net[5].weight), stride=2), slope)
         return torch.tanh(F.conv_transpose2d(v, fused_up_convt(net[8].weight), stride=2))
 
-    def _cell_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
+    def cell_plan(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor,
                                   float]:
         """Weights for per-cell decoding: two GEMMs, a fused stride-2 ConvT and a sub-pixel
         convolution (the last up-sampling + ConvT, with 4x the output channels)."""
@@ -109,7 +109,7 @@ class Decoder(nn.Module):
                 ``step``-th cell of it along each axis (``y[:, :, ::step, ::step]``).
             step: the cell step of ``y``: its cells lie ``4 step`` px apart in ``x``.
         """
-        w1, w2, w3, w4, slope = self._cell_plan()
+        w1, w2, w3, w4, slope = self.cell_plan()
         b, _, hh, ww = y.shape
         vec = feature_rows(y)
         # The last layer's output stays in pixel_unshuffle order (4C, 16, 16); the targets

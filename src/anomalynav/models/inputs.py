@@ -7,15 +7,44 @@ same way, so both backends answer alike.
 
 from __future__ import annotations
 
+from typing import Any, Protocol
+
 import numpy as np
 
-from anomalynav.data.modalities import ModalitySet
+from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.errors import InputError
 from anomalynav.models.cells import cells_to_pixels
+from anomalynav.models.methods import Method
 
-__all__ = ["MAX_CELL_STEP", "checked_patches", "checked_stack", "finite_scores",
-           "frame_scores"]
+__all__ = ["MAX_CELL_STEP", "ScoringModel", "checked_patches", "checked_stack",
+           "finite_scores", "frame_scores"]
+
+
+class ScoringModel(Protocol):
+    """What the stages after training use of a fitted model: a torch ``Detector`` or an
+    ``OnnxDetector`` (``anomalynav.deploy.runtime``) answer it alike."""
+
+    method_: Method
+    modalities_: ModalitySet
+    preprocessing_: Preprocessing
+    threshold_: float
+    threshold_info_: dict[str, Any]
+
+    def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
+        """(N,) float64 anomaly scores of patches (higher = more anomalous)."""
+        ...
+
+    def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None, *,
+                    cell_step: int = 1) -> np.ndarray:
+        """(H, W) float32 per-pixel anomaly scores of a frame stack, NaN = unknown."""
+        ...
+
+    def frame_input(self, rgb: np.ndarray | None, depth: np.ndarray | None,
+                    K: np.ndarray | None, R_world_camera: np.ndarray | None
+                    ) -> tuple[np.ndarray, np.ndarray]:
+        """(C, H, W) float32 stack and (H, W) validity of a raw frame."""
+        ...
 
 #: Largest ``cell_step`` of dense scoring.
 MAX_CELL_STEP = 8

@@ -32,6 +32,7 @@ from anomalynav.data.sortie import (
     WorldTruth,
 )
 from anomalynav.errors import InputError
+from anomalynav.models.inputs import MAX_CELL_STEP
 from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
 from anomalynav.pipeline.experience import Experience, walked_cells
 from anomalynav.pipeline.mapping import FusionGrid, FusionParams, ScoreRamp
@@ -116,8 +117,8 @@ class NavigateSettings:
         if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s)
                                                   and self.time_limit_s > 0):
             raise InputError(f"time limit must be > 0 s, got {self.time_limit_s!r}")
-        if not isinstance(self.cell_step, int) or not 1 <= self.cell_step <= 8:
-            raise InputError(f"cell_step must be an integer from 1 to 8, got "
+        if not isinstance(self.cell_step, int) or not 1 <= self.cell_step <= MAX_CELL_STEP:
+            raise InputError(f"cell_step must be an integer from 1 to {MAX_CELL_STEP}, got "
                              f"{self.cell_step!r}")
         if not (isinstance(self.despeckle_cells, int) and self.despeckle_cells in (1, 3, 5)):
             raise InputError(f"despeckle_cells must be 1 (off), 3 or 5, got "

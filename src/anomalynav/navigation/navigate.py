@@ -154,8 +154,9 @@ def navigate(run: str | Path | None, out: str | Path,
     """Walk from start to goal in a simulated site world and write the navigate folder.
 
     Args:
-        run: a trained model's folder; None fuses the frames' ground-truth labels instead
-            (the upper bound of what a perfect detector gives).
+        run: a trained model's folder or an exported .onnx file (``load_model``; ONNX
+            models score every cell, whatever ``cell_step``); None fuses the frames'
+            ground-truth labels instead (the upper bound of what a perfect detector gives).
         out: the folder to write (replaced if it is an earlier navigate folder).
         settings: world, condition, start and goal, timing, footprint, costs.
         device: torch device for the model (``--device``); default CPU.

@@ -16,7 +16,7 @@ import time
 from collections.abc import Iterator, Sequence
 from concurrent.futures import Future, ThreadPoolExecutor
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
@@ -41,9 +41,7 @@ from anomalynav.deploy.runtime import load_model
 from anomalynav.errors import InputError
 from anomalynav.metrics import evaluate_scores
 from anomalynav.models.cells import PATCH, STRIDE
-
-if TYPE_CHECKING:  # the ONNX runtime path never imports torch
-    from anomalynav.models.detector import Detector
+from anomalynav.models.inputs import ScoringModel
 
 __all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
            "model_record", "overlay", "score_maps"]
@@ -62,13 +60,13 @@ def _frame_mask(frame: Frame, stack_valid: np.ndarray, valid_from: str) -> np.nd
     raise InputError(f"valid_from must be 'depth' or 'modalities', got {valid_from!r}")
 
 
-def infer_frames(det: Detector, sortie: Sortie, *, every: int = 1,
+def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1,
                  frames: Sequence[int] | None = None, valid_from: str = "depth",
                  progress: bool = False) -> Iterator[tuple[int, Frame, np.ndarray]]:
     """Dense score maps of a sortie's frames, in memory: yields (position, frame, scores).
 
     Args:
-        det: a fitted Detector (its pre-processing, from model.json, makes the stack).
+        det: a fitted model, torch or ONNX (its recorded pre-processing makes the stack).
         sortie: an open sortie (``read_sortie``).
         every: take every n-th frame (positions 0, n, 2n, ...), unless ``frames`` is given.
         frames: explicit frame positions (0-based) instead.
@@ -215,7 +213,7 @@ class PixelEvaluation:
                 "coverage": coverage, "n_frames": self.n_frames, "stride": self.stride}
 
 
-def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie, *,
+def evaluate_pixels(det: ScoringModel | str | os.PathLike[str], sortie_path: str | Path | Sortie, *,
                     every: int = 1, stride: int = 2, valid_from: str = "depth",
                     progress: bool = False) -> dict[str, Any]:
     """Pixel-level AUROC and TPR@5%FPR of a detector on a sortie with ground-truth labels.
@@ -239,12 +237,12 @@ def evaluate_pixels(det: Detector | str | Path, sortie_path: str | Path | Sortie
 # The infer stage
 # --------------------------------------------------------------------------------------------
 
-def _detector(det: Detector | str | Path) -> Detector:
+def _detector(det: ScoringModel | str | os.PathLike[str]) -> ScoringModel:
     """A fitted model as given, or loaded from a run folder or an exported .onnx file."""
-    return load_model(det) if isinstance(det, (str, Path)) else det
+    return load_model(det) if isinstance(det, (str, os.PathLike)) else det
 
 
-def model_record(det: Detector, run: str | Path | None = None) -> ModelRecord:
+def model_record(det: ScoringModel, run: str | Path | None = None) -> ModelRecord:
     """What the stages after infer need of a fitted detector (``ModelRecord``): its
     threshold, held-out score quantiles (the map's ramp) and training depths (its range)."""
     q = det.threshold_info_.get("score_quantiles") or {}
@@ -255,13 +253,13 @@ def model_record(det: Detector, run: str | Path | None = None) -> ModelRecord:
                        centre_depth_q99=float(depth_q["q99"]) if "q99" in depth_q else None)
 
 
-def score_maps(model: Detector | str | Path, sortie_path: str | Path | Sortie, *,
+def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | Path | Sortie, *,
                every: int = 1, progress: bool = False) -> ScoreMaps:
     """Score maps of a sortie computed on demand (``infer_frames``), for ``build_map``.
 
-    ``model``: a fitted Detector or its folder; ``sortie_path``: a sortie folder or an open
-    Sortie. The maps are produced lazily, one frame at a time, when the result's ``maps``
-    is iterated (once).
+    ``model``: a fitted model, its run folder or an exported .onnx file; ``sortie_path``:
+    a sortie folder or an open Sortie. The maps are produced lazily, one frame at a time,
+    when the result's ``maps`` is iterated (once).
     """
     det = _detector(model)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
@@ -273,7 +271,7 @@ def score_maps(model: Detector | str | Path, sortie_path: str | Path | Sortie, *
     return ScoreMaps(sortie=sortie, model=model_record(det, run), maps=maps)
 
 
-def _threshold(det: Detector, threshold: float | None) -> tuple[float, dict[str, Any]]:
+def _threshold(det: ScoringModel, threshold: float | None) -> tuple[float, dict[str, Any]]:
     """The overlay threshold and where it came from: the model's, or the user's."""
     if threshold is None:
         return float(det.threshold_), {"source": "model", **det.threshold_info_}
@@ -301,7 +299,7 @@ def _geometry(valid_from: str) -> dict[str, Any]:
             + (" or an invalid modality" if valid_from == "modalities" else "")}
 
 
-def infer_sortie(run_dir: str | Path | Detector, sortie_path: str | Path, out: str | Path, *,
+def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, out: str | Path, *,
                  threshold: float | None = None, every: int = 1, valid_from: str = "depth",
                  overlays: bool = True, progress: bool = True) -> dict[str, Any]:
     """Score every frame of a sortie densely and write an infer folder (``infer``).
@@ -312,7 +310,8 @@ def infer_sortie(run_dir: str | Path | Detector, sortie_path: str | Path, out: s
     frame has labels (``pixel_metrics``; None otherwise): nothing is scored twice.
 
     Args:
-        run_dir: a model folder (``Detector.save``) or a fitted Detector.
+        run_dir: a model folder (``Detector.save``), an exported .onnx file or a fitted
+            model (``ScoringModel``).
         sortie_path: the sortie folder.
         out: output folder.
         threshold: anomaly threshold for the overlays; default the model's ``threshold_``
