@@ -182,3 +182,14 @@ def test_runtime_path_never_imports_torch(tmp_path: Path) -> None:
     assert (finite == np.isfinite(got)).all()
     np.testing.assert_allclose(got[finite], ref[finite], rtol=1e-4,
                                atol=1e-4 * np.abs(ref[finite]).max())
+
+
+def test_demo_export_check_gives_torchs_pixel_auroc(tmp_path: Path) -> None:
+    from anomalynav.apps.demo import export_check
+
+    run = fitted("nvp-fixed").save(tmp_path / "run")
+    sortie = write_sortie(tmp_path / "sortie", n_frames=2)
+    result = export_check(run, sortie, tmp_path / "onnx" / "m.onnx", every=1)
+    assert (tmp_path / "onnx" / "m.onnx").is_file()
+    assert 0.0 < result["pixel_auroc"]["torch"] < 1.0
+    assert result["difference"] <= 1e-4

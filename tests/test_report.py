@@ -12,7 +12,12 @@ from browser import render
 from synthetic import make_patches
 
 from anomalynav.apps.demo_config import DemoConfig
-from anomalynav.apps.demo_report import map_section, navigate_section, write_demo_report
+from anomalynav.apps.demo_report import (
+    export_section,
+    map_section,
+    navigate_section,
+    write_demo_report,
+)
 from anomalynav.viz.figures import auroc_css
 
 
@@ -42,7 +47,12 @@ def _fake_inputs(tmp: Path) -> dict:
             "timings": {"simulate": 1.0, "train": 2.0}, "config": DemoConfig(),
             "extra_sections": [map_section(route_map, models[0]),
                                navigate_section(_navigation(tmp), sheet.read_bytes(),
-                                                models[0])]}
+                                                models[0]),
+                               export_section({"model": str(tmp / "onnx" / "m.onnx"),
+                                               "every": 5, "difference": 6.8e-9,
+                                               "pixel_auroc": {"torch": 0.8945571557,
+                                                               "onnxruntime": 0.8945571625}},
+                                              "nvp-fixed RGB+G+N")]}
 
 
 def _navigation(tmp: Path) -> dict:
@@ -66,6 +76,7 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
 
     dom, shot = render(path, tmp_path)
     assert '<table id="results">' in dom
+    assert "pixel AUROC 0.894557 and 0.894557, a difference of 6.8e-09" in dom
     assert "0.900 / 0.500" in dom and "0.700 / 0.300" in dom
     assert dom.count("<img") == len(images)
     assert '<table id="planning">' in dom

@@ -22,7 +22,12 @@ import numpy as np
 
 from anomalynav import __version__
 from anomalynav.apps.demo_config import CONDITIONS, DemoConfig
-from anomalynav.apps.demo_report import map_section, navigate_section, write_demo_report
+from anomalynav.apps.demo_report import (
+    export_section,
+    map_section,
+    navigate_section,
+    write_demo_report,
+)
 from anomalynav.atomic import atomic_file
 from anomalynav.data.anna import load_anna
 from anomalynav.data.patchset import PatchSet
@@ -178,13 +183,13 @@ def _evaluate(d: DemoRun, det: Detector, method: str, modalities: str) -> None:
                   f"TPR@5%FPR {d.results[-1]['tpr_at_5fpr']:.3f}", flush=True)
 
 
-def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], first: str
-            ) -> Path:
+def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], first: str,
+            exported: dict[str, Any] | None) -> Path:
     """Write ``results.json`` and ``report.html``; returns the report's path."""
     payload = {"version": __version__, "config": asdict(d.config), "results": d.results,
                "stage_seconds": d.timer.seconds, "extraction": d.summaries,
                "route_map": {k: v for k, v in route_map.items() if k != "figure"},
-               "navigate": navigation}
+               "navigate": navigation, "export": exported}
     with atomic_file(d.out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
     return write_demo_report(d.out / "report.html", results=d.results, scores=d.scores,
@@ -193,7 +198,9 @@ def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], f
                                  map_section(route_map, first),
                                  navigate_section(navigation, (Path(navigation["folder"])
                                                                / "navigate.png").read_bytes(),
-                                                  first)])
+                                                  first),
+                                 *([] if exported is None
+                                   else [export_section(exported, EXPORTED)])])
 
 
 #: The demo ``make demo`` runs.
@@ -206,7 +213,8 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
 
     Steps: simulate, extract, train and evaluate each model of ``config.models``, map and
     plan with the first model on the sunny site sortie, navigate the sunny site with it
-    from the route's start to its end (closed loop), report.
+    from the route's start to its end (closed loop), export nvp-fixed to ONNX and check its
+    pixel AUROC against torch's, report.
     """
     out = Path(out)
     _check_out(out)
@@ -224,7 +232,12 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     with d.timer.stage(f"navigate ({first}, site sun)"):
         navigation = navigate_site(d.runs[first], out / "navigate_site_sun",
                                    progress=progress)
-    report = _report(d, route_map, navigation, first)
+    exported = None
+    if EXPORTED in d.runs:
+        with d.timer.stage(f"export {EXPORTED} to ONNX"):
+            exported = export_check(d.runs[EXPORTED], d.sorties / "site_sun",
+                                    out / "onnx" / "nvp-fixed_RGB+G+N.onnx")
+    report = _report(d, route_map, navigation, first, exported)
     total = sum(d.timer.seconds.values())
     print(f"demo finished in {total / 60:.1f} min; report: {report.resolve()}")
     return report
@@ -242,6 +255,27 @@ def navigate_site(run: Path, out: Path, progress: bool = True) -> dict[str, Any]
     print(f"  navigate: {result['outcome']}, {result['path_length_m']:.1f} m walked, "
           f"{result['hazard_footholds']} footholds on hazards", flush=True)
     return {**result, "folder": str(out)}
+
+
+#: The demo model exported to ONNX and checked against torch (issue 15).
+EXPORTED = "nvp-fixed RGB+G+N"
+
+
+def export_check(run: Path, sortie_dir: Path, to: Path, every: int = 5) -> dict[str, Any]:
+    """Export ``run`` to ``to`` (``anomalynav export-model``) and score every ``every``-th
+    frame of ``sortie_dir`` with torch and with ONNX Runtime: pixel AUROC of both."""
+    from anomalynav.deploy.export import export_onnx
+    from anomalynav.pipeline.infer import evaluate_pixels
+
+    det = Detector.load(run, device="cpu")
+    to.parent.mkdir(parents=True, exist_ok=True)
+    export_onnx(det, to)
+    aurocs = {backend: evaluate_pixels(model, sortie_dir, every=every)["overall"]["auroc"]
+              for backend, model in (("torch", det), ("onnxruntime", to))}
+    print(f"  export: pixel AUROC torch {aurocs['torch']:.6f}, ONNX Runtime "
+          f"{aurocs['onnxruntime']:.6f} ({to})", flush=True)
+    return {"model": str(to), "every": every, "pixel_auroc": aurocs,
+            "difference": abs(aurocs["torch"] - aurocs["onnxruntime"])}
 
 
 ROUTE_SEGMENTS = ((0.1, 0.3), (0.3, 0.5), (0.5, 0.7), (0.7, 0.9))

@@ -164,3 +164,16 @@ def navigate_section(result: Mapping[str, Any], figure: bytes, model: str) -> Se
         figures=[Figure(figure, "left: ground-truth hazards; right: the robot's final map; "
                                 "solid: the path it walked; dashed: the shortest safe path "
                                 "on the ground truth")])
+
+
+def export_section(result: Mapping[str, Any], model: str) -> Section:
+    """The deployment section: the ONNX export of ``model`` scored against torch."""
+    a = result["pixel_auroc"]
+    return Section(
+        "On the robot: the exported model",
+        text=[f"anomalynav export-model wrote {model} as one ONNX graph "
+              f"({Path(result['model']).name}, threshold and pre-processing in its metadata). "
+              f"Every {result['every']}th frame of the sunny site sortie scored with torch and "
+              f"with ONNX Runtime (no torch): pixel AUROC {a['torch']:.6f} and "
+              f"{a['onnxruntime']:.6f}, a difference of {result['difference']:.1e}."])
+
