@@ -105,6 +105,8 @@ def test_bad_onnx_files_are_one_line_errors(tmp_path: Path) -> None:
         OnnxDetector.load(tmp_path / "absent.onnx")
     meta = json.loads(next(p.value for p in onnx.load(str(path)).metadata_props))
     for value, needle in ((json.dumps([1, 2]), "not an object"),
+                          (json.dumps({**meta, "cells": {**meta["cells"], "stride": 8}}),
+                           "cell geometry"),
                           (json.dumps({**meta, "model": {**meta["model"], "modalities": "RGB",
                                                          "preprocessing": {
                                                              **meta["model"]["preprocessing"],

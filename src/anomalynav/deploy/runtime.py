@@ -20,6 +20,7 @@ from anomalynav.cores import usable_cores
 from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
+from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.description import checked_threshold
 from anomalynav.models.inputs import (
     ScoringModel,
@@ -81,6 +82,10 @@ class OnnxDetector:
         self.train_summary_: dict[str, Any] = dict(model.get("training_data") or {})
         self.description_: dict[str, Any] = model
         self._input, self._output = meta["input"]["name"], meta["output"]["name"]
+        geometry = {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET}
+        if meta.get("cells") != geometry:
+            raise InputError(f"cell geometry {meta.get('cells')!r} is not this anomalynav's "
+                             f"{geometry}")
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if [i.name for i in inputs] != [self._input] or self._output not in [
                 o.name for o in outputs]:
