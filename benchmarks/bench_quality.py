@@ -12,7 +12,8 @@ Each (method, preset, seed) run trains with the CLI's settings (``anomalynav.exp
 written after every run; a second call skips runs already there) and printed as a markdown
 table: AUROC mean ± standard deviation over seeds per condition, the mean over conditions,
 sun TPR@5%FPR, training wall time, and the worst seed's mean and worst condition (the
-acceptance is per seed).
+acceptance is per seed); then a second table of the rates at each model's own threshold
+(traversable rejected / untraversable accepted), which AUROC does not show.
 
     .venv/bin/python benchmarks/bench_quality.py [--data build/validation] [--methods all]
         [--presets robust] [--seeds 0,1,2] [--jobs 2] [--threads 1] [--out build/quality.json]
@@ -31,6 +32,7 @@ from anomalynav.atomic import atomic_file
 from anomalynav.experiments.backends import make_backend
 from anomalynav.experiments.grid import RunKey, parse_methods
 from anomalynav.experiments.runner import DataSpec, RunTask, TestSpec, TrainConfig
+from anomalynav.metrics import threshold_rates
 from anomalynav.models.methods import DEFAULT_PRESET
 
 CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
@@ -51,7 +53,10 @@ def _run_id(method: str, preset: str, modalities: str, seed: int) -> str:
 
 
 def _record(task: RunTask, outcome: Any) -> dict[str, Any]:
-    res = {r.test: {"auroc": r.auroc, "tpr_at_5fpr": r.tpr_at_5fpr} for r in outcome.results}
+    thr = float(outcome.row["threshold"])
+    res = {r.test: {"auroc": r.auroc, "tpr_at_5fpr": r.tpr_at_5fpr,
+                    **threshold_rates(r.scores_pos, r.scores_neg, thr)}
+           for r in outcome.results}
     return {"method": task.key.method, "preset": task.config.preset,
             "modalities": task.key.modalities, "seed": task.seed,
             "train_s": outcome.row["train_s"], "threads": outcome.row["settings"]["threads"],
@@ -118,6 +123,26 @@ def table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def threshold_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table of the rates at each model's own threshold, mean over seeds:
+    traversable rejected / untraversable accepted per condition (records that have them)."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        if all("traversable_rejected" in r["results"][c] for c in CONDITIONS):
+            groups.setdefault((r["method"], r["preset"], r["modalities"]), []).append(r)
+    head = "| method | preset | modalities | seeds | " + " | ".join(CONDITIONS) + " |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for (method, preset, mods), runs in groups.items():
+        cells = []
+        for c in CONDITIONS:
+            rej = statistics.fmean(r["results"][c]["traversable_rejected"] for r in runs)
+            acc = statistics.fmean(r["results"][c]["untraversable_accepted"] for r in runs)
+            cells.append(f"{100 * rej:.1f} % / {100 * acc:.1f} %")
+        lines.append(f"| {method} | {preset} | {mods} | {len(runs)} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path("build/validation"))
@@ -148,6 +173,9 @@ def main() -> None:
     print(f"\nvalidation set {root} (seed {manifest.get('seed')}); AUROC, traversable = "
           f"positive class\n")
     print(table(wanted))
+    print("\nAt each model's own threshold (traversable rejected / untraversable accepted, "
+          "mean over seeds):\n")
+    print(threshold_table(wanted))
 
 
 if __name__ == "__main__":

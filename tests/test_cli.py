@@ -56,8 +56,31 @@ def test_evaluate_prints_and_writes_metrics(run_dir: Path, dataset: Path,
     assert {"auroc", "tpr_at_5fpr", "n_pos", "n_neg", "method", "modalities"} <= res.keys()
     assert (res["n_pos"], res["n_neg"]) == (60, 60)
     assert res["auroc"] > 0.9, res
-    assert f"AUROC {res['auroc']:.4f}" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert f"AUROC {res['auroc']:.4f}" in printed
     assert (tmp_path / "sun_roc.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    # The rates at the model's own threshold, counted by hand from the scores (issue 17).
+    from anomalynav.data.anna import load_anna
+    from anomalynav.models.detector import Detector
+
+    det = Detector.load(run_dir)
+    pos = load_anna(dataset, ["val/sun_pos"], progress=False)
+    neg = load_anna(dataset, ["val/sun_neg"], progress=False)
+    s_pos, s_neg = det.score(pos), det.score(neg)
+    rejected = sum(1 for v in s_pos if v > det.threshold_) / 60
+    accepted = sum(1 for v in s_neg if v <= det.threshold_) / 60
+    assert res["threshold"] == pytest.approx(det.threshold_)
+    assert res["traversable_rejected"] == pytest.approx(rejected)
+    assert res["untraversable_accepted"] == pytest.approx(accepted)
+    assert (f"traversable rejected {100 * rejected:.1f} %, untraversable accepted "
+            f"{100 * accepted:.1f} %") in printed
+    # ... and per band of the patches' centre depths, which together hold every patch.
+    bands = res["by_depth"]
+    assert sum(b["n_pos"] for b in bands.values()) == 60
+    assert sum(b["n_neg"] for b in bands.values()) == 60
+    z = pos.centre_depth
+    near = [v for v, d in zip(s_pos, z, strict=True) if 1.0 <= d < 2.0]
+    assert bands["1-2 m"]["n_pos"] == len(near) > 0
 
 
 def test_same_seed_same_model(run_dir: Path, dataset: Path, tmp_path: Path) -> None:
@@ -165,7 +188,8 @@ def test_model_refuses_other_modalities(run_dir: Path) -> None:
         det.score(rgb_only.x)
 
 
-def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
+def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path,
+                                   capsys: pytest.CaptureFixture[str]) -> None:
     from anomalynav.data.artifacts import load_map
 
     sortie = tmp_path / "sortie"
@@ -181,6 +205,10 @@ def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path) -> None:
                  "--no-progress"]) == 0
     tmap = load_map(tmp_path / "map")
     assert (tmap.count > 0).any() and np.isnan(tmap.prob[tmap.count == 0]).all()
+    # a simulated sortie: the map's two error rates against the world's truth are printed
+    errors = tmap.meta["errors"]
+    assert (f"traversable rejected {100 * errors['free_untraversable']:.1f} % of free cells"
+            in capsys.readouterr().out)
 
 
 def _tree(folder: Path) -> dict[str, bytes]:

@@ -186,6 +186,20 @@ def test_pixel_evaluation_per_class() -> None:
     assert r["overall"]["n_pos"] == 20 * 33 and r["overall"]["n_neg"] == 20 * 33
     assert r["coverage"]["none"] == pytest.approx(33 / 35)
     assert "no return" not in r["coverage"]
+    # At the model's threshold and per depth band (issue 17), counted by hand: the water
+    # (10 of the 20 untraversable columns) scores 0 and is accepted; columns from 25 on
+    # lie at 4.5 m, where no traversable pixel is.
+    depth = np.where(np.arange(40) < 25, 1.5, 4.5)[None, :].repeat(40, 0).astype(np.float32)
+    ev = PixelEvaluation(stride=1, threshold=0.5)
+    ev.add(scores, label, hazard, depth)
+    r = ev.result()
+    assert r["overall"]["traversable_rejected"] == 0.0
+    assert r["overall"]["untraversable_accepted"] == pytest.approx(0.5)
+    assert r["per_class"]["water"]["untraversable_accepted"] == 1.0
+    near = r["by_depth"]["1-2 m"]
+    assert (near["n_pos"], near["n_neg"], near["auroc"]) == (20 * 33, 5 * 33, 1.0)
+    assert near["untraversable_accepted"] == 0.0
+    assert r["by_depth"]["4-6 m"] == {"n_pos": 0, "n_neg": 15 * 33}
 
 
 def test_infer_sortie_writes_maps_and_overlays(tmp_path: Path) -> None:

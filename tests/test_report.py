@@ -20,6 +20,8 @@ from anomalynav.apps.demo_report import (
 )
 from anomalynav.viz.figures import auroc_css
 
+THRESHOLD = 1.0
+
 
 def _fake_inputs(tmp: Path) -> dict:
     rng = np.random.default_rng(0)
@@ -32,12 +34,17 @@ def _fake_inputs(tmp: Path) -> dict:
             pos, neg = rng.normal(0, 1, 40), rng.normal(2 - k, 1, 40)
             scores[c][m] = (pos, neg)
             results.append({"model": m, "condition": c, "auroc": 0.9 - 0.2 * k,
-                            "tpr_at_5fpr": 0.5 - 0.2 * k, "n_pos": 40, "n_neg": 40})
+                            "tpr_at_5fpr": 0.5 - 0.2 * k, "n_pos": 40, "n_neg": 40,
+                            "threshold": THRESHOLD,
+                            "traversable_rejected": float(np.mean(pos > THRESHOLD)),
+                            "untraversable_accepted": float(np.mean(neg <= THRESHOLD))})
     test = (make_patches(40, "flat", seed=1), make_patches(40, "wall", seed=2))
     sheet = tmp / "sheet.png"
     cv2.imwrite(str(sheet), rng.integers(0, 255, (60, 80, 3), dtype=np.uint8))
     route_map = {"map": str(tmp / "map_site_sun"), "cells_known": 50, "cells": 100,
                  "shown": [15, 45], "figure": sheet.read_bytes(),
+                 "errors": {"observed_cells": 40, "free_untraversable": 0.075,
+                            "hazard_traversable": 0.25},
                  "segments": [{"frames": [15, 45], "truth_m": 19.68, "planned_m": 21.06,
                                "ratio": 1.07, "hazard_cells": 0},
                               {"frames": [45, 75], "truth_m": 15.3,
@@ -65,7 +72,8 @@ def _navigation(tmp: Path) -> dict:
 
 
 def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
-    path = write_demo_report(tmp_path / "report.html", **_fake_inputs(tmp_path))
+    inputs = _fake_inputs(tmp_path)
+    path = write_demo_report(tmp_path / "report.html", **inputs)
     html = path.read_text()
     assert "src=\"http" not in html and "href=\"http" not in html, "external resource"
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
@@ -78,10 +86,18 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     assert '<table id="results">' in dom
     assert "pixel AUROC 0.894557 and 0.894557, a difference of 6.8e-09" in dom
     assert "0.900 / 0.500" in dom and "0.700 / 0.300" in dom
+    assert '<table id="at-threshold">' in dom  # the rates at the models' own thresholds
+    for scores in inputs["scores"].values():
+        for pos, neg in scores.values():  # counted by hand: 40 scores each
+            rejected = sum(1 for v in pos if v > THRESHOLD) / 40
+            accepted = sum(1 for v in neg if v <= THRESHOLD) / 40
+            assert f"{100 * rejected:.1f} % / {100 * accepted:.1f} %" in dom
     assert dom.count("<img") == len(images)
     assert '<table id="planning">' in dom
     assert "frame 15 → 45" in dom and "21.1" in dom and "1.07" in dom
     assert "no path: the goal cannot be reached" in dom
+    assert ("against the world's truth (40 observed cells): traversable rejected 7.5 % of free "
+            "cells (untraversable on the map), untraversable accepted 25.0 % of hazard") in dom
     assert '<table id="navigate">' in dom
     assert "stuck (did not move for 8 frames)" in dom and "2 of 166 (mud: 2)" in dom
     assert "did not reach the goal safely" in dom

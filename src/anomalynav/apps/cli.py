@@ -176,7 +176,12 @@ def evaluate(
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
-    from anomalynav.metrics import evaluate_scores
+    from anomalynav.metrics import (
+        by_depth_lines,
+        evaluate_by_depth,
+        evaluate_scores,
+        threshold_line,
+    )
     from anomalynav.viz.figures import EVALUATE_ROC, roc_figure
 
     _model_path(run_dir)
@@ -188,12 +193,17 @@ def evaluate(
     pos_set = load_anna(data_root, [pos], modalities=det.modalities, progress=progress)
     neg_set = load_anna(data_root, [neg], modalities=det.modalities, progress=progress)
     s_pos, s_neg = det.score(pos_set), det.score(neg_set)
-    result = {**evaluate_scores(s_pos, s_neg), "method": det.method,
+    thr = float(det.threshold_)
+    result = {**evaluate_scores(s_pos, s_neg, thr), "method": det.method,
               "modalities": str(det.modalities), "pos": pos, "neg": neg,
-              "run": str(run_dir)}
+              "run": str(run_dir),
+              "by_depth": evaluate_by_depth(s_pos, s_neg, pos_set.centre_depth,
+                                            neg_set.centre_depth, thr)}
     typer.echo(f"{det.method} {det.modalities}: AUROC {result['auroc']:.4f}  "
                f"TPR@5%FPR {result['tpr_at_5fpr']:.4f}  "
                f"(n_pos {result['n_pos']}, n_neg {result['n_neg']})")
+    typer.echo(threshold_line(result))
+    typer.echo(by_depth_lines(result["by_depth"]))
     if roc is None and json_path is not None:
         roc = json_path.with_name(json_path.stem + "_roc.png")
     if roc is not None:
@@ -376,7 +386,14 @@ def infer(
         if evaluate:  # from the score maps just computed, not scored again
             if summary["pixel_metrics"] is None:
                 raise InputError("the sortie has no ground-truth label images")
-            typer.echo(json.dumps(summary["pixel_metrics"], indent=1))
+            from anomalynav.metrics import by_depth_lines, threshold_line
+
+            metrics = summary["pixel_metrics"]
+            if metrics["overall"] is not None:
+                typer.echo(f"pixel AUROC {metrics['overall']['auroc']:.4f}; "
+                           + threshold_line(metrics["overall"]))
+            typer.echo(by_depth_lines(metrics["by_depth"]))
+            typer.echo(json.dumps(metrics, indent=1))
 
 
 @app.command("map")
@@ -419,7 +436,7 @@ def map_(
     footholds (map.json decision, calibration.png)."""
     from anomalynav.data.artifacts import check_map_out, read_score_maps
     from anomalynav.pipeline.infer import score_maps
-    from anomalynav.pipeline.mapping import MapSettings, build_map, save_map
+    from anomalynav.pipeline.mapping import MapSettings, build_map, map_errors_line, save_map
 
     if len(inputs) == 1 and (inputs[0] / "infer.json").is_file():
         source = read_score_maps(inputs[0])
@@ -444,6 +461,9 @@ def map_(
             source = score_maps(det, sortie, every=every, progress=progress)
         tmap = build_map(source, settings, progress=progress and len(inputs) == 1)
     typer.echo(f"map written to {save_map(tmap, out)}")
+    errors = tmap.meta.get("errors")
+    if errors:  # a simulated sortie: the map's decisions against the world's truth
+        typer.echo(map_errors_line(errors))
 
 
 #: ``--allow-unknown`` is this ``--unknown-cost``: unknown ground costs 3x sure ground, so a

@@ -177,10 +177,14 @@ def _evaluate(d: DemoRun, det: Detector, method: str, modalities: str) -> None:
             s_pos, s_neg = det.score(pos), det.score(neg)
             d.scores[cond][name] = (s_pos, s_neg)
             d.results.append({"model": name, "method": method, "modalities": modalities,
-                              "condition": cond, **evaluate_scores(s_pos, s_neg),
-                              "threshold": float(det.threshold_), "run": str(d.runs[name])})
-            print(f"  {name:<20} {cond:<9} AUROC {d.results[-1]['auroc']:.3f}  "
-                  f"TPR@5%FPR {d.results[-1]['tpr_at_5fpr']:.3f}", flush=True)
+                              "condition": cond,
+                              **evaluate_scores(s_pos, s_neg, float(det.threshold_)),
+                              "run": str(d.runs[name])})
+            r = d.results[-1]
+            print(f"  {name:<20} {cond:<9} AUROC {r['auroc']:.3f}  "
+                  f"TPR@5%FPR {r['tpr_at_5fpr']:.3f}  rejected "
+                  f"{100 * r['traversable_rejected']:.1f} %  accepted "
+                  f"{100 * r['untraversable_accepted']:.1f} %", flush=True)
 
 
 def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], first: str,
@@ -334,6 +338,9 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     figure = map_figure(tmap, hazard_truth=sortie.world,
                         path=shown[0] if shown else None, truth_path=shown[1] if shown else None)
     known = tmap.known
+    errors = tmap.meta.get("errors") or {}
     return {"map": str(out), "cells_known": int(known.sum()), "cells": int(known.size),
             "segments": segments, "shown": shown[2]["frames"] if shown else None,
+            "errors": {k: errors.get(k) for k in ("observed_cells", "free_untraversable",
+                                                  "hazard_traversable")},
             "figure": figure}

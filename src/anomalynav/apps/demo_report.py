@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from anomalynav.apps.demo_config import DemoConfig
+from anomalynav.pipeline.mapping import map_errors_line
 from anomalynav.viz.figures import auroc_css, patch_grid, roc_figure
 from anomalynav.viz.html import Cell, Figure, Section, Table, write_html
 
@@ -32,6 +33,27 @@ def _results_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[st
                 continue
             row.append(Cell(f"{r['auroc']:.3f} / {r['tpr_at_5fpr']:.3f}",
                             best=r["auroc"] == best[c], color=auroc_css(r["auroc"])))
+        rows.append(row)
+    return Table(header=["model", *conditions], rows=rows)
+
+
+def _threshold_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[str]
+                     ) -> Table:
+    """Per model and condition: traversable rejected / untraversable accepted at the model's
+    threshold, coloured by the worse of the two (red: a collapsed threshold)."""
+    models = list(dict.fromkeys(r["model"] for r in results))
+    by = {(r["model"], r["condition"]): r for r in results}
+    rows = []
+    for m in models:
+        row = [Cell(m)]
+        for c in conditions:
+            r = by.get((m, c))
+            if r is None or r.get("traversable_rejected") is None:
+                row.append(Cell("–"))
+                continue
+            rej, acc = r["traversable_rejected"], r["untraversable_accepted"]
+            row.append(Cell(f"{100 * rej:.1f} % / {100 * acc:.1f} %",
+                            color=auroc_css(1.0 - max(rej, acc))))
         rows.append(row)
     return Table(header=["model", *conditions], rows=rows)
 
@@ -62,6 +84,14 @@ def write_demo_report(path: str | Path, *, results: Sequence[Mapping[str, Any]],
               "AUROC per condition in bold; background from red (0) over white (0.5) to green "
               "(1), as in the paper's Table I. Trained on the base sorties' footholds only; "
               "thresholds and epochs never see test data."])
+    at_threshold = Section(
+        "At the models' own thresholds", table=_threshold_table(results, conditions),
+        table_id="at-threshold",
+        text=["Each cell: traversable patches rejected / untraversable patches accepted, "
+              "anomalous meaning a score above the threshold the model set on its own "
+              "held-out training footholds. AUROC only ranks: a threshold learned in sun can "
+              "reject most ground elsewhere while the ranking holds. Background: the worse "
+              "of the two, from green (0 %) to red (100 %)."])
     rocs = Section("ROC curves", text=["One panel per test condition, dashed line at 5 % FPR."],
                    figures=[Figure(roc_figure(scores[c], f"{c}"), f"ROC, {c}")
                             for c in conditions])
@@ -84,7 +114,8 @@ def write_demo_report(path: str | Path, *, results: Sequence[Mapping[str, Any]],
                     table_id="timings")
     settings = Section("Settings", text=[", ".join(f"{k}={v}" for k, v in asdict(config).items())])
     return write_html(path, "anomalynav demo: safe terrain from footsteps",
-                      [table, rocs, extremes, *extra_sections, sheet_sec, times, settings],
+                      [table, at_threshold, rocs, extremes, *extra_sections, sheet_sec, times,
+                       settings],
                       intro=["A simulated legged robot walks park, forest and farm terrain "
                              "(base sorties); patches where its feet landed are the only "
                              "training data. The models then look at a search-and-rescue "
@@ -118,7 +149,9 @@ def map_section(route_map: Mapping[str, Any], model: str) -> Section:
               "Between poses of the robot's own route (which is safe), a least-cost path is "
               "planned with unknown and anomalous cells impassable and 0.1 m inflation, and "
               "checked against the ground-truth hazard map. The map (PNG, arrays, nav2 YAML) "
-              f"is in {Path(route_map['map']).name}/, the shown plan beside it."],
+              f"is in {Path(route_map['map']).name}/, the shown plan beside it.",
+              *([f"The map's decisions {map_errors_line(route_map['errors'])}."]
+                if route_map.get("errors", {}).get("observed_cells") else [])],
         table=Table(["route stretch", "shortest safe (m)", "planned (m)", "ratio",
                      "hazard cells crossed"], rows),
         table_id="planning", figures=[Figure(route_map["figure"], caption)])

@@ -58,6 +58,12 @@ class PatchSet:
         return stack(self.modalities, rgb=self.rgb, depth=self.depth, points=self.points,
                      normals=self.normals)
 
+    @property
+    def centre_depth(self) -> np.ndarray:
+        """(N,) float32 depth (m) at each patch's centre pixel (row and column 16, where
+        extraction puts the labelled pixel); 0 where the depth is invalid."""
+        return self.depth[:, PATCH_SIZE // 2, PATCH_SIZE // 2].copy()
+
     def with_modalities(self, modalities: str | ModalitySet) -> PatchSet:
         """The same patches stacked with another modality set."""
         return replace(self, modalities=ModalitySet.parse(modalities))

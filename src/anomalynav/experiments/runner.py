@@ -207,7 +207,8 @@ def execute(task: RunTask, data: LoadedData | None = None) -> RunOutcome:
                                       scores_neg=s_neg, n_nonfinite=bad_pos + bad_neg))
         test_s = time.perf_counter() - t0
         cpu_s = time.process_time() - cpu0
-        row = {"seed": task.seed, "n_train": len(data.train), "train_s": train_s,
+        row = {"seed": task.seed, "n_train": len(data.train), "threshold": det.threshold_,
+               "train_s": train_s,
                "test_s": test_s, "cpu_s": cpu_s, "version": __version__,
                "host": socket.gethostname(),
                "worker": f"pid {os.getpid()}", "started_at": started,

@@ -39,7 +39,7 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.deploy.runtime import load_model
 from anomalynav.errors import InputError
-from anomalynav.metrics import evaluate_scores
+from anomalynav.metrics import evaluate_by_depth, evaluate_scores
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel
 
@@ -153,22 +153,27 @@ class PixelEvaluation:
 
     Only pixels labelled traversable (1) or untraversable (2) with a finite score count
     (unknown / no return and unscored pixels are left out). Pixels are taken on a regular
-    grid of step ``stride`` (deterministic subsampling; 2 keeps a quarter).
+    grid of step ``stride`` (deterministic subsampling; 2 keeps a quarter). With a
+    ``threshold`` (the model's) every metric also gives the rates at it; with each frame's
+    depth, the metrics per depth band (``evaluate_by_depth``) too.
     """
 
-    def __init__(self, stride: int = 2) -> None:
+    def __init__(self, stride: int = 2, threshold: float | None = None) -> None:
         if not isinstance(stride, int) or stride < 1:
             raise ValueError(f"stride must be a positive integer, got {stride!r}")
         self.stride = stride
+        self.threshold = threshold
         self._scores: list[np.ndarray] = []
         self._hazard: list[np.ndarray] = []
+        self._depth: list[np.ndarray] = []
         self._labelled: dict[int, int] = {}
         self._scored: dict[int, int] = {}
         self.n_frames = 0
 
-    def add(self, scores: np.ndarray, label: np.ndarray, hazard: np.ndarray | None = None
-            ) -> None:
-        """One frame: (H, W) float scores (NaN = unknown), uint8 label, optional hazard."""
+    def add(self, scores: np.ndarray, label: np.ndarray, hazard: np.ndarray | None = None,
+            depth: np.ndarray | None = None) -> None:
+        """One frame: (H, W) float scores (NaN = unknown), uint8 label, optional hazard and
+        float32 depth (m; without it the frame's pixels go to the "no depth" band)."""
         s = self.stride
         sc = np.asarray(scores)[::s, ::s]
         lab = np.asarray(label)[::s, ::s]
@@ -184,24 +189,31 @@ class PixelEvaluation:
             self._scored[int(cls)] = self._scored.get(int(cls), 0) + int(n)
         self._scores.append(sc[keep].astype(np.float64))
         self._hazard.append(hz[keep])
+        self._depth.append(np.zeros(int(keep.sum()), np.float32) if depth is None
+                           else np.asarray(depth, dtype=np.float32)[::s, ::s][keep])
         self.n_frames += 1
 
     def result(self) -> dict[str, Any]:
-        """Overall and per-hazard-class AUROC / TPR@5%FPR (traversable = positive).
+        """Overall, per-hazard-class and per-depth-band metrics (traversable = positive).
 
         Returns a dict: ``overall`` (all untraversable vs traversable), ``per_class``
-        (hazard class name -> that class vs all traversable), ``coverage`` (class name ->
-        share of its labelled pixels that got a finite score), ``n_frames``, ``stride``.
+        (hazard class name -> that class vs all traversable), ``by_depth`` (depth band name
+        -> metrics within it), ``coverage`` (class name -> share of its labelled pixels that
+        got a finite score), ``threshold``, ``n_frames``, ``stride``. Each metrics record is
+        ``evaluate_scores``' (with the rates at ``threshold`` when it is set), or None
+        where a class is missing.
         """
         scores = np.concatenate(self._scores) if self._scores else np.zeros(0)
         hazard = np.concatenate(self._hazard) if self._hazard else np.zeros(0, np.int32)
-        pos = scores[hazard == Hazard.NONE]
-        neg_mask = hazard != Hazard.NONE
+        depth = np.concatenate(self._depth) if self._depth else np.zeros(0, np.float32)
+        is_pos = hazard == Hazard.NONE
+        pos = scores[is_pos]
+        neg_mask = ~is_pos
 
-        def metrics(neg: np.ndarray) -> dict[str, float | int] | None:
+        def metrics(neg: np.ndarray) -> dict[str, Any] | None:
             if pos.size == 0 or neg.size == 0:
                 return None
-            return evaluate_scores(pos, neg)
+            return evaluate_scores(pos, neg, self.threshold)
 
         def name(c: int) -> str:
             return "untraversable" if c == 254 else HAZARD_NAMES.get(c, f"class {c}")
@@ -210,7 +222,10 @@ class PixelEvaluation:
                      for c in sorted(set(hazard[neg_mask].tolist()))}
         coverage = {name(c): self._scored.get(c, 0) / n for c, n in sorted(self._labelled.items())}
         return {"overall": metrics(scores[neg_mask]), "per_class": per_class,
-                "coverage": coverage, "n_frames": self.n_frames, "stride": self.stride}
+                "by_depth": evaluate_by_depth(pos, scores[neg_mask], depth[is_pos],
+                                              depth[neg_mask], self.threshold),
+                "coverage": coverage, "threshold": self.threshold,
+                "n_frames": self.n_frames, "stride": self.stride}
 
 
 def evaluate_pixels(det: ScoringModel | str | os.PathLike[str], sortie_path: str | Path | Sortie, *,
@@ -224,12 +239,12 @@ def evaluate_pixels(det: ScoringModel | str | os.PathLike[str], sortie_path: str
     """
     det = _detector(det)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
-    ev = PixelEvaluation(stride)
+    ev = PixelEvaluation(stride, float(det.threshold_))
     for _, frame, scores in infer_frames(det, sortie, every=every, valid_from=valid_from,
                                          progress=progress):
         if frame.label is None:
             raise InputError("the sortie has no ground-truth label images", sortie.root)
-        ev.add(scores, frame.label, frame.hazard)
+        ev.add(scores, frame.label, frame.hazard, frame.depth)
     return ev.result()
 
 
@@ -328,7 +343,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
     sortie = read_sortie(sortie_path)
     check_infer_out(out, sortie_path)
     thr, source = _threshold(det, threshold)
-    ev = PixelEvaluation()
+    ev = PixelEvaluation(threshold=float(det.threshold_))  # the model's, as it acts on a map
     per_frame = []
     has_labels = True
     t0 = time.perf_counter()
@@ -339,7 +354,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
                        else None)
             per_frame.append(_shares(i, frame, scores, thr))
             if frame.label is not None and has_labels:
-                ev.add(scores, frame.label, frame.hazard)
+                ev.add(scores, frame.label, frame.hazard, frame.depth)
             else:
                 has_labels = False
         run = run_dir if isinstance(run_dir, str | os.PathLike) else None

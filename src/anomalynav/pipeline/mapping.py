@@ -50,8 +50,8 @@ from anomalynav.viz.calibration import calibration_figure
 from anomalynav.viz.maps import map_figure
 
 __all__ = ["FusionGrid", "FusionParams", "MapSettings", "ScoreRamp", "build_map",
-           "decision_rule", "fuse_observations", "map_errors", "map_levels", "model_range",
-           "pixel_confidence", "save_map", "usable_pixels"]
+           "decision_rule", "fuse_observations", "map_errors", "map_errors_line", "map_levels",
+           "model_range", "pixel_confidence", "save_map", "usable_pixels"]
 
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
@@ -886,6 +886,18 @@ def map_errors(tmap: TraversabilityMap, truth: WorldTruth, *,
                       for c in np.unique(hz[scored])}
     out["reliability"] = _reliability(p[scored], free[scored])
     return out
+
+
+def map_errors_line(errors: dict[str, Any]) -> str:
+    """``map_errors``' two rates at the map's decision levels for people, in the words every
+    evaluation uses (traversable rejected, untraversable accepted)."""
+    def pct(x: float | None) -> str:
+        return "-" if x is None else f"{100 * x:.1f} %"
+
+    return (f"against the world's truth ({errors['observed_cells']} observed cells): "
+            f"traversable rejected {pct(errors['free_untraversable'])} of free cells "
+            f"(untraversable on the map), untraversable accepted "
+            f"{pct(errors['hazard_traversable'])} of hazard cells (traversable on the map)")
 
 
 # --------------------------------------------------------------------------------------------
