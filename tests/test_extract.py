@@ -414,6 +414,37 @@ def test_sim_acceptance(sim_sortie: Path, tmp_path: Path) -> None:
     assert x.shape == (2 * n, 7, 32, 32) and np.isfinite(x).all()
 
 
+def _centre_depths(out: Path, cls: str) -> np.ndarray:
+    """Measured centre depths (m) of the written samples of a class, from patches.csv."""
+    return np.array([float(r["z_measured"]) for r in _rows(out) if r["class"] == cls])
+
+
+def test_sim_negatives_are_depth_matched(sim_sortie: Path, tmp_path: Path) -> None:
+    """Issue 17: hazards are labelled far more often far away than the footholds are seen;
+    by default the negatives' centre depths match the positives' (median within 10 %, the
+    same count per depth band), and summary.json records both distributions. Without
+    matching the gap is large and extract warns."""
+    unmatched = extract_sortie(sim_sortie, tmp_path / "any",
+                               ExtractSettings(negatives="gt", depth_bands=0), progress=False)
+    pos, neg = (np.median(_centre_depths(tmp_path / "any", c)) for c in ("pos", "neg"))
+    assert abs(neg - pos) / pos > 0.3, "the test sortie no longer shows the depth gap"
+    assert any("measures distance" in w for w in unmatched["warnings"])
+    s = extract_sortie(sim_sortie, tmp_path / "m", ExtractSettings(negatives="gt"),
+                       progress=False)
+    pos_z, neg_z = (_centre_depths(tmp_path / "m", c) for c in ("pos", "neg"))
+    assert len(pos_z) == len(neg_z) == s["counts"]["pos"] >= 50
+    assert abs(np.median(neg_z) - np.median(pos_z)) / np.median(pos_z) < 0.10
+    depth = s["centre_depth_m"]
+    assert depth["matched"] and not any("measures distance" in w for w in s["warnings"])
+    assert depth["pos"]["median"] == pytest.approx(np.median(pos_z), abs=1e-4)
+    assert depth["neg"]["median"] == pytest.approx(np.median(neg_z), abs=1e-4)
+    edges = np.array(depth["bands"]["edges_m"])
+    per_band = [np.histogram(np.clip(z, edges[0], edges[-1]), edges)[0] for z in (pos_z, neg_z)]
+    np.testing.assert_array_equal(per_band[0], per_band[1])
+    assert per_band[0].tolist() == depth["bands"]["written_per_class"]
+    assert neg_z.min() >= edges[0] - 1e-4 and neg_z.max() <= edges[-1] + 1e-4
+
+
 def test_sim_limit_and_seed(sim_sortie: Path, tmp_path: Path) -> None:
     a = extract_sortie(sim_sortie, tmp_path / "a",
                        ExtractSettings(negatives="gt", limit=50, seed=5), progress=False)
@@ -483,6 +514,26 @@ def test_gt_negatives_need_an_untraversable_pixel(analytic: Path, tmp_path: Path
     with pytest.raises(InputError, match="no frame has a pixel labelled untraversable"):
         extract_sortie(root, tmp_path / "o", ExtractSettings(negatives="gt"), progress=False)
     assert not (tmp_path / "o").exists()
+
+
+def test_depth_matching_refuses_negatives_only_without_depth(analytic: Path,
+                                                             tmp_path: Path) -> None:
+    """Untraversable pixels exist, but none at a depth the footholds are seen at (here: only
+    the depth hole): a depth-matched extract says so instead of writing an empty test set;
+    --depth-bands 0 still extracts."""
+    root = _copy(analytic, tmp_path / "s")
+    sortie = read_sortie(root)
+    for i in range(len(sortie)):
+        depth = sortie.depth(i)
+        label = np.where(depth > 0, LABEL_TRAVERSABLE, LABEL_UNTRAVERSABLE).astype(np.uint8)
+        cv2.imwrite(str(sortie.frame_path(i, "label")), label)
+    with pytest.raises(InputError, match="no pixel labelled untraversable lies at the "
+                                         r"footholds' depths .*--depth-bands 0"):
+        extract_sortie(root, tmp_path / "m", ExtractSettings(negatives="gt"), progress=False)
+    assert not (tmp_path / "m").exists()
+    s = extract_sortie(root, tmp_path / "any", ExtractSettings(negatives="gt", depth_bands=0),
+                       progress=False)
+    assert s["counts"]["neg"] > 0 and s["centre_depth_m"]["neg"] == {"n": 0}
 
 
 def test_gt_label_values_are_checked(analytic: Path, tmp_path: Path) -> None:

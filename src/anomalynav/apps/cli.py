@@ -310,6 +310,10 @@ def extract(
                          ] = 3,
     window: Annotated[int, typer.Option(help="FALS normal window in pixels (odd).")] = 15,
     seed: Annotated[int, typer.Option(help="Random seed for the subsampling.")] = 0,
+    depth_bands: Annotated[int, typer.Option(
+        help="With --negatives gt: draw negatives at the positives' centre depths, in this "
+             "many bands at quantiles of the footholds' depths, as many of each class per "
+             "band; 0: negatives at any depth (the AUROC then measures distance too).")] = 8,
     progress: Progress = True,
 ) -> None:
     """Cut foothold patches (positives) and, for test sorties, negatives into ANNA folders."""
@@ -319,11 +323,19 @@ def extract(
     from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 
     settings = ExtractSettings(negatives=negatives, limit=limit, horizon_m=horizon,
-                               window=window, seed=seed, max_views=max_views)
+                               window=window, seed=seed, max_views=max_views,
+                               depth_bands=depth_bands)
     summary = extract_sortie(sortie, out, settings, progress=progress)
     labels = summary["label_file"]
     dropped = f"; {labels['duplicates_dropped']} duplicate label entries dropped" if labels else ""
     typer.echo(f"patches written to {out}: {json.dumps(summary['counts'])}{dropped}")
+    depth = summary["centre_depth_m"]
+    if depth["neg"].get("n"):
+        typer.echo(f"median centre depth: positives {depth['pos']['median']:.2f} m, negatives "
+                   f"{depth['neg']['median']:.2f} m"
+                   + (" (depth-matched)" if depth["matched"] else ""))
+    for warning in summary["warnings"]:
+        typer.secho(f"WARNING: {warning}", err=True, fg="yellow")
 
 
 @app.command()

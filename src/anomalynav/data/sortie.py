@@ -242,12 +242,16 @@ class Sortie:
             raise IndexError(f"frame {i} out of range 0..{len(self) - 1}")
         shape = (self.height, self.width)
         bgr = _read_png(self.frame_path(i, "rgb"), cv2.IMREAD_COLOR, (*shape, 3), np.uint8)
-        raw = _read_png(self.frame_path(i, "depth"), cv2.IMREAD_UNCHANGED, shape, np.uint16)
         return Frame(index=int(self.indices[i]), stamp=float(self.stamps[i]),
-                     rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB),
-                     depth=(raw.astype(np.float32) * np.float32(self.depth_scale)),
+                     rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth=self.depth(i),
                      T_world_camera=self.poses[i].copy(), label=self.truth(i, "label"),
                      hazard=self.truth(i, "hazard"))
+
+    def depth(self, i: int) -> np.ndarray:
+        """Frame i's (H, W) float32 depth in metres (0 = invalid) alone, as ``frame`` reads it."""
+        raw = _read_png(self.frame_path(i, "depth"), cv2.IMREAD_UNCHANGED,
+                        (self.height, self.width), np.uint16)
+        return raw.astype(np.float32) * np.float32(self.depth_scale)
 
     def truth(self, i: int, kind: str) -> np.ndarray | None:
         """Frame i's ``label`` or ``hazard`` image, None if absent; InputError if malformed.

@@ -21,6 +21,7 @@ is written atomically (it appears complete or not at all).
 from __future__ import annotations
 
 import csv
+import dataclasses
 import functools
 import itertools
 import json
@@ -49,6 +50,15 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
+from anomalynav.pipeline.depthmatch import (
+    band_edges,
+    band_index,
+    band_quotas,
+    depth_stats,
+    depth_warnings,
+    expected_positive_depths,
+    matched_counts,
+)
 from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
@@ -62,9 +72,10 @@ from anomalynav.pipeline.footholds import (
 )
 from anomalynav.pipeline.labelfile import LabelEntries, centre_bounds, read_label_file
 
-__all__ = ["FORMAT_NAME", "CutPlan", "Cuts", "ExtractPlan", "ExtractSettings", "FrameCuts",
-           "PatchSample", "Selection", "cut_frame", "cut_patches", "cut_sortie", "extract_sortie",
-           "extract_summary", "plan_extract", "select_samples", "write_extract"]
+__all__ = ["FORMAT_NAME", "MAX_DEPTH_BANDS", "CutPlan", "Cuts", "DepthBands", "ExtractPlan",
+           "ExtractSettings", "FrameCuts", "PatchSample", "Selection", "cut_frame",
+           "cut_patches", "cut_sortie", "extract_sortie", "extract_summary", "plan_extract",
+           "select_samples", "write_extract"]
 
 FORMAT_NAME = EXTRACT_FORMAT
 FORMAT_VERSION = 1
@@ -72,6 +83,8 @@ FORMAT_VERSION = 1
 UNKNOWN_HAZARD = -1
 #: Independent random streams (combined with the seed).
 _STREAM_NEG_PIXELS, _STREAM_NEG_ORDER, _STREAM_SELECT_POS, _STREAM_LABELS = 11, 12, 13, 14
+#: Most depth bands ``depth_bands`` may ask for.
+MAX_DEPTH_BANDS = 64
 #: Threads reading frames and computing their geometry ahead of the patch cutting.
 _WORKERS = 2
 #: Planned cuts per frame position: (u, v, hazard class, rank or selection key).
@@ -99,6 +112,10 @@ class ExtractSettings:
         seed: seeds every random choice; the same seed gives byte-identical output.
         max_views: visible views kept per foothold (before-touchdown views first, then at
             random); None keeps all.
+        depth_bands: with ``"gt"`` negatives, match the negatives' centre depths to the
+            positives': this many bands at quantiles of the positives' expected depths,
+            negatives only within their range, and as many of each class written per band
+            (``anomalynav.pipeline.depthmatch``); 0 draws negatives at any depth.
     """
 
     negatives: str | None = None
@@ -107,6 +124,7 @@ class ExtractSettings:
     window: int = 15
     seed: int = 0
     max_views: int | None = 3
+    depth_bands: int = 8
 
     def __post_init__(self) -> None:
         limit, window, horizon_m = self.limit, self.window, self.horizon_m
@@ -126,6 +144,15 @@ class ExtractSettings:
                              f"{self.max_views!r}")
         if not isinstance(self.seed, int) or self.seed < 0:
             raise InputError(f"seed must be a non-negative integer, got {self.seed!r}")
+        if (isinstance(self.depth_bands, bool) or not isinstance(self.depth_bands, int)
+                or not 0 <= self.depth_bands <= MAX_DEPTH_BANDS):
+            raise InputError(f"depth bands must be an integer from 0 to {MAX_DEPTH_BANDS}, "
+                             f"got {self.depth_bands!r}")
+
+    @property
+    def depth_matched(self) -> bool:
+        """Whether ``"gt"`` negatives are matched to the positives' depths."""
+        return self.negatives == "gt" and self.depth_bands > 0
 
     @property
     def rules(self) -> ViewRules:
@@ -217,25 +244,35 @@ def _round_robin_quota(counts: np.ndarray, total: int, rank: np.ndarray) -> np.n
     return quota
 
 
-def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progress: bool
-                       ) -> tuple[CutPlan, int]:
-    """Choose up to ``budget`` negative centres, spread over hazard classes and frames.
+@dataclass(frozen=True, eq=False)
+class DepthBands:
+    """Depth strata of the ``"gt"`` negatives (``anomalynav.pipeline.depthmatch``):
+    ``edges`` (k + 1,) m, the positives' ``expected`` depths (m) they were placed on and
+    the negatives planned per band, ``quotas`` (k,; None until planned)."""
 
-    Reads every frame's label (and hazard) image once. Candidates are pixels labelled 2 whose
-    patch fits in the image. Per (frame, class) up to ``budget`` pixels are drawn at random.
-    Order: each class's draws round-robin over its frames (frames in a random order), the
-    classes interleaved round-robin (in a random order); a class or frame that runs out
-    leaves its share to the others. The plan is the first ``budget`` centres of that order,
-    ranked by it, so any prefix (the final, balanced selection takes one) is as evenly
-    spread over classes and frames as the candidates allow. Only counts are needed to find
-    the plan, so memory stays ~4 bytes per draw.
+    edges: np.ndarray
+    expected: np.ndarray
+    quotas: np.ndarray | None = None
 
-    Returns:
-        {frame position: [(u, v, hazard class, rank), ...]} and the number of candidate
-        pixels in all frames.
+
+_Draw = tuple[int, int, np.ndarray]  # (frame, hazard class, (n, 2) int16 u, v)
+
+
+def _draw_candidates(sortie: Sortie, budget: int, seed: int, patch: int,
+                     bands: DepthBands | None, progress: bool
+                     ) -> tuple[list[list[_Draw]], int, np.ndarray]:
+    """Per depth band, random draws of candidate centres per (frame, hazard class).
+
+    Candidates are pixels labelled 2 whose patch fits in the image (and, with ``bands``,
+    whose depth lies within the bands); per (frame, band, class) up to ``budget`` are
+    drawn. Reads every frame's label, hazard (and depth) image once.
+    Returns the draws of each band, the candidate pixels in all frames (any depth) and the
+    candidates per band.
     """
     u_min, u_max, v_min, v_max = centre_bounds(sortie.width, sortie.height, patch)
-    draws: list[tuple[int, int, np.ndarray]] = []  # (frame, class, (n, 2) int16 u, v)
+    k = 1 if bands is None else len(bands.edges) - 1
+    draws: list[list[_Draw]] = [[] for _ in range(k)]
+    per_band = np.zeros(k, dtype=np.int64)
     n_candidates = 0
     for i in tqdm(range(len(sortie)), desc="plan negatives", unit="frame",
                   disable=None if progress else True):
@@ -243,24 +280,39 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
         if label is None:
             raise InputError("negatives='gt' needs ground-truth label images; missing",
                              sortie.frame_path(i, "label"))
-        hazard = sortie.truth(i, "hazard")
         vv, uu = np.nonzero(label[v_min:v_max + 1, u_min:u_max + 1] == LABEL_UNTRAVERSABLE)
         n_candidates += len(vv)
         if not len(vv) or budget <= 0:
             continue
         vv, uu = vv + v_min, uu + u_min
+        band = (np.zeros(len(vv), dtype=np.int64) if bands is None
+                else band_index(sortie.depth(i)[vv, uu], bands.edges))
+        per_band += np.bincount(band[band >= 0], minlength=k)
+        hazard = sortie.truth(i, "hazard")
         cls = (hazard[vv, uu] if hazard is not None
                else np.full(len(vv), UNKNOWN_HAZARD, dtype=np.int64))
         rng = np.random.default_rng([seed, _STREAM_NEG_PIXELS, i])
-        for c in np.unique(cls).tolist():
-            idx = np.flatnonzero(cls == c)
-            pick = idx[rng.choice(len(idx), size=min(len(idx), budget), replace=False)]
-            draws.append((i, int(c), np.stack([uu[pick], vv[pick]], 1).astype(np.int16)))
-    if not draws:
-        return {}, n_candidates
+        for b in np.unique(band[band >= 0]).tolist():
+            for c in np.unique(cls[band == b]).tolist():
+                idx = np.flatnonzero((band == b) & (cls == c))
+                pick = idx[rng.choice(len(idx), size=min(len(idx), budget), replace=False)]
+                draws[b].append((i, int(c), np.stack([uu[pick], vv[pick]], 1)
+                                 .astype(np.int16)))
+    return draws, n_candidates, per_band
 
-    rng = np.random.default_rng([seed, _STREAM_NEG_ORDER])
-    frame_rank = rng.permutation(len(sortie))
+
+def _rank_draws(draws: list[_Draw], budget: int, n_frames: int, rng: np.random.Generator
+                ) -> list[tuple[int, int, int, int]]:
+    """The first ``budget`` centres of ``draws``, spread over hazard classes and frames.
+
+    Order: each class's draws round-robin over its frames (frames in a random order), the
+    classes interleaved round-robin (in a random order); a class or frame that runs out
+    leaves its share to the others, so any prefix is as evenly spread as the candidates
+    allow. Returns (frame, u, v, class) in that order.
+    """
+    if not draws or budget <= 0:
+        return []
+    frame_rank = rng.permutation(n_frames)
     classes = sorted({c for _, c, _ in draws})
     class_rank = rng.permutation(len(classes))
     ci = np.array([classes.index(c) for _, c, _ in draws])
@@ -273,8 +325,7 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
         frames = np.array([draws[m][0] for m in members])
         take[members] = _round_robin_quota(n[members], int(class_quota[k]), frame_rank[frames])
 
-    # Rank the planned centres in the global order: within a class by (draw number, frame
-    # rank), then position-in-class, class rank.
+    # Within a class by (draw number, frame rank), then position-in-class, class rank.
     sel = [(m, r) for m in range(len(draws)) for r in range(int(take[m]))]
     m_arr = np.array([m for m, _ in sel], dtype=np.int64)
     r_arr = np.array([r for _, r in sel], dtype=np.int64)
@@ -285,12 +336,47 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int, progr
     pos_in_class = np.empty(len(sel), dtype=np.int64)
     pos_in_class[in_class] = np.arange(len(sel)) - starts[c_arr[in_class]]
     order = np.lexsort((c_arr, pos_in_class))
-    plan: CutPlan = {}
-    for rank, k in enumerate(order.tolist()):
+    out = []
+    for k in order.tolist():
         m, r = int(m_arr[k]), int(r_arr[k])
         i, c, uv = draws[m]
-        plan.setdefault(i, []).append((int(uv[r, 0]), int(uv[r, 1]), c, float(rank)))
-    return plan, n_candidates
+        out.append((i, int(uv[r, 0]), int(uv[r, 1]), c))
+    return out
+
+
+def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int,
+                       bands: DepthBands | None, progress: bool
+                       ) -> tuple[CutPlan, int, np.ndarray, DepthBands | None]:
+    """Choose negative centres from the label images, spread over hazard classes, frames
+    and (with ``bands``) depth bands: up to ``budget`` in all, shared among the bands by
+    ``band_quotas``.
+
+    Each band is ranked by ``_rank_draws``; the bands are interleaved in proportion to
+    their quotas, so any prefix of the ranks keeps the bands' proportions. Only counts are
+    needed to find the plan, so memory stays ~4 bytes per draw.
+
+    Returns:
+        {frame position: [(u, v, hazard class, rank), ...]}, the number of candidate pixels
+        in all frames, the candidates per band and ``bands`` with its quotas.
+    """
+    draws, n_candidates, per_band = _draw_candidates(sortie, budget, seed, patch, bands,
+                                                     progress)
+    if bands is None:
+        quotas = np.full(1, budget)
+    else:
+        quotas = band_quotas(bands.expected, bands.edges, budget, per_band)
+        bands = dataclasses.replace(bands, quotas=quotas)
+    keyed: list[tuple[float, int, int, int, int]] = []
+    for b, band_draws in enumerate(draws):
+        stream = [seed, _STREAM_NEG_ORDER] if bands is None else [seed, _STREAM_NEG_ORDER, b]
+        ranked = _rank_draws(band_draws, int(quotas[b]), len(sortie),
+                             np.random.default_rng(stream))
+        keyed += [((k + 0.5) / int(quotas[b]), b, *t) for k, t in enumerate(ranked)]
+    keyed.sort(key=lambda t: (t[0], t[1]))
+    plan: CutPlan = {}
+    for rank, (_, _, i, u, v, c) in enumerate(keyed):
+        plan.setdefault(i, []).append((u, v, c, float(rank)))
+    return plan, n_candidates, per_band, bands
 
 
 def _label_plans(labels: LabelEntries, pos_bound: int, limit: int | None, seed: int,
@@ -339,6 +425,8 @@ class ExtractPlan:
         label_positives: label-file positive centres per frame position (selection key).
         negative_candidates: pixels or entries negatives were drawn from.
         frames: (sorted) frame positions that give a patch, the only frames read.
+        bands: the depth bands negatives were matched in (None: not matched).
+        band_candidates: (k,) candidate pixels per depth band (None: not matched).
     """
 
     views: Views
@@ -350,6 +438,8 @@ class ExtractPlan:
     label_positives: CutPlan
     negative_candidates: int
     frames: list[int]
+    bands: DepthBands | None = None
+    band_candidates: np.ndarray | None = None
 
 
 def plan_extract(sortie: Sortie, settings: ExtractSettings, progress: bool = False
@@ -383,9 +473,15 @@ def plan_extract(sortie: Sortie, settings: ExtractSettings, progress: bool = Fal
     neg_plan: CutPlan = {}
     pos_labelled: CutPlan = {}
     neg_candidates = 0
+    bands = band_candidates = None
+    if settings.depth_matched and views.in_view.any():
+        expected = expected_positive_depths(views, priority, settings.max_views)
+        bands = DepthBands(band_edges(expected, settings.depth_bands), expected)
     if settings.negatives == "gt":
-        neg_plan, neg_candidates = _plan_gt_negatives(sortie, pos_bound, seed, PATCH_SIZE,
-                                                      progress)
+        neg_plan, neg_candidates, band_candidates, bands = _plan_gt_negatives(
+            sortie, pos_bound, seed, PATCH_SIZE, bands, progress)
+        if bands is None:
+            band_candidates = None
         if neg_candidates == 0:
             raise InputError("negatives='gt' but no frame has a pixel labelled untraversable "
                              "(2) with its patch inside the image", sortie.root)
@@ -399,7 +495,7 @@ def plan_extract(sortie: Sortie, settings: ExtractSettings, progress: bool = Fal
     return ExtractPlan(views=views, priority=priority, select_key=select_key,
                        by_frame=by_frame, labels=labels, negatives=neg_plan,
                        label_positives=pos_labelled, negative_candidates=neg_candidates,
-                       frames=frames)
+                       frames=frames, bands=bands, band_candidates=band_candidates)
 
 
 # --------------------------------------------------------------------------------------------
@@ -585,9 +681,35 @@ class Selection:
     negatives: list[PatchSample]
 
 
-def select_samples(cuts: Cuts, settings: ExtractSettings) -> Selection:
+def _band_matched(cuts: Cuts, edges: np.ndarray, limit: int | None) -> Selection:
+    """As many positives as negatives in every depth band (``matched_counts``); positives
+    by their random selection keys, negatives by plan order."""
+    k = len(edges) - 1
+    pos_band = band_index(np.array([s.z_measured for s in cuts.positives], dtype=np.float64),
+                          edges, clip=True)
+    neg_band = band_index(np.array([s.z_measured for s in cuts.negatives], dtype=np.float64),
+                          edges, clip=True)
+    keep = matched_counts(np.bincount(pos_band[pos_band >= 0], minlength=k),
+                          np.bincount(neg_band[neg_band >= 0], minlength=k), limit)
+    positives: list[PatchSample] = []
+    negatives: list[PatchSample] = []
+    for b in range(k):
+        positives += sorted((s for s, sb in zip(cuts.positives, pos_band, strict=True)
+                             if sb == b), key=lambda s: s.pick)[: keep[b]]
+        negatives += sorted((s for s, sb in zip(cuts.negatives, neg_band, strict=True)
+                             if sb == b), key=lambda s: s.rank)[: keep[b]]
+    positives.sort(key=lambda s: (s.frame, s.source, s.foothold, s.v, s.u))
+    negatives.sort(key=lambda s: (s.frame, s.v, s.u))
+    return Selection(positives=positives, negatives=negatives)
+
+
+def select_samples(cuts: Cuts, settings: ExtractSettings, bands: DepthBands | None = None
+                   ) -> Selection:
     """Balance and cap: as many positives as negatives (when there are negatives), each at
-    most ``limit``; positives by their random selection keys, negatives by plan order."""
+    most ``limit``; positives by their random selection keys, negatives by plan order.
+    With depth ``bands`` (``ExtractPlan.bands``) the balance holds in every band."""
+    if bands is not None:
+        return _band_matched(cuts, bands.edges, settings.limit)
     positives = cuts.positives
     with_negatives = settings.negatives is not None
     n_keep = min(len(positives), len(cuts.negatives)) if with_negatives else len(positives)
@@ -715,6 +837,35 @@ def _ground_truth(selection: Selection) -> dict[str, Any]:
     return gt
 
 
+def _depth_summary(plan: ExtractPlan, cuts: Cuts, selection: Selection
+                   ) -> tuple[dict[str, Any], list[str]]:
+    """Centre depths of what was written (both classes) and, when matched, per band; and
+    the warnings they call for (``depth_warnings``)."""
+    pos = depth_stats([s.z_measured for s in selection.positives])
+    neg = depth_stats([s.z_measured for s in selection.negatives])
+    out: dict[str, Any] = {"pos": pos, "neg": neg, "matched": plan.bands is not None}
+    matchable = 0
+    if plan.bands is not None and plan.band_candidates is not None:
+        edges = plan.bands.edges
+        k = len(edges) - 1
+
+        def per_band(samples: list[PatchSample]) -> list[int]:
+            z = np.array([s.z_measured for s in samples], dtype=np.float64)
+            b = band_index(z, edges, clip=True)
+            return np.bincount(b[b >= 0], minlength=k).tolist()
+
+        matchable = len(cuts.positives)
+        out["bands"] = {"edges_m": [float(e) for e in edges],
+                        "positives_cut": per_band(cuts.positives),
+                        "negative_candidates": plan.band_candidates.tolist(),
+                        "negatives_planned": np.asarray(plan.bands.quotas).tolist(),
+                        "negatives_cut": per_band(cuts.negatives),
+                        "written_per_class": per_band(selection.positives)}
+    warnings = (depth_warnings(pos, neg, plan.bands is not None, len(selection.positives),
+                               matchable) if selection.negatives else [])
+    return out, warnings
+
+
 def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Selection,
                     settings: ExtractSettings) -> dict[str, Any]:
     """The summary.json of an extract (see ``extract_sortie``)."""
@@ -730,6 +881,7 @@ def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Se
         "neg_by_hazard": dict(sorted(Counter(_hazard_name(s.hazard) for s in negs).items())),
     }
     labels = plan.labels
+    depth, warnings = _depth_summary(plan, cuts, selection)
     return {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
@@ -738,7 +890,7 @@ def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Se
         "size": [sortie.width, sortie.height],
         "options": {"negatives": settings.negatives, "limit": settings.limit,
                     "window": settings.window, "seed": settings.seed,
-                    "rules": settings.rules.as_dict()},
+                    "depth_bands": settings.depth_bands, "rules": settings.rules.as_dict()},
         "counts": counts,
         "footholds": {"total": len(sortie.footholds), "seen": int(seen.sum()),
                       "written": len(written)},
@@ -747,6 +899,8 @@ def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Se
         "label_file": None if labels is None else {
             "entries": len(labels.rows), "duplicates_dropped": labels.duplicates},
         "ground_truth": _ground_truth(selection),
+        "centre_depth_m": depth,
+        "warnings": warnings,
         "per_frame": _per_frame(sortie, views, status, selection),
         "files": {"pos": "pos" if positives else None, "neg": "neg" if negs else None,
                   "patches": "patches.csv"},
@@ -775,7 +929,8 @@ def extract_sortie(sortie_path: str | Path, out: str | Path,
     foothold; (3) those patches (raw rgb, depth, points, normals; centre at the rounded
     projected pixel) written to ``out/pos/``; (4) negatives to ``out/neg/``. Positives and
     negatives are then balanced (the larger side subsampled to the smaller, seeded) and each
-    capped at ``limit``.
+    capped at ``limit``; ``"gt"`` negatives are depth-matched by default (the balance
+    holds per depth band, ``ExtractSettings.depth_bands``).
 
     Args:
         sortie_path: a sortie folder (``read_sortie``).
@@ -790,7 +945,9 @@ def extract_sortie(sortie_path: str | Path, out: str | Path,
         written), ``footholds``, ``ground_truth`` (share of positive centres on pixels
         labelled traversable, of negative centres on untraversable ones; when the sortie has
         label images), ``label_file`` (distinct entries, duplicates dropped; None without
-        one), ``per_frame`` and the options used. ``out/patches.csv`` lists every
+        one), ``centre_depth_m`` (quantiles of both classes' centre depths and, when
+        matched, counts per depth band), ``warnings`` (e.g. negatives far from the
+        positives' depths), ``per_frame`` and the options used. ``out/patches.csv`` lists every
         sample's centre (frame number, u, v), source, foothold index, ground-truth label and
         hazard class at the centre, projected and measured depth.
     Raises:
@@ -805,7 +962,13 @@ def extract_sortie(sortie_path: str | Path, out: str | Path,
     if not cuts.positives:
         raise InputError(_why_no_positives(sortie, plan.views, cuts.status,
                                            settings.horizon_m), sortie.root)
-    selection = select_samples(cuts, settings)
+    selection = select_samples(cuts, settings, plan.bands)
+    if plan.bands is not None and not selection.positives:
+        edges = plan.bands.edges
+        raise InputError(f"no pixel labelled untraversable lies at the footholds' depths "
+                         f"({edges[0]:.2f}-{edges[-1]:.2f} m), so no negative can be depth-"
+                         "matched; --depth-bands 0 extracts negatives at any depth",
+                         sortie.root)
     summary = extract_summary(sortie, plan, cuts, selection, settings)
     write_extract(out, sortie, selection, summary)
     return summary
