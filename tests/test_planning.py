@@ -114,6 +114,36 @@ def test_lethal_cells_are_never_crossed() -> None:
     assert (straight.cells[:, 0] == 0).all()
 
 
+def test_lethal_p_means_what_its_help_says(tmp_path: Path) -> None:
+    """Issue 17: the old --max-anomaly help read the wrong way round. --lethal-p's help says
+    cells whose P(traversable) is *below* the value are lethal: through the CLI, a wall at
+    P = 0.5 is crossed straight with --lethal-p 0.5 (not below it) and never with 0.51,
+    so a higher value is the stricter one."""
+    import typer
+
+    from anomalynav.apps.cli import app, main
+    from anomalynav.pipeline.mapping import save_map
+
+    option = next(o for o in typer.main.get_command(app).commands["plan"].params
+                  if o.name == "lethal_p")
+    assert option.help.startswith("Known cells whose P(traversable) is below this are lethal")
+    prob = np.full((7, 9), 0.9)
+    prob[:, 4] = 0.5
+    prob[6, 4] = 0.9  # the only way round
+    tmap = small_map(prob)
+    save_map(tmap, tmp_path / "map")
+    rows = {}
+    for value in ("0.5", "0.51"):
+        out = tmp_path / f"plan{value}"
+        assert main(["plan", str(tmp_path / "map"), "--start", "0.5,0.5", "--goal", "8.5,0.5",
+                     "--lethal-p", value, "--free-p", "0.9", "--k", "1", "--out",
+                     str(out)]) == 0
+        xy = read_path_csv(out / "path.csv")
+        rows[value] = np.floor(xy[np.abs(xy[:, 0] - 4.5) < 0.5, 1]).astype(int)
+    assert (rows["0.5"] == 0).all()       # straight through the wall: not lethal
+    assert (rows["0.51"] == 6).all()      # below 0.51: lethal, round by the top row
+
+
 def unknown_wall_map() -> TraversabilityMap:
     """7 x 11 cells of 1 m, sure ground, column 5 unknown except in the top row."""
     prob = np.full((7, 11), 0.9)
