@@ -9,7 +9,8 @@ is one cell, so the same graph scores patches (call it once per patch, or on a f
 | head | in the graph |
 |---|---|
 | ``gauss`` | window mean and std by separable average pools, Mahalanobis distance |
-| ``svdd``, ``nvp`` | the encoder's map, then ``||y - c||^2 (- R^2)`` or ``-log p(y)`` per cell |
+| ``svdd``, ``nvp`` | the encoder's map, then ``||y - c||^2 (- R^2)`` per cell, or ``-log p(y)``
+  with the cells' vectors as columns (``FlowColumns``) |
 | ``ae`` (+ gauss) | the encoder's map, then an ONNX ``Loop`` over the rows of cells: each cell's
   embedding decoded to its own 32x32 patch and compared with the frame's window there, so
   memory stays that of one row (the fused score adds ``log(d / d50)`` of the gauss head) |
@@ -26,6 +27,7 @@ from __future__ import annotations
 
 import copy
 import json
+import math
 import tempfile
 import warnings
 from pathlib import Path
@@ -43,8 +45,9 @@ from anomalynav.models.anomaly import AnomalyModel
 from anomalynav.models.autoencoder import subpixel
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.detector import Detector
+from anomalynav.models.flow import FlowHead
 
-__all__ = ["OPSET", "DenseScores", "export_onnx", "metadata"]
+__all__ = ["OPSET", "DenseScores", "FlowColumns", "export_onnx", "metadata"]
 
 OPSET = 18
 INPUT, OUTPUT = "x", "cells"
@@ -80,6 +83,51 @@ with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; its 
     _row_errors = torch.jit.script(_row_errors_eager)
 
 
+class FlowColumns(nn.Module):
+    """``FlowHead.nll`` of a (1, D, h, w) feature map -> (1, h, w), the vectors as columns.
+
+    The (D, h*w) view of an NCHW map is free, and each coupling's permutation then gathers
+    whole rows (contiguous); on (h*w, D) rows ONNX Runtime's ``Gather`` along the last axis
+    took ~40 ms per coupling of an 848x480 frame, a quarter of the flow's time. The GEMMs
+    run as W @ X with the weights as ``AffineCoupling.plan`` lays them out, transposed.
+    """
+
+    def __init__(self, head: FlowHead) -> None:
+        super().__init__()
+        inv_std = 1.0 / head.std.detach()
+        self.register_buffer("scale", inv_std[:, None].clone())
+        self.register_buffer("shift", (-head.mean.detach() * inv_std)[:, None].clone())
+        self.const = float(0.5 * head.flow.dim * math.log(2 * math.pi)
+                           + head.std.log().sum())
+        self.layout: list[tuple[bool, int, float]] = []  # (permuted, split, clamp)
+        for k, coupling in enumerate(head.flow.couplings):
+            c = coupling.plan()
+            if c.perm is not None:
+                self.register_buffer(f"perm{k}", c.perm.clone())
+            for name, w, b in (("1", c.w1, c.b1), ("2", c.w2, c.b2), ("3", c.w3, c.b3)):
+                self.register_buffer(f"w{name}_{k}", w.t().contiguous())
+                self.register_buffer(f"b{name}_{k}", b[:, None].clone())
+            self.layout.append((c.perm is not None, c.split, c.clamp))
+
+    def forward(self, y: torch.Tensor) -> torch.Tensor:
+        """(1, D, h, w) embeddings -> (1, h, w) -log p(y)."""
+        d, h, w = y.shape[1], y.shape[2], y.shape[3]
+        x = y.reshape(d, h * w) * self.scale + self.shift
+        logdet = torch.zeros_like(x[0])
+        for k, (permuted, split, clamp) in enumerate(self.layout):
+            if permuted:
+                x = x.index_select(0, getattr(self, f"perm{k}"))
+            x1, x2 = x[:split], x[split:]
+            hid = torch.relu(getattr(self, f"w1_{k}") @ x1 + getattr(self, f"b1_{k}"))
+            hid = torch.relu(getattr(self, f"w2_{k}") @ hid + getattr(self, f"b2_{k}"))
+            st = getattr(self, f"w3_{k}") @ hid + getattr(self, f"b3_{k}")
+            s = clamp * torch.tanh(st[: d - split] / clamp)
+            logdet = logdet + s.sum(dim=0)
+            x = torch.cat([x1, x2 * torch.exp(s) + st[d - split:]], dim=0)
+        nll = 0.5 * x.square().sum(dim=0) + self.const - logdet
+        return nll.reshape(1, h, w)
+
+
 class DenseScores(nn.Module):
     """The exported graph: (1, C, H, W) float32 -> (1, h, w) cell scores of ``model``."""
 
@@ -92,6 +140,7 @@ class DenseScores(nn.Module):
             self.register_buffer("w2", w2.clone())
             self.register_buffer("s3", subpixel(w3.contiguous()))
             self.register_buffer("s4", s4.contiguous())
+        self.flow = None if model.flow is None else FlowColumns(model.flow)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """Cell scores of a frame (or of one 32x32 patch: (1, 1, 1))."""
@@ -99,6 +148,8 @@ class DenseScores(nn.Module):
         if m.head == "gauss":
             return m.gauss.score_map(x)
         y = m.encoder(x)
+        if self.flow is not None:
+            return self.flow(y)
         if m.decoder is None:
             return m.head_score(y)
         err = _row_errors(x, y, self.w1, self.w2, self.s3, self.s4, self.slope)
