@@ -16,6 +16,10 @@ import os
 
 import pytest
 
+# The thread count moves results, and tests compare numbers across CLI calls: a fixed count,
+# not ``auto`` (which follows the machine's load at each start). test_threads.py tests auto.
+os.environ.setdefault("ANOMALYNAV_THREADS", "2")
+
 
 def pytest_addoption(parser: pytest.Parser) -> None:
     """Options of the generated bad-input suite (environment variables as defaults)."""

@@ -173,8 +173,9 @@ def test_monitor_is_logged_but_selects_nothing(flat: dict, tmp_path: Path) -> No
         train, monitor=(test, neg), log_dir=tmp_path / "logs", progress=False)
     np.testing.assert_array_equal(watched.score(test), plain.score(test))
     assert watched.threshold_ == plain.threshold_
-    lines = [json.loads(s) for s in (tmp_path / "logs" / "train_log.jsonl").read_text()
-             .splitlines()]
+    note, *lines = [json.loads(s) for s in (tmp_path / "logs" / "train_log.jsonl").read_text()
+                    .splitlines()]
+    assert note["note"]["threads"] == torch.get_num_threads()  # the run's facts come first
     assert [r["stage"] for r in lines] == ["pretrain"] * 2 + ["main"] * 2
     assert all(0.0 <= r["monitor_auroc"] <= 1.0 and r["val_loss"] is not None for r in lines)
     assert list((tmp_path / "logs").glob("events.out.tfevents.*"))

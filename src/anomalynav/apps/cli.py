@@ -16,6 +16,7 @@ from typing import TYPE_CHECKING, Annotated
 import typer
 
 from anomalynav.apps.study_cli import study_app
+from anomalynav.apps.threads import Threads, release_threads, use_threads
 from anomalynav.atomic import check_apart
 from anomalynav.errors import InputError, Terminated, naming
 from anomalynav.models.methods import (
@@ -61,6 +62,13 @@ def _load_detector(run_dir: Path, device: str | None) -> ScoringModel:
     from anomalynav.deploy.runtime import load_model
 
     return load_model(run_dir, device=None if device is None else parse_device(device))
+
+
+def _is_torch_run(path: Path) -> bool:
+    """Whether ``path`` names a run folder (scored with torch), not an exported .onnx."""
+    from anomalynav.deploy.runtime import ONNX_SUFFIX
+
+    return path.suffix != ONNX_SUFFIX
 
 
 def _model_path(path: Path) -> Path:
@@ -116,9 +124,11 @@ def train(
         help="Folder under DATA_ROOT of a few (10-100) labelled untraversable patches to "
              "train on (ae and svdd methods: Deep SAD's term pushes their scores up).")
                          ] = None,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Train a detector on traversable patches; writes model.safetensors, model.json, logs/."""
+    use_threads(threads, load_torch=True)
     from anomalynav.data.modalities import ModalitySet
 
     method_spec(method)
@@ -171,9 +181,11 @@ def evaluate(
         "--json", help="Write the metrics here (the ROC plot goes next to it).")] = None,
     roc: Annotated[Path | None, typer.Option(help="Write the ROC plot (PNG) here.")] = None,
     device: ScoringDevice = None,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Score test patches; print AUROC and TPR@5%FPR (traversable = positive class)."""
+    use_threads(threads, load_torch=_is_torch_run(run_dir))
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
     from anomalynav.metrics import (
@@ -383,9 +395,11 @@ def infer(
         help="Also compute per-pixel AUROC against the sortie's ground-truth labels.")
                         ] = False,
     device: ScoringDevice = None,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Dense anomaly maps for every frame: float scores (.npy) and Fig. 4-style overlays."""
+    use_threads(threads, load_torch=_is_torch_run(run_dir))
     _model_path(run_dir)
     _existing_dir(sortie, "sortie")
     from anomalynav.pipeline.infer import infer_sortie
@@ -441,11 +455,13 @@ def map_(
         help="The robot's step limit (m): cells standing more than this above the lowest "
              "cell within 0.2 m are untraversable whatever the detector says; 0 switches it "
              "off (default 0.12).")] = None,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Project every frame's scores to 3D and fuse them into a 2D traversability grid; cells
     are traversable, uncertain or untraversable by a rule calibrated on the robot's own
     footholds (map.json decision, calibration.png)."""
+    use_threads(threads, load_torch=len(inputs) == 2 and _is_torch_run(inputs[0]))
     from anomalynav.data.artifacts import check_map_out, read_score_maps
     from anomalynav.pipeline.infer import score_maps
     from anomalynav.pipeline.mapping import MapSettings, build_map, map_errors_line, save_map
@@ -580,10 +596,12 @@ def navigate(
              "only steps on observed ground.")] = 3.0,
     seed: Annotated[int, typer.Option(help="Gait phase and sensor noise.")] = 0,
     device: ScoringDevice = None,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Walk to a goal in the simulator, closed loop: see, score, map, plan, step; judged
     by where the feet land (footholds on ground-truth hazards, by class)."""
+    use_threads(threads, load_torch=run_dir is not None and _is_torch_run(run_dir))
     from anomalynav.navigation.closed_loop import NavigateSettings
     from anomalynav.navigation.navigate import navigate as run_navigation
     from anomalynav.pipeline.planning import CostModel
@@ -642,9 +660,11 @@ def export(
 def demo(
     out: Annotated[Path, typer.Option("--out", help="Output folder.")] = Path("demo-output"),
     seed: Annotated[int, typer.Option(help="Random seed.")] = 0,
+    threads: Threads = None,
     progress: Progress = True,
 ) -> None:
     """Simulate, extract, train three models, evaluate on five conditions, write a report."""
+    use_threads(threads, load_torch=True)
     from anomalynav.apps.demo import run_demo
     from anomalynav.apps.demo_config import DemoConfig
 
@@ -683,6 +703,7 @@ def main(argv: list[str] | None = None) -> int:
     except SystemExit as exc:
         return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
     finally:
+        release_threads()
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
     return 0

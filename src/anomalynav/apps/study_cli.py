@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 
+from anomalynav.apps.threads import Threads, use_threads
+from anomalynav.cores import ENV_THREADS
 from anomalynav.errors import InputError, Terminated
 from anomalynav.models.methods import DEFAULT_PRESET
 
@@ -54,7 +56,8 @@ def table(
     train_limit: Annotated[int | None, typer.Option(
         help="Train on a seeded subsample of this many patches.")] = None,
     threads: Annotated[int | None, typer.Option(
-        help="Torch threads per run (default: CPUs // jobs).")] = None,
+        help="Threads per run (default: the cores this process may use minus those busy "
+             f"at start-up, or ${ENV_THREADS}, divided among --jobs).")] = None,
     preset: Annotated[str, typer.Option(help="robust (default), fast or paper.")
                       ] = DEFAULT_PRESET,
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
@@ -62,6 +65,7 @@ def table(
     progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
 ) -> None:
     """Train and evaluate every cell of Table I; rerunning resumes where it stopped."""
+    use_threads(None, load_torch=True)
     from anomalynav.experiments import BackendSettings, TableSettings, TrainConfig, run_table
 
     settings = TableSettings(
@@ -109,6 +113,7 @@ def incremental(
     progress: Annotated[bool, typer.Option(help="Progress bar.")] = True,
 ) -> None:
     """The paper's incremental study: base, then base + each added set; ROC per condition."""
+    use_threads(None, load_torch=True)
     from anomalynav.experiments import (
         BackendSettings,
         IncrementalSettings,
@@ -134,8 +139,10 @@ def timing(
     modalities: Annotated[str, typer.Option(help="Modality set.")] = "RGB+G+N",
     device: Annotated[str, typer.Option(help="auto, cpu or cuda.")] = "auto",
     repeats: Annotated[int, typer.Option(help="Timed calls per method.")] = 20,
+    threads: Threads = None,
 ) -> None:
     """Table III: dense inference time (ms, Hz) per method at 848x480."""
+    use_threads(threads, load_torch=True)
     from anomalynav.experiments import run_timing
 
     names = methods if methods == "all" else [m.strip() for m in methods.split(",")]

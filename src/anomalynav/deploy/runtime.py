@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from anomalynav.cores import usable_cores
+from anomalynav.cores import current_threads
 from anomalynav.data.modalities import ModalitySet, Preprocessing
 from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
@@ -101,14 +101,15 @@ class OnnxDetector:
     @classmethod
     def load(cls, path: str | Path, threads: int | None = None) -> OnnxDetector:
         """Open ``path`` on ONNX Runtime's CPU provider with ``threads`` intra-op threads
-        (default: one per core this process may use); InputError naming it if unusable."""
+        (default: ``cores.current_threads()``, what ``--threads`` set, else one per usable
+        core); InputError naming it if unusable."""
         import onnxruntime as ort
 
         path = Path(path)
         if not path.is_file():
             raise InputError("missing ONNX model file", path)
         if threads is None:
-            threads = usable_cores()
+            threads = current_threads()
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
         options.log_severity_level = 3

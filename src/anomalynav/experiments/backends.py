@@ -5,9 +5,11 @@ database before submitting it and writes the row when the run comes back, so the
 has one writer per study process and rows never come from two places.
 
 - ``InlineBackend`` (``--backend local --jobs 1``): one run at a time in this process.
-- ``ProcessBackend`` (``--backend local --jobs N``): N spawned worker processes, torch
-  threads split between them (``threads = cpus // N``). Workers die with the driver (Linux
-  ``PR_SET_PDEATHSIG`` plus a parent watchdog), so a killed study leaves nothing running.
+- ``ProcessBackend`` (``--backend local --jobs N``): N spawned worker processes, the
+  threads split between them (``threads = cores.current_threads() // N``: the study's
+  ``--threads``-style count, by default the usable cores minus the busy ones). Workers die
+  with the driver (Linux ``PR_SET_PDEATHSIG`` plus a parent watchdog), so a killed study
+  leaves nothing running.
 - ``RayBackend`` (``--backend ray [--address ADDR]``): one Ray task per run
   (``num_cpus=cpus_per_task``, torch threads = cpus_per_task). The driver loads the data
   once and puts it into the object store, so worker nodes need anomalynav installed but not
@@ -31,6 +33,7 @@ import time
 from collections.abc import Sequence
 from typing import Any, Protocol
 
+from anomalynav.cores import current_threads
 from anomalynav.errors import InputError
 from anomalynav.experiments.runner import DataSpec, LoadedData, RunOutcome, RunTask, execute
 
@@ -84,7 +87,7 @@ class InlineBackend:
     slots = 1
 
     def __init__(self, threads: int | None = None) -> None:
-        self.threads = threads or os.cpu_count() or 1
+        self.threads = threads or current_threads()
 
     def submit(self, task: RunTask) -> _Pending:
         return _Pending(task)
@@ -150,7 +153,7 @@ class ProcessBackend:
         if jobs < 1:
             raise InputError(f"--jobs must be at least 1, got {jobs}")
         self.slots = jobs
-        self.threads = threads or max(1, (os.cpu_count() or 1) // jobs)
+        self.threads = threads or max(1, current_threads() // jobs)
         self._pool = cf.ProcessPoolExecutor(
             max_workers=jobs, mp_context=multiprocessing.get_context("spawn"),
             initializer=_init_worker, initargs=(self.threads, os.getpid()))
@@ -263,7 +266,8 @@ def make_backend(backend: str, jobs: int = 1, address: str | None = None,
                  threads: int | None = None, **ray_options: Any) -> Backend:
     """``local`` (jobs 1: in-process; more: a process pool) or ``ray``.
 
-    ``threads``: torch threads per local run (default: CPUs // jobs); Ray runs use
+    ``threads``: torch threads per local run (default: ``cores.current_threads()`` //
+    jobs); Ray runs use
     ``cpus_per_task`` threads.
     """
     check_backend_options(backend, jobs=jobs, address=address, threads=threads)

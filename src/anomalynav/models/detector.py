@@ -300,8 +300,11 @@ class Detector:
                                                           for m in monitor),
                        None if negatives is None else _as_model_input(negatives.x, device))
         augment = settings.augment if modalities.channel_names[0] == "R" else None
-        model, history = self._train(spec, settings, augment, split, device,
-                                     TrainLog(log_dir), progress)
+        threads = {"threads": torch.get_num_threads(),
+                   "interop_threads": torch.get_num_interop_threads()}
+        log = TrainLog(log_dir)
+        log.note({**threads, "device": str(device)})
+        model, history = self._train(spec, settings, augment, split, device, log, progress)
         model.eval()
         model.requires_grad_(False)
         held = split.val if len(val_idx) else split.train
@@ -321,7 +324,7 @@ class Detector:
             float(np.quantile(scores, self.threshold_quantile)), threshold_info,
             settings.to_dict(), history,
             {"n_patches": len(train), "n_train": len(train_idx),
-             "n_heldout": len(val_idx), "names_sha256": _names_hash(train.names),
+             "n_heldout": len(val_idx), **threads, "names_sha256": _names_hash(train.names),
              "modalities": str(modalities),
              "centre_depth_m": _centre_depth_quantiles(train),
              "n_negatives": 0 if negatives is None else len(negatives),

@@ -148,7 +148,9 @@ def resolve_settings(preset: str, *, frozen_encoder: bool, epochs: int | None = 
 
 
 class TrainLog:
-    """Per-epoch records to TensorBoard (``log_dir``) and ``log_dir/train_log.jsonl``.
+    """Per-epoch records to TensorBoard (``log_dir``) and ``log_dir/train_log.jsonl``; a
+    ``{"note": ...}`` line before them holds facts about the run (``Detector.fit``: its
+    thread counts and device).
 
     With ``log_dir=None`` it only keeps the records in memory (``records``).
     """
@@ -174,6 +176,14 @@ class TrainLog:
                     self._writer.add_scalar(f"{record['stage']}/{key}", record[key],
                                             record["epoch"])
             self._jsonl.write(json.dumps(record) + "\n")
+            self._jsonl.flush()
+
+    def note(self, record: dict[str, Any]) -> None:
+        """Store one fact about the run (no epoch), e.g. its thread count, as a JSON line
+        (``{"note": ...}``) and a TensorBoard text."""
+        if self._writer is not None and self._jsonl is not None:
+            self._writer.add_text("run", json.dumps(record))
+            self._jsonl.write(json.dumps({"note": record}) + "\n")
             self._jsonl.flush()
 
     def close(self) -> None:

@@ -26,7 +26,6 @@ import functools
 import itertools
 import json
 import math
-import os
 from collections import Counter, deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
@@ -38,6 +37,7 @@ import numpy as np
 from tqdm import tqdm
 
 from anomalynav.atomic import atomic_dir, check_replaceable
+from anomalynav.cores import current_threads
 from anomalynav.data.anna import EXTRACT_FORMAT, write_anna
 from anomalynav.data.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
@@ -626,7 +626,7 @@ def _frames_with_geometry(sortie: Sortie, frames: list[int], window: int
     order, so the output does not depend on the thread timing.
     """
     load = functools.partial(_load_frame, sortie, window)
-    workers = max(1, min(_WORKERS, os.cpu_count() or 1))
+    workers = max(1, min(_WORKERS, current_threads()))
     with ThreadPoolExecutor(max_workers=workers) as pool:
         pending: deque[Future[tuple[int, Frame, FrameGeometry]]] = deque()
         it = iter(frames)

@@ -19,7 +19,6 @@ from __future__ import annotations
 import array
 import json
 import math
-import os
 import queue
 import threading
 import time
@@ -35,6 +34,7 @@ from tqdm import tqdm
 
 from anomalynav import camera
 from anomalynav.atomic import check_replaceable
+from anomalynav.cores import current_threads
 from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import SortieWriter, camera_matrix
 from anomalynav.errors import InputError
@@ -1033,7 +1033,7 @@ def _write_sortie(reader: BagReader, cfg: IngestConfig, bag: Path, out: Path,
     bar = tqdm(total=n, disable=not progress, unit="frame", desc="ingest", dynamic_ncols=True)
     try:
         with SortieWriter(out, K=info.K, width=info.width, height=info.height, camera=cam,
-                          meta=meta, workers=max(1, min(4, os.cpu_count() or 1))) as w:
+                          meta=meta, workers=max(1, min(4, current_threads()))) as w:
             sink = _FrameSink(w, bar)
             try:
                 written = _second_pass(reader, cfg, bag, plan, sink)

@@ -47,6 +47,7 @@ from tqdm import tqdm
 
 from anomalynav import __version__
 from anomalynav.atomic import atomic_dir, check_replaceable
+from anomalynav.cores import usable_cores
 from anomalynav.data.anna import EXTRACT_FORMAT, write_anna
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.data.sortie import (
@@ -568,7 +569,7 @@ def build_validation_set(out: Path, *, seed: int = 0, n_train: int = 3000, n_tes
     check_replaceable(out, "manifest.json", FORMAT_NAME, "a validation set")
     t0, load0 = time.perf_counter(), list(os.getloadavg())
     jobs = plan_jobs(seed, n_train, n_test, scale=scale, frames=frames)
-    n_workers = workers or max(1, min(2, os.cpu_count() or 1))
+    n_workers = workers or max(1, min(2, usable_cores()))
     with atomic_dir(out) as tmp:
         work = tmp / ".work"
         work.mkdir()
