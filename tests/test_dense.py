@@ -262,3 +262,11 @@ def test_infer_evaluate_scores_once(tmp_path: Path, monkeypatch: pytest.MonkeyPa
     assert len(calls) == 3
     printed = capsys.readouterr().out
     assert json.loads(printed[printed.index("{"):]) == json.loads(json.dumps(expect))
+    # the rates at the model's threshold and the depth bands, printed for people too
+    overall = expect["overall"]
+    assert overall["threshold"] == pytest.approx(fitted.threshold_)
+    assert (f"traversable rejected {100 * overall['traversable_rejected']:.1f} %, "
+            f"untraversable accepted {100 * overall['untraversable_accepted']:.1f} %"
+            in printed)
+    assert "by centre depth:" in printed and sum(
+        b["n_pos"] for b in expect["by_depth"].values()) == overall["n_pos"]

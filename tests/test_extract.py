@@ -451,6 +451,7 @@ def test_sim_limit_and_seed(sim_sortie: Path, tmp_path: Path) -> None:
     extract_sortie(sim_sortie, tmp_path / "b", ExtractSettings(negatives="gt", limit=50, seed=5),
                    progress=False)
     assert a["counts"]["pos"] == a["counts"]["neg"] == 50
+    assert not any("depth matching kept" in w for w in a["warnings"])  # the limit's doing
     assert _tree_hash(tmp_path / "a") == _tree_hash(tmp_path / "b")
 
 

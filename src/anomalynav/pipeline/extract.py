@@ -837,10 +837,11 @@ def _ground_truth(selection: Selection) -> dict[str, Any]:
     return gt
 
 
-def _depth_summary(plan: ExtractPlan, cuts: Cuts, selection: Selection
+def _depth_summary(plan: ExtractPlan, cuts: Cuts, selection: Selection, limit: int | None
                    ) -> tuple[dict[str, Any], list[str]]:
     """Centre depths of what was written (both classes) and, when matched, per band; and
-    the warnings they call for (``depth_warnings``)."""
+    the warnings they call for (``depth_warnings``: matching is judged against the
+    positives ``limit`` would have kept anyway)."""
     pos = depth_stats([s.z_measured for s in selection.positives])
     neg = depth_stats([s.z_measured for s in selection.negatives])
     out: dict[str, Any] = {"pos": pos, "neg": neg, "matched": plan.bands is not None}
@@ -854,7 +855,7 @@ def _depth_summary(plan: ExtractPlan, cuts: Cuts, selection: Selection
             b = band_index(z, edges, clip=True)
             return np.bincount(b[b >= 0], minlength=k).tolist()
 
-        matchable = len(cuts.positives)
+        matchable = len(cuts.positives) if limit is None else min(limit, len(cuts.positives))
         out["bands"] = {"edges_m": [float(e) for e in edges],
                         "positives_cut": per_band(cuts.positives),
                         "negative_candidates": plan.band_candidates.tolist(),
@@ -881,7 +882,7 @@ def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Se
         "neg_by_hazard": dict(sorted(Counter(_hazard_name(s.hazard) for s in negs).items())),
     }
     labels = plan.labels
-    depth, warnings = _depth_summary(plan, cuts, selection)
+    depth, warnings = _depth_summary(plan, cuts, selection, settings.limit)
     return {
         "format": FORMAT_NAME,
         "version": FORMAT_VERSION,
