@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -18,44 +18,40 @@ if TYPE_CHECKING:
     from anomalynav.data.patchset import PatchSet
 
 
-def _results_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[str]) -> Table:
+def _by_model_and_condition(results: Sequence[Mapping[str, Any]], conditions: Sequence[str],
+                            cell: Callable[[Mapping[str, Any]], Cell | None]) -> Table:
+    """One row per model, one column per condition; ``cell`` renders a result ("–" where
+    there is none or it gives None)."""
     models = list(dict.fromkeys(r["model"] for r in results))
     by = {(r["model"], r["condition"]): r for r in results}
-    best = {c: max((by[m, c]["auroc"] for m in models if (m, c) in by), default=None)
-            for c in conditions}
     rows = []
     for m in models:
-        row = [Cell(m)]
-        for c in conditions:
-            r = by.get((m, c))
-            if r is None:
-                row.append(Cell("–"))
-                continue
-            row.append(Cell(f"{r['auroc']:.3f} / {r['tpr_at_5fpr']:.3f}",
-                            best=r["auroc"] == best[c], color=auroc_css(r["auroc"])))
-        rows.append(row)
+        cells = [None if (m, c) not in by else cell(by[m, c]) for c in conditions]
+        rows.append([Cell(m), *(Cell("–") if x is None else x for x in cells)])
     return Table(header=["model", *conditions], rows=rows)
+
+
+def _results_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[str]) -> Table:
+    """AUROC / TPR@5%FPR, the best AUROC per condition in bold, coloured as Table I."""
+    best = {c: max((r["auroc"] for r in results if r["condition"] == c), default=None)
+            for c in conditions}
+    return _by_model_and_condition(results, conditions, lambda r: Cell(
+        f"{r['auroc']:.3f} / {r['tpr_at_5fpr']:.3f}", best=r["auroc"] == best[r["condition"]],
+        color=auroc_css(r["auroc"])))
 
 
 def _threshold_table(results: Sequence[Mapping[str, Any]], conditions: Sequence[str]
                      ) -> Table:
     """Per model and condition: traversable rejected / untraversable accepted at the model's
     threshold, coloured by the worse of the two (red: a collapsed threshold)."""
-    models = list(dict.fromkeys(r["model"] for r in results))
-    by = {(r["model"], r["condition"]): r for r in results}
-    rows = []
-    for m in models:
-        row = [Cell(m)]
-        for c in conditions:
-            r = by.get((m, c))
-            if r is None or r.get("traversable_rejected") is None:
-                row.append(Cell("–"))
-                continue
-            rej, acc = r["traversable_rejected"], r["untraversable_accepted"]
-            row.append(Cell(f"{100 * rej:.1f} % / {100 * acc:.1f} %",
-                            color=auroc_css(1.0 - max(rej, acc))))
-        rows.append(row)
-    return Table(header=["model", *conditions], rows=rows)
+    def cell(r: Mapping[str, Any]) -> Cell | None:
+        rej, acc = r.get("traversable_rejected"), r.get("untraversable_accepted")
+        if rej is None or acc is None:
+            return None
+        return Cell(f"{100 * rej:.1f} % / {100 * acc:.1f} %",
+                    color=auroc_css(1.0 - max(rej, acc)))
+
+    return _by_model_and_condition(results, conditions, cell)
 
 
 def _extremes(scores: tuple[np.ndarray, np.ndarray], test: tuple[PatchSet, PatchSet],
