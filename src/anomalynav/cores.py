@@ -113,9 +113,15 @@ def current_threads() -> int:
 def _torch_threads(n: int, load: bool) -> Iterator[None]:
     """Torch's intra-op threads (and its inter-op ones, which torch lets a process set only
     once, before any inter-op work), restored on exit. Without ``load`` torch is only set
-    if already imported (a later import reads ``OMP_NUM_THREADS``); never without torch."""
+    if already imported; one imported inside the block reads ``OMP_NUM_THREADS`` and is
+    reset to one thread per usable core on exit. Never without torch."""
     if "torch" not in sys.modules and not load:
-        yield
+        try:
+            yield
+        finally:
+            torch = sys.modules.get("torch")
+            if torch is not None:
+                torch.set_num_threads(usable_cores())
         return
     try:
         import torch
@@ -134,19 +140,7 @@ def _torch_threads(n: int, load: bool) -> Iterator[None]:
 
 @contextlib.contextmanager
 def _numba_threads(n: int) -> Iterator[None]:
-    """numba's threads if numba is loaded (its import takes ~0.6 s), else the variable it
-    reads at import; restored on exit."""
-    if "numba" not in sys.modules:
-        before = os.environ.get("NUMBA_NUM_THREADS")
-        os.environ["NUMBA_NUM_THREADS"] = str(n)
-        try:
-            yield
-        finally:
-            if before is None:
-                os.environ.pop("NUMBA_NUM_THREADS", None)
-            else:
-                os.environ["NUMBA_NUM_THREADS"] = before
-        return
+    """numba's threads (at most its launch-time pool), restored on exit."""
     import numba
 
     previous = numba.get_num_threads()

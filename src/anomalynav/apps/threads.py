@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 from typing import Annotated
 
+import click
 import typer
 
 from anomalynav.cores import ENV_THREADS, resolve_threads, thread_limit
@@ -26,6 +27,9 @@ def use_threads(value: str | None, load_torch: bool = False) -> int:
     ``release_threads``; returns the count."""
     n = resolve_threads(value)
     _limits.enter_context(thread_limit(n, load_torch))
+    ctx = click.get_current_context(silent=True)
+    if ctx is not None:  # also when the command runs outside main(): undone as it ends
+        ctx.call_on_close(release_threads)
     return n
 
 

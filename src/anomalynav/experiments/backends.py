@@ -137,7 +137,8 @@ def _die_with_parent(parent: int) -> None:
 
 def _init_worker(threads: int, parent: int) -> None:
     """Worker start: torch threads, die with the driver, ignore Ctrl-C (the driver handles it)."""
-    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS"):
+    for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS", "OPENBLAS_NUM_THREADS",
+                "NUMBA_NUM_THREADS"):
         os.environ[var] = str(threads)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     _die_with_parent(parent)

@@ -34,7 +34,7 @@ import torch
 from anomalynav import __version__
 from anomalynav.atomic import atomic_file
 from anomalynav.data.modalities import ModalitySet, Preprocessing
-from anomalynav.data.patchset import PATCH_SIZE, PatchSet
+from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number, read_json
 from anomalynav.metrics import evaluate_scores
@@ -650,7 +650,7 @@ def _score_quantiles(scores: np.ndarray) -> dict[str, float]:
 
 def _centre_depth_quantiles(train: PatchSet) -> dict[str, float] | None:
     """Quantiles of the training patches' centre depth (m): the range the model knows."""
-    z = train.depth[:, PATCH_SIZE // 2, PATCH_SIZE // 2]
+    z = train.centre_depth
     z = z[np.isfinite(z) & (z > 0)]
     if z.size == 0:
         return None

@@ -74,7 +74,8 @@ def band_quotas(expected: np.ndarray, edges: np.ndarray, budget: int, available:
     scaled down in proportion when the bands that have candidates expect more than
     ``budget`` (a band without candidates keeps no positive either), at most the
     ``available`` candidates."""
-    counts = np.bincount(band_index(expected, edges, clip=True), minlength=len(edges) - 1)
+    band = band_index(expected, edges, clip=True)
+    counts = np.bincount(band[band >= 0], minlength=len(edges) - 1)
     counts = np.where(np.asarray(available) > 0, counts, 0).astype(np.float64)
     scale = min(1.0, budget / max(1.0, float(counts.sum())))
     return np.minimum(np.ceil(counts * scale * PLAN_SLACK).astype(np.int64), available)

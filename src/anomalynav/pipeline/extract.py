@@ -348,12 +348,12 @@ def _plan_gt_negatives(sortie: Sortie, budget: int, seed: int, patch: int,
                        bands: DepthBands | None, progress: bool
                        ) -> tuple[CutPlan, int, np.ndarray, DepthBands | None]:
     """Choose negative centres from the label images, spread over hazard classes, frames
-    and (with ``bands``) depth bands: up to ``budget`` in all, shared among the bands by
-    ``band_quotas``.
+    and (with ``bands``) depth bands: up to ``budget`` in all without bands; with them
+    each band's ``band_quotas`` share (``PLAN_SLACK`` more than the positives expected
+    there, so up to ~1.25 x ``budget``), the matched selection keeping equal counts per band.
 
-    Each band is ranked by ``_rank_draws``; the bands are interleaved in proportion to
-    their quotas, so any prefix of the ranks keeps the bands' proportions. Only counts are
-    needed to find the plan, so memory stays ~4 bytes per draw.
+    Each band is ranked by ``_rank_draws``; the bands are interleaved by rank / quota.
+    Only counts are needed to find the plan, so memory stays ~4 bytes per draw.
 
     Returns:
         {frame position: [(u, v, hazard class, rank), ...]}, the number of candidate pixels
