@@ -36,7 +36,12 @@ class SimSettings:
             and-rescue ground with every hazard class, D435-like 848x480 camera) or
             ``valsite`` (a harder rescue ground on ground materials the other worlds never
             use, D435-like camera; for validation sets, ``anomalynav.sim.validation``).
-        condition: sun, twilight, rain, wet or fire.
+        condition: sun, twilight, rain, wet or fire; or a schedule of them separated by
+            commas (``sun,twilight,rain``): the walk is split into equal spans of time,
+            one per condition in order, so the light or the weather changes mid-walk
+            (``anomalynav online`` is measured on such sorties). Puddles of a wet condition
+            are water (a hazard) in the whole sortie's world truth and the robot never
+            steps into them; only the frames of a wet span show them filled.
         frames: number of frames (1..100000), evenly timed over one walk of the route.
         seed: sortie seed (>= 0): camera pitch, gait phase, small path offset, all noise.
         resolution: (W, H) pixels, 16..4096 each; default per world. Intrinsics scale with it.
@@ -65,9 +70,10 @@ class SimSettings:
     def __post_init__(self) -> None:
         if self.world not in WORLDS:
             raise InputError(f"unknown world {self.world!r}; choose one of {', '.join(WORLDS)}")
-        if self.condition not in CONDITIONS:
-            raise InputError(f"unknown condition {self.condition!r}; choose one of "
-                             f"{', '.join(CONDITIONS)}")
+        for name in self.schedule:
+            if name not in CONDITIONS:
+                raise InputError(f"unknown condition {name!r}; choose one of "
+                                 f"{', '.join(CONDITIONS)} (or a comma-separated schedule)")
         if not isinstance(self.frames, int | np.integer) or not 1 <= self.frames <= 100_000:
             raise InputError(f"frames must be an integer from 1 to 100000, got {self.frames!r}")
         for name, value in (("seed", self.seed), ("world seed", self.world_seed)):
@@ -91,6 +97,16 @@ class SimSettings:
                              f"-0.3..1, got {mount!r}")
 
     @property
+    def schedule(self) -> tuple[str, ...]:
+        """The conditions in walking order (one, unless ``condition`` is a schedule)."""
+        return tuple(part.strip() for part in str(self.condition).split(","))
+
+    def condition_at(self, i: int) -> str:
+        """The condition of frame ``i``: its span of the schedule, equal spans in time."""
+        n = len(self.schedule)
+        return self.schedule[min(i * n // self.frames, n - 1)]
+
+    @property
     def world_seed_used(self) -> int:
         """The world seed walked: ``world_seed``, else 0 for ``site`` and ``valsite`` and
         ``seed`` for ``base``."""
@@ -107,6 +123,17 @@ class SimSettings:
         return cam.resized(int(self.resolution[0]), int(self.resolution[1]))
 
 
+def _spans(settings: SimSettings) -> list[dict[str, object]]:
+    """The schedule as sortie.json records it: each condition's first and last frame."""
+    names = [settings.condition_at(i) for i in range(settings.frames)]
+    spans: list[dict[str, object]] = []
+    for i, name in enumerate(names):
+        if not spans or names[i - 1] != name:
+            spans.append({"condition": name, "first_frame": i, "last_frame": i})
+        spans[-1]["last_frame"] = i
+    return spans
+
+
 def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) -> Path:
     """Simulate one sortie and write it to ``out`` (atomically; replaces an old sortie).
 
@@ -115,13 +142,11 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
     """
     out = Path(out)
     check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie")
-    world, condition, frames, seed = (settings.world, settings.condition, settings.frames,
-                                      settings.seed)
-    cond = CONDITIONS[condition]
-    cond_id = list(CONDITIONS).index(condition)
+    world, frames, seed = settings.world, settings.frames, settings.seed
     wseed = settings.world_seed_used
     w = build_world(world, wseed)
-    truth = w.truth_for(cond.puddles)
+    wet = {name: CONDITIONS[name].puddles for name in settings.schedule}
+    truth = w.truth_for(any(wet.values()))
     cam = settings.camera
 
     pitch_rng = np.random.default_rng([seed, _PITCH])
@@ -137,19 +162,25 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
         raise RuntimeError(f"{int(off.sum())} footholds off traversable ground "
                            f"({world} world {wseed})")
 
+    spans = _spans(settings)
     meta = {"source": "anomalynav simulator", "world": world, "world_seed": wseed,
-            "condition": condition, "seed": int(seed),
+            "condition": ",".join(settings.schedule), "seed": int(seed),
+            **({"conditions": spans} if len(spans) > 1 else {}),
             "robot": {**robot.as_dict(), "drift": settings.drift},
             "simulator": {"version": __version__, "noise": bool(settings.noise),
-                          "sun_direction": cond.sun_direction(w.sun_azimuth).tolist(),
+                          "sun_direction": CONDITIONS[settings.schedule[0]].sun_direction(
+                              w.sun_azimuth).tolist(),
                           "duration_s": path.duration}}
     with SortieWriter(out, K=cam.K, width=cam.width, height=cam.height,
                       camera=cam.as_dict(), meta=meta) as writer:
-        for i in tqdm(range(frames), desc=f"{world}/{condition}", disable=not progress,
-                      unit="frame"):
+        for i in tqdm(range(frames), desc=f"{world}/{settings.condition}",
+                      disable=not progress, unit="frame"):
+            name = settings.condition_at(i)
+            cond_id = list(CONDITIONS).index(name)
             rng = np.random.default_rng([seed, _FRAME, cond_id, i])
-            frame = render(w, truth, cam, path.true_T_world_camera[i], cond, rng,
-                           time=float(path.frame_stamps[i]), noise=settings.noise)
+            frame = render(w, w.truth_for(wet[name]), cam, path.true_T_world_camera[i],
+                           CONDITIONS[name], rng, time=float(path.frame_stamps[i]),
+                           noise=settings.noise)
             writer.add_frame(path.frame_stamps[i], frame.rgb, frame.depth,
                              path.T_world_camera[i], label=frame.label, hazard=frame.hazard)
         writer.set_footholds(path.foot_stamps, path.feet, path.foot_xyz)
