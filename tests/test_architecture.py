@@ -26,7 +26,7 @@ PACKAGE_DIR = Path(anomalynav.__file__).parent
 LAYERS: tuple[str | set[str], ...] = (
     "apps",
     {"experiments", "navigation"},
-    {"ros", "sim"},
+    {"ros", "sim", "online"},
     "pipeline",
     "deploy",
     {"models", "viz"},

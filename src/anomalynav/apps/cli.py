@@ -271,7 +271,10 @@ def simulate(
     world: Annotated[str, typer.Option(
         help="base (park/forest/farm), site (rescue ground) or valsite (the validation set's "
              "ground: materials and hazards no other world has).")] = "site",
-    condition: Annotated[str, typer.Option(help="sun, twilight, rain, wet or fire.")] = "sun",
+    condition: Annotated[str, typer.Option(
+        help="sun, twilight, rain, wet or fire; or a comma-separated schedule "
+             "(sun,twilight,rain): the condition changes mid-walk, equal spans of time.")
+    ] = "sun",
     frames: Annotated[int, typer.Option(help="Number of frames.")] = 100,
     seed: Annotated[int, typer.Option(help="Random seed; same seed, same files.")] = 0,
     resolution: Annotated[str | None, typer.Option(
@@ -420,6 +423,63 @@ def infer(
                            + threshold_line(metrics["overall"]))
             typer.echo(by_depth_lines(metrics["by_depth"]))
             typer.echo(json.dumps(metrics, indent=1))
+
+
+@app.command()
+def online(
+    sortie: Annotated[Path, typer.Argument(help="Sortie folder, replayed frame by frame.")],
+    out: Annotated[Path, typer.Option("--out", help="Output folder: an infer folder (score "
+                                      "maps, overlays) plus updates.jsonl and model/.")],
+    model: Annotated[Path | None, typer.Option(
+        help="A gauss run folder written by 'train' to start from (its Gaussian counts as "
+             "--prior-weight footholds' rows).")] = None,
+    from_scratch: Annotated[bool, typer.Option(
+        "--from-scratch", help="Start with no model: frames score as unknown until "
+                               "--min-rows rows of footholds were seen.")] = False,
+    modalities: Annotated[str, typer.Option(
+        help="From scratch: the channel stack.")] = "RGB+G+N",
+    buffer_frames: Annotated[int, typer.Option(
+        help="Recent frames a new touchdown can be seen in.")] = 16,
+    recent_rows: Annotated[int, typer.Option(help="Newest positive rows fitted on.")] = 600,
+    replay_rows: Annotated[int, typer.Option(
+        help="Reservoir of older rows kept (replay: old ground is not forgotten).")] = 600,
+    prior_weight: Annotated[float, typer.Option(
+        help="How many rows the starting model counts as.")] = 200.0,
+    min_rows: Annotated[int, typer.Option(
+        help="From scratch: rows before the first model.")] = 20,
+    seed: Annotated[int, typer.Option(help="Seed of the view cap and the reservoir.")] = 0,
+    overlays: Annotated[bool, typer.Option(help="Write overlay PNGs.")] = True,
+    threads: Threads = None,
+    progress: Progress = True,
+) -> None:
+    """Learn while walking: score each frame with the current model, adapt it from the
+    footholds that follow (no labels used)."""
+    use_threads(threads, load_torch=True)
+    if (model is None) == (not from_scratch):
+        raise InputError("give either --model RUN (a gauss run) or --from-scratch")
+    _existing_dir(sortie, "sortie")
+    import statistics
+
+    from anomalynav.online import OnlineSettings, online_sortie
+
+    settings = OnlineSettings(buffer_frames=buffer_frames, recent_rows=recent_rows,
+                              replay_rows=replay_rows, prior_weight=prior_weight,
+                              min_rows=min_rows, seed=seed)
+    base = None
+    if model is not None:
+        if not _is_torch_run(model):
+            raise InputError(f"{model}: online learning needs a run folder, not an exported "
+                             f"model")
+        base = _load_detector(_model_path(model), "cpu")
+    with naming(sortie):
+        summary = online_sortie(base, sortie, out, settings=settings, modalities=modalities,
+                                overlays=overlays, progress=progress)
+    seconds = [f["seconds"] for f in summary["frames"]]
+    typer.echo(f"{len(seconds)} frames, {summary['online']['updates']} updates, median "
+               f"{1000 * statistics.median(seconds):.0f} ms per frame; written to {out}")
+    metrics = summary["pixel_metrics"]
+    if metrics is not None and metrics["overall"] is not None:
+        typer.echo(f"pixel AUROC as streamed {metrics['overall']['auroc']:.4f}")
 
 
 @app.command("map")
