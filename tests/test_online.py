@@ -22,6 +22,7 @@ from anomalynav.data.sortie import read_sortie
 from anomalynav.errors import InputError
 from anomalynav.models.detector import Detector
 from anomalynav.online import OnlineLearner, OnlineSettings
+from anomalynav.online.evaluate import auroc_curves, recovery, window_auroc
 from anomalynav.online.memory import SamplePool
 from anomalynav.sim import SimSettings, simulate_sortie
 
@@ -214,3 +215,21 @@ def test_adapting_from_a_gauss_run_starts_from_its_gaussian(changing_sortie: Pat
     adapted = Detector.load(out / "model")
     assert not np.allclose(adapted.model_.gauss.mean.numpy(), 0.2)  # it learnt
     assert json.loads((out / "infer.json").read_text())["online"]["start"] == "adapted"
+
+
+def test_recovery_is_the_first_window_from_which_a_stream_stays_close() -> None:
+    good = (np.array([0.0, 0.1]), np.array([1.0, 1.1]))  # AUROC 1
+    bad = (np.array([1.0, 1.1]), np.array([0.0, 0.1]))   # AUROC 0
+    ref = {i: good for i in range(8)}
+    late = {i: bad if i in (0, 1, 4) else good for i in range(8)}  # recovers, dips, recovers
+    never = {i: bad for i in range(8)}
+    stamps = np.arange(8) * 0.5
+    spans = [{"condition": "rain", "first_frame": 0, "last_frame": 7}]
+    rec = recovery({"ref": ref, "late": late, "never": never}, spans, stamps, 2, "ref")[0]
+    # window 4-5 pools a bad frame with a good one (AUROC 0.5): from window 6-7 on, 3.5 s
+    assert rec["late_within_after_s"] == 3.5
+    assert rec["never_within_after_s"] is None
+    assert rec["ref"] == 1.0 and rec["never"] == 0.0
+    assert window_auroc(late, range(2, 4)) == 1.0
+    # frames 0-3: two bad, two good (AUROC 0.5); 4-7: one bad, three good (48 of 64 pairs)
+    assert auroc_curves({"late": late}, stamps, 4)["late"] == [(1.5, 0.5), (3.5, 0.75)]

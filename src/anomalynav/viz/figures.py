@@ -8,7 +8,7 @@ LaTeX / HTML tables and the ``evaluate`` command all draw with these functions.
 from __future__ import annotations
 
 import io
-from collections.abc import Mapping
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -74,6 +74,33 @@ EVALUATE_ROC = RocStyle(size=(4.5, 4.5), dpi=120,
                         legend_auroc=True, chance_line=True)
 
 
+def auroc_over_time_figure(curves: Mapping[str, Sequence[tuple[float, float]]],
+                           changes: Sequence[tuple[float, str]]) -> bytes:
+    """Windowed AUROC over walking time, one line per model, as PNG bytes.
+
+    ``curves`` maps a legend name to (seconds, AUROC) points; ``changes`` gives the
+    seconds and name of each condition's start, drawn as labelled vertical lines.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(8, 3.6), dpi=110)
+    for name, pts in curves.items():
+        if pts:
+            t, a = zip(*pts, strict=True)
+            ax.plot(t, a, marker="o", ms=3, label=name)
+    for t0, name in changes:
+        ax.axvline(t0, color="0.6", lw=0.8)
+        ax.text(t0 + 1, 0.02, name, transform=ax.get_xaxis_transform())
+    ax.set(xlabel="walking time (s)", ylabel="pixel AUROC (windows of frames)")
+    ax.legend(loc="lower left", fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    return figure_png(fig)
+
+
 def roc_figure(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], title: str,
                style: RocStyle = REPORT_ROC) -> bytes:
     """ROC curves with the dashed 5 % FPR line, as PNG bytes.
@@ -127,5 +154,6 @@ def patch_grid(rgb: np.ndarray, traversable: np.ndarray, scale: int = 2, cols: i
     return buf.tobytes()
 
 
-__all__ = ["EVALUATE_ROC", "REPORT_ROC", "RocStyle", "auroc_css", "auroc_rgb", "figure_png",
+__all__ = ["EVALUATE_ROC", "REPORT_ROC", "RocStyle", "auroc_css", "auroc_over_time_figure",
+           "auroc_rgb", "figure_png",
            "patch_grid", "roc_figure"]
