@@ -16,6 +16,7 @@ from anomalynav.apps.demo_report import (
     export_section,
     map_section,
     navigate_section,
+    online_section,
     write_demo_report,
 )
 from anomalynav.viz.figures import auroc_css
@@ -59,7 +60,18 @@ def _fake_inputs(tmp: Path) -> dict:
                                                "every": 5, "difference": 6.8e-9,
                                                "pixel_auroc": {"torch": 0.8945571557,
                                                                "onnxruntime": 0.8945571625}},
-                                              "nvp-fixed RGB+G+N")]}
+                                              "nvp-fixed RGB+G+N"),
+                               online_section(_online(sheet.read_bytes()), "gauss RGB+G+N")]}
+
+
+def _online(figure: bytes) -> dict:
+    spans = [{"condition": "sun", "frames": [0, 39], "frozen": 0.99, "adapted": 0.995,
+              "from scratch": None},
+             {"condition": "rain", "frames": [40, 79], "frozen": 0.8123, "adapted": 0.9871,
+              "from scratch": 0.97}]
+    return {"frames": 80, "window": 10, "spans": spans, "updates": {"adapted": 77},
+            "overall": {"frozen": 0.9, "adapted": 0.99, "from scratch": 0.98},
+            "figure": figure}
 
 
 def _navigation(tmp: Path) -> dict:
@@ -77,7 +89,8 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     html = path.read_text()
     assert "src=\"http" not in html and "href=\"http" not in html, "external resource"
     images = re.findall(r'src="data:image/png;base64,([^"]+)"', html)
-    assert len(images) == 2 + 2 + 1 + 1 + 1  # ROCs, patch grids, map, navigate, one sheet
+    assert len(images) == 2 + 2 + 1 + 1 + 1 + 1  # ROCs, patch grids, map, navigate, online,
+    # one sheet
     for data in images:
         img = cv2.imdecode(np.frombuffer(base64.b64decode(data), np.uint8), cv2.IMREAD_COLOR)
         assert img is not None and img.size > 0
@@ -101,6 +114,8 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     assert '<table id="navigate">' in dom
     assert "stuck (did not move for 8 frames)" in dom and "2 of 166 (mud: 2)" in dom
     assert "did not reach the goal safely" in dom
+    assert '<table id="online">' in dom and "77 updates" in dom
+    assert "0.812" in dom and "0.987" in dom and "whole walk" in dom
     screenshot = cv2.imread(str(shot))
     assert screenshot is not None and screenshot.std() > 5, "blank page"
 

@@ -22,10 +22,12 @@ import numpy as np
 
 from anomalynav import __version__
 from anomalynav.apps.demo_config import CONDITIONS, DemoConfig
+from anomalynav.apps.demo_online import online_walk
 from anomalynav.apps.demo_report import (
     export_section,
     map_section,
     navigate_section,
+    online_section,
     write_demo_report,
 )
 from anomalynav.atomic import atomic_file
@@ -188,12 +190,14 @@ def _evaluate(d: DemoRun, det: Detector, method: str, modalities: str) -> None:
 
 
 def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], first: str,
-            exported: dict[str, Any] | None) -> Path:
+            exported: dict[str, Any] | None, online: dict[str, Any] | None) -> Path:
     """Write ``results.json`` and ``report.html``; returns the report's path."""
     payload = {"version": __version__, "config": asdict(d.config), "results": d.results,
                "stage_seconds": d.timer.seconds, "extraction": d.summaries,
                "route_map": {k: v for k, v in route_map.items() if k != "figure"},
-               "navigate": navigation, "export": exported}
+               "navigate": navigation, "export": exported,
+               "online": None if online is None else {k: v for k, v in online.items()
+                                                       if k != "figure"}}
     with atomic_file(d.out / "results.json") as tmp:
         tmp.write_text(json.dumps(payload, indent=1, default=str) + "\n")
     return write_demo_report(d.out / "report.html", results=d.results, scores=d.scores,
@@ -204,7 +208,9 @@ def _report(d: DemoRun, route_map: dict[str, Any], navigation: dict[str, Any], f
                                                                / "navigate.png").read_bytes(),
                                                   first),
                                  *([] if exported is None
-                                   else [export_section(exported, EXPORTED)])])
+                                   else [export_section(exported, EXPORTED)]),
+                                 *([] if online is None
+                                   else [online_section(online, ONLINE_MODEL)])])
 
 
 #: The demo ``make demo`` runs.
@@ -218,7 +224,8 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     Steps: simulate, extract, train and evaluate each model of ``config.models``, map and
     plan with the first model on the sunny site sortie, navigate the sunny site with it
     from the route's start to its end (closed loop), export nvp-fixed to ONNX and check its
-    pixel AUROC against torch's, report.
+    pixel AUROC against torch's, walk the site while the light changes and learn online
+    from the gauss model, report.
     """
     out = Path(out)
     _check_out(out)
@@ -241,7 +248,12 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
         with d.timer.stage(f"export {EXPORTED} to ONNX"):
             exported = export_check(d.runs[EXPORTED], d.sorties / "site_sun",
                                     out / "onnx" / "nvp-fixed_RGB+G+N.onnx")
-    report = _report(d, route_map, navigation, first, exported)
+    online = None
+    if ONLINE_MODEL in d.runs:
+        with d.timer.stage(f"online ({ONLINE_MODEL}, site sun -> twilight -> rain)"):
+            online = online_walk(d.runs[ONLINE_MODEL], d.sorties / "site_changing",
+                                 config.online_frames, config.seed + 200, progress)
+    report = _report(d, route_map, navigation, first, exported, online)
     total = sum(d.timer.seconds.values())
     print(f"demo finished in {total / 60:.1f} min; report: {report.resolve()}")
     return report
@@ -263,6 +275,8 @@ def navigate_site(run: Path, out: Path, progress: bool = True) -> dict[str, Any]
 
 #: The demo model exported to ONNX and checked against torch (issue 15).
 EXPORTED = "nvp-fixed RGB+G+N"
+#: The demo model online learning starts from (issue 16: its Gaussian refits exactly).
+ONLINE_MODEL = "gauss RGB+G+N"
 
 
 def export_check(run: Path, sortie_dir: Path, to: Path, every: int = 5) -> dict[str, Any]:

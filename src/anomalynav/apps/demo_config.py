@@ -21,6 +21,8 @@ class DemoConfig:
     site_frames: int = 50
     map_frames: int = 150
     test_limit: int = 400
+    #: Frames of the walk whose light changes (online learning, 424x240).
+    online_frames: int = 120
     seed: int = 0
     #: The default detector first (it maps and navigates), the paper's best, the baseline.
     models: tuple[tuple[str, str], ...] = (("ae-gauss", "RGB+G+N"), ("nvp-fixed", "RGB+G+N"),

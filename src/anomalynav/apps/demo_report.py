@@ -206,3 +206,29 @@ def export_section(result: Mapping[str, Any], model: str) -> Section:
               f"with ONNX Runtime (no torch): pixel AUROC {a['torch']:.6f} and "
               f"{a['onnxruntime']:.6f}, a difference of {result['difference']:.1e}."])
 
+
+
+def online_section(result: Mapping[str, Any], model: str) -> Section:
+    """The learning-while-walking section: AUROC over time on a walk whose light changes."""
+    names = list(result["overall"])
+
+    def cell(v: float | None) -> Cell:
+        return Cell("–") if v is None else Cell(f"{v:.3f}", color=auroc_css(v))
+
+    rows = [[Cell(r["condition"]), Cell(f"{r['frames'][0]}-{r['frames'][1]}"),
+             *(cell(r[n]) for n in names)] for r in result["spans"]]
+    rows.append([Cell("whole walk"), Cell(f"0-{result['frames'] - 1}"),
+                 *(cell(result["overall"][n]) for n in names)])
+    return Section(
+        "Learning while walking: a walk whose light changes",
+        text=[f"The site is walked once while the light goes from sun to twilight to rain "
+              f"({result['frames']} frames at 424x240). Every frame is scored by the "
+              f"{model} model trained on the sunny base sorties as it is (frozen), by "
+              f"anomalynav online starting from it (adapted: the Gaussian refits from the "
+              f"footholds that follow each frame, {result['updates']['adapted']} updates) "
+              f"and by anomalynav online from scratch (unknown until its first footholds). "
+              "Pixel AUROC over the labelled pixels 0.3-4 m away (the map's range); the "
+              "labels are read only here, never by the learner."],
+        table=Table(["condition", "frames", *names], rows), table_id="online",
+        figures=[Figure(result["figure"], f"pixel AUROC over windows of {result['window']} "
+                                          "frames; vertical lines: the light changes")])
