@@ -111,12 +111,14 @@ def score_streams(work: Path, sortie_path: Path) -> tuple[dict[str, PerFrame], l
 
 
 def _write_cache(path: Path, streams: dict[str, PerFrame], seconds: list[float]) -> None:
+    """Store every stream's per-frame labelled scores and the per-frame seconds (npz)."""
     arrays = {f"{name}/{i}/{k}": v[k] for name, per in streams.items()
               for i, v in per.items() for k in (0, 1)}
     np.savez(path, seconds=np.array(seconds), **arrays)
 
 
 def _read_cache(path: Path) -> tuple[dict[str, PerFrame], list[float]]:
+    """Inverse of ``_write_cache``."""
     data = np.load(path)
     streams: dict[str, PerFrame] = {}
     for key in data.files:
@@ -129,6 +131,7 @@ def _read_cache(path: Path) -> tuple[dict[str, PerFrame], list[float]]:
 
 
 def main() -> None:
+    """Simulate (cached), score the four streams (cached), print and write the results."""
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--work", type=Path, default=Path("/tmp/anomalynav-online"))
     ap.add_argument("--world", default="site", choices=("site", "valsite"),

@@ -125,7 +125,7 @@ def test_pool_replay_is_a_uniform_reservoir() -> None:
 
 @pytest.mark.parametrize("bad", [{"buffer_frames": 0}, {"min_rows": 1},
                                  {"threshold_quantile": 1.0}, {"prior_weight": -1.0},
-                                 {"replay_rows": -1}])
+                                 {"replay_rows": -1}, {"heldout_every": 1}])
 def test_bad_settings_are_input_errors(bad: dict[str, object]) -> None:
     with pytest.raises(InputError):
         OnlineSettings(**bad)
@@ -147,6 +147,8 @@ def test_schedule_changes_the_condition_mid_walk(changing_sortie: Path) -> None:
     assert np.mean(rgb[0]) > 1.3 * np.mean(rgb[-1])  # the rain frames are darker
     with pytest.raises(InputError, match="snow"):
         SimSettings(condition="sun,snow")
+    with pytest.raises(InputError, match="at least"):
+        SimSettings(condition="sun,twilight,rain", frames=2)
 
 
 def test_online_cli_writes_an_infer_folder_that_map_reads(changing_sortie: Path,
@@ -157,8 +159,15 @@ def test_online_cli_writes_an_infer_folder_that_map_reads(changing_sortie: Path,
     info = json.loads((out / "infer.json").read_text())
     assert info["format"] == INFER_FORMAT and len(info["frames"]) == 12
     assert info["online"]["updates"] > 0
-    updates = (out / "updates.jsonl").read_text().splitlines()
+    updates = [json.loads(line) for line in (out / "updates.jsonl").read_text().splitlines()]
     assert len(updates) == info["online"]["updates"]
+    assert sum(u["refit"] for u in updates) == info["online"]["refits"] > 0
+    # every frame records the threshold of the model that scored it: the one before its
+    # own touchdowns taught the learner
+    for rec in info["frames"]:
+        before = [u["threshold"] for u in updates if u["frame"] < rec["position"]
+                  and u["threshold"] is not None]
+        assert rec["threshold"] == (before[-1] if before else None)
     assert np.isnan(np.load(out / "scores" / "000000.npy")).all()  # nothing learnt yet
     assert np.isfinite(np.load(out / "scores" / "000011.npy")).any()
     assert (out / "model" / "model.json").exists()
@@ -193,8 +202,16 @@ def test_online_cli_refuses_bad_starts(changing_sortie: Path, tmp_path: Path,
     assert "does not exist" in _error(["online", str(tmp_path / "nope"), "--out", out,
                                        "--from-scratch"], capsys)
     nvp = wrap(random_model("nvp"), "nvp-fixed").save(tmp_path / "nvp")
-    assert "gauss" in _error(["online", str(changing_sortie), "--out", out, "--model",
-                              str(nvp)], capsys)
+    err = _error(["online", str(changing_sortie), "--out", out, "--model", str(nvp)], capsys)
+    assert "gauss" in err and str(nvp) in err  # it names the run, not the sortie
+    assert "--modalities" in _error(["online", str(changing_sortie), "--out", out, "--model",
+                                     str(nvp), "--modalities", "RGB"], capsys)
+    bare = tmp_path / "bare"
+    shutil.copytree(changing_sortie, bare)
+    (bare / "footholds.csv").write_text(
+        (bare / "footholds.csv").read_text().splitlines()[0] + "\n")
+    assert "no footholds" in _error(["online", str(bare), "--out", out, "--from-scratch"],
+                                    capsys)
     assert not (tmp_path / "o").exists()
 
 

@@ -69,7 +69,7 @@ def _online(figure: bytes) -> dict:
               "from scratch": None},
              {"condition": "rain", "frames": [40, 79], "frozen": 0.8123, "adapted": 0.9871,
               "from scratch": 0.97}]
-    return {"frames": 80, "window": 10, "spans": spans, "updates": {"adapted": 77},
+    return {"frames": 80, "window": 10, "spans": spans, "refits": {"adapted": 77},
             "overall": {"frozen": 0.9, "adapted": 0.99, "from scratch": 0.98},
             "figure": figure}
 
@@ -114,7 +114,7 @@ def test_report_is_self_contained_and_renders(tmp_path: Path) -> None:
     assert '<table id="navigate">' in dom
     assert "stuck (did not move for 8 frames)" in dom and "2 of 166 (mud: 2)" in dom
     assert "did not reach the goal safely" in dom
-    assert '<table id="online">' in dom and "77 updates" in dom
+    assert '<table id="online">' in dom and "77 refits" in dom
     assert "0.812" in dom and "0.987" in dom and "whole walk" in dom
     screenshot = cv2.imread(str(shot))
     assert screenshot is not None and screenshot.std() > 5, "blank page"

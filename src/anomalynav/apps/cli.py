@@ -436,8 +436,9 @@ def online(
     from_scratch: Annotated[bool, typer.Option(
         "--from-scratch", help="Start with no model: frames score as unknown until "
                                "--min-rows rows of footholds were seen.")] = False,
-    modalities: Annotated[str, typer.Option(
-        help="From scratch: the channel stack.")] = "RGB+G+N",
+    modalities: Annotated[str | None, typer.Option(
+        help="From scratch: the channel stack (default RGB+G+N; a run brings its own).")
+    ] = None,
     buffer_frames: Annotated[int, typer.Option(
         help="Recent frames a new touchdown can be seen in.")] = 16,
     recent_rows: Annotated[int, typer.Option(help="Newest positive rows fitted on.")] = 600,
@@ -457,10 +458,12 @@ def online(
     use_threads(threads, load_torch=True)
     if (model is None) == (not from_scratch):
         raise InputError("give either --model RUN (a gauss run) or --from-scratch")
+    if model is not None and modalities is not None:
+        raise InputError("--modalities is for --from-scratch; a run brings its own")
     _existing_dir(sortie, "sortie")
     import statistics
 
-    from anomalynav.online import OnlineSettings, online_sortie
+    from anomalynav.online import OnlineSettings, check_online_model, online_sortie
 
     settings = OnlineSettings(buffer_frames=buffer_frames, recent_rows=recent_rows,
                               replay_rows=replay_rows, prior_weight=prior_weight,
@@ -468,14 +471,17 @@ def online(
     base = None
     if model is not None:
         if not _is_torch_run(model):
-            raise InputError(f"{model}: online learning needs a run folder, not an exported "
-                             f"model")
+            raise InputError("online learning needs a run folder, not an exported model",
+                             model)
         base = _load_detector(_model_path(model), "cpu")
+        with naming(model):
+            check_online_model(base)
     with naming(sortie):
-        summary = online_sortie(base, sortie, out, settings=settings, modalities=modalities,
-                                overlays=overlays, progress=progress)
+        summary = online_sortie(base, sortie, out, settings=settings,
+                                modalities=modalities or "RGB+G+N", overlays=overlays,
+                                progress=progress)
     seconds = [f["seconds"] for f in summary["frames"]]
-    typer.echo(f"{len(seconds)} frames, {summary['online']['updates']} updates, median "
+    typer.echo(f"{len(seconds)} frames, {summary['online']['refits']} refits, median "
                f"{1000 * statistics.median(seconds):.0f} ms per frame; written to {out}")
     metrics = summary["pixel_metrics"]
     if metrics is not None and metrics["overall"] is not None:

@@ -44,7 +44,7 @@ def online_walk(run: Path, out: Path, frames: int, seed: int, progress: bool = T
         updates[name] = 0
         for s in stream_sortie(learner, sortie):
             streams[name][s.position] = labelled_pixels(s.scores, s.frame)
-            updates[name] += s.update is not None
+            updates[name] += s.update is not None and s.update.refit
     spans = condition_spans(sortie)
     stamps = sortie.stamps
     rows = [{"condition": sp["condition"], "frames": [sp["first_frame"], sp["last_frame"]],
@@ -57,5 +57,5 @@ def online_walk(run: Path, out: Path, frames: int, seed: int, progress: bool = T
         f"{r['condition']} " + " / ".join(f"{r[n]:.3f}" if r[n] is not None else "–"
                                           for n in streams) for r in rows), flush=True)
     return {"sortie": str(out), "frames": frames, "window": WINDOW, "spans": rows,
-            "overall": overall, "updates": updates, "curves": curves,
+            "overall": overall, "refits": updates, "curves": curves,
             "figure": auroc_over_time_figure(curves, changes)}

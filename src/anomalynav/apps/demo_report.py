@@ -207,7 +207,6 @@ def export_section(result: Mapping[str, Any], model: str) -> Section:
               f"{a['onnxruntime']:.6f}, a difference of {result['difference']:.1e}."])
 
 
-
 def online_section(result: Mapping[str, Any], model: str) -> Section:
     """The learning-while-walking section: AUROC over time on a walk whose light changes."""
     names = list(result["overall"])
@@ -225,7 +224,7 @@ def online_section(result: Mapping[str, Any], model: str) -> Section:
               f"({result['frames']} frames at 424x240). Every frame is scored by the "
               f"{model} model trained on the sunny base sorties as it is (frozen), by "
               f"anomalynav online starting from it (adapted: the Gaussian refits from the "
-              f"footholds that follow each frame, {result['updates']['adapted']} updates) "
+              f"footholds that follow each frame, {result['refits']['adapted']} refits) "
               f"and by anomalynav online from scratch (unknown until its first footholds). "
               "Pixel AUROC over the labelled pixels 0.3-4 m away (the map's range); the "
               "labels are read only here, never by the learner."],

@@ -76,9 +76,10 @@ def _within(streams: dict[str, PerFrame], name: str, reference: str, frames: ran
 def recovery(streams: dict[str, PerFrame], spans: list[dict[str, Any]], stamps: np.ndarray,
              window: int, reference: str) -> list[dict[str, Any]]:
     """Per span: each stream's AUROC over it and, for every other stream, the seconds of
-    walking from the span's start to the end of the first window from which every later
-    window of the span is within ``TOLERANCE`` of ``reference`` (``<name>_within_after_s``;
-    None: never)."""
+    walking from the span's start to the end of the first window that is within
+    ``TOLERANCE`` of ``reference`` and after which no window falls below it
+    (``<name>_within_after_s``; None: never). A window without both classes counts as
+    neither."""
     out = []
     for span in spans:
         first, last = span["first_frame"], span["last_frame"]
@@ -90,8 +91,8 @@ def recovery(streams: dict[str, PerFrame], spans: list[dict[str, Any]], stamps: 
             if name == reference:
                 continue
             ok = [_within(streams, name, reference, w) for w in windows]
-            since = next((k for k in range(len(ok)) if all(v is not False for v in ok[k:])),
-                         None)
+            since = next((k for k in range(len(ok))
+                          if ok[k] is True and all(v is not False for v in ok[k:])), None)
             rec[f"{name}_within_after_s"] = (None if since is None else
                                              float(stamps[windows[since][-1]] - stamps[first]))
         out.append(rec)

@@ -6,9 +6,10 @@ patch statistics give a feature row per cell, the current Gaussian scores them (
 map, as ``Detector.score_image`` would) and the frame is remembered (``RecentFrames``).
 Per batch of touchdowns (``learn``): the remembered frames that saw each foothold before it
 was stepped on (``candidate_views`` and ``visibility``, the rules ``extract`` applies, and
-its ``ViewCap``) give positive rows, read at the cell nearest the foothold's pixel (at most
-2 px off the patch ``extract`` would cut); every ``heldout_every``-th foothold's rows are
-held out for the threshold; the Gaussian is refitted on the pool (``online.gaussian``).
+its ``ViewCap``) give positive rows, read at the cell nearest the foothold's pixel (2 px
+off the patch ``extract`` would cut at most, 3 where the grid is clipped at an edge);
+every ``heldout_every``-th foothold's rows are held out for the threshold; the Gaussian is
+refitted on the pool (``online.gaussian``).
 
 Labels are never read: what the learner knows of the ground comes only from footholds.
 """
@@ -42,7 +43,7 @@ from anomalynav.pipeline.footholds import (
     visibility,
 )
 
-__all__ = ["ONLINE_METHODS", "OnlineLearner", "OnlineSettings", "Update"]
+__all__ = ["ONLINE_METHODS", "OnlineLearner", "OnlineSettings", "Update", "check_online_model"]
 
 #: Methods whose model the learner can adapt (its state must refit exactly from a stream).
 ONLINE_METHODS = ("gauss",)
@@ -78,7 +79,7 @@ class OnlineSettings:
     seed: int = 0
 
     def __post_init__(self) -> None:
-        for name in ("buffer_frames", "recent_rows", "heldout_every", "min_rows"):
+        for name in ("buffer_frames", "recent_rows", "min_rows"):
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 1:
                 raise InputError(f"{name} must be a positive integer, got {value!r}")
@@ -88,6 +89,10 @@ class OnlineSettings:
                 raise InputError(f"{name} must be a non-negative integer, got {value!r}")
         if self.min_rows < 2:
             raise InputError(f"min_rows must be at least 2, got {self.min_rows}")
+        every = self.heldout_every
+        if isinstance(every, bool) or not isinstance(every, int) or every < 2:
+            raise InputError(f"heldout_every must be an integer of at least 2 (1 would hold "
+                             f"out every foothold), got {every!r}")
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
             raise InputError(f"prior_weight must be >= 0, got {self.prior_weight!r}")
         if not 0.0 < self.threshold_quantile < 1.0:
@@ -97,13 +102,16 @@ class OnlineSettings:
 
 @dataclass(frozen=True)
 class Update:
-    """One refit: after which frame, from how many footholds and views, what it gave."""
+    """New positive rows after a frame: from how many footholds and views, the pool's
+    sizes, whether the model was refitted (not while it holds too few rows to fit, or when
+    every new row was held out) and the threshold after it."""
 
     frame: int
     stamp: float
     footholds: int
     views: int
     rows: dict[str, int]
+    refit: bool
     threshold: float | None
     seconds: float
 
@@ -111,11 +119,12 @@ class Update:
         """One line of the update log."""
         return {"frame": self.frame, "stamp": self.stamp, "footholds": self.footholds,
                 "views": self.views, **{f"rows_{k}": v for k, v in self.rows.items()},
-                "threshold": self.threshold, "seconds": round(self.seconds, 6)}
+                "refit": self.refit, "threshold": self.threshold,
+                "seconds": round(self.seconds, 6)}
 
 
-def _base_head(base: Detector) -> tuple[GaussHead, Preprocessing]:
-    """A copy of a gauss detector's head and its pre-processing; InputError for others."""
+def check_online_model(base: object) -> None:
+    """InputError unless ``base`` is a fitted torch Detector the learner can adapt."""
     if not isinstance(base, Detector):
         raise InputError("online learning needs a torch Detector (a run folder), not an "
                          "exported model")
@@ -124,6 +133,11 @@ def _base_head(base: Detector) -> tuple[GaussHead, Preprocessing]:
                          f"Gaussian refits exactly from a stream); this run is "
                          f"{base.method_.name}: train one with --method gauss, or start "
                          f"--from-scratch")
+
+
+def _base_head(base: Detector) -> tuple[GaussHead, Preprocessing]:
+    """A copy of a gauss detector's head and its pre-processing (``check_online_model``)."""
+    check_online_model(base)
     src = base.model_.gauss
     head = GaussHead(src.mean.numel() // 2)
     head.load_state_dict(src.state_dict())
@@ -149,6 +163,8 @@ class OnlineLearner:
         self.size = (int(width), int(height))
         self.prior: Gaussian | None = None
         self.base_quantiles: dict[str, float] = {}
+        #: the starting model's training depths (the map's range), kept in the final model
+        self.base_depths: dict[str, Any] = {}
         if base is None:
             self.preprocessing = Preprocessing(ModalitySet.parse(modalities))
             self.head = GaussHead(self.preprocessing.modalities.n_channels)
@@ -158,6 +174,8 @@ class OnlineLearner:
             self.prior = from_head(self.head, settings.prior_weight)
             self.threshold = float(base.threshold_)
             self.base_quantiles = dict(base.threshold_info_.get("score_quantiles") or {})
+            depths = (base.train_summary_ or {}).get("centre_depth_m")
+            self.base_depths = {} if depths is None else {"centre_depth_m": depths}
         self.head.requires_grad_(False)
         self.ready = base is not None
         dim = int(self.head.mean.numel())
@@ -205,12 +223,15 @@ class OnlineLearner:
         kept = self._positive_rows(xyz, np.asarray(stamps, dtype=np.float64), ids)
         if not kept:
             return None
+        trained = False
         for foothold, rows in kept.items():
-            self.pool.add(rows, heldout=foothold % self.settings.heldout_every == 0)
-        self._refit()
+            held = foothold % self.settings.heldout_every == 0
+            self.pool.add(rows, heldout=held)
+            trained |= not held
+        refit = self._refit() if trained else False
         views = sum(len(r) for r in kept.values())
         return Update(self.n_frames - 1, self.frames.frames[-1].stamp, len(kept), views,
-                      self.pool.sizes(), self.threshold, time.perf_counter() - t0)
+                      self.pool.sizes(), refit, self.threshold, time.perf_counter() - t0)
 
     def _positive_rows(self, xyz: np.ndarray, stamps: np.ndarray, ids: np.ndarray
                        ) -> dict[int, np.ndarray]:
@@ -238,18 +259,19 @@ class OnlineLearner:
             out.setdefault(foothold, []).append(row)
         return {f: np.stack(rows) for f, rows in out.items()}
 
-    def _refit(self) -> None:
+    def _refit(self) -> bool:
         """Refit the Gaussian on the pool (blended with the prior) and the threshold on
         the held-out rows (until 10 are held out: the prior's, or from scratch the training
-        rows' own)."""
+        rows' own); False when the pool is still too small to fit."""
         train = self.pool.training
         if len(train) < (2 if self.prior is not None else self.settings.min_rows):
-            return
+            return False
         set_head(self.head, blend(self.prior, fit_rows(train)))
         self.ready = True
         ref = self._reference_scores()
         if ref is not None:
             self.threshold = float(np.quantile(ref, self.settings.threshold_quantile))
+        return True
 
     def _reference_scores(self) -> np.ndarray | None:
         """Scores of the held-out rows (10 or more), else from scratch of the training
@@ -273,9 +295,14 @@ class OnlineLearner:
         model = AnomalyModel(Architecture(int(self.head.mean.numel() // 2), "gauss"))
         model.gauss.load_state_dict(self.head.state_dict())
         ref = self._reference_scores()
+        held = self.pool.sizes()["heldout"] >= 10
         info: dict[str, Any] = {
-            "rule": "online: quantile of held-out footholds' scores (every "
-                    f"{self.settings.heldout_every}th foothold)",
+            "rule": (f"online: quantile of held-out footholds' scores (every "
+                     f"{self.settings.heldout_every}th foothold)" if held else
+                     "online: the starting model's threshold (fewer than 10 rows held out)"
+                     if self.prior is not None else
+                     "online: quantile of the training rows' own scores (fewer than 10 rows "
+                     "held out)"),
             "quantile": self.settings.threshold_quantile,
             "n_scores": self.pool.sizes()["heldout"]}
         if ref is not None:
@@ -284,10 +311,10 @@ class OnlineLearner:
                                        for q, v in zip(SCORE_QUANTILES, values, strict=True)}
         elif self.base_quantiles:  # too few held out yet: the starting model's
             info["score_quantiles"] = self.base_quantiles
+        summary = {"n_patches": int(sum(self.pool.sizes().values())),
+                   "modalities": str(self.preprocessing.modalities), **self.base_depths}
         state = FittedState(model, method_spec("gauss"), self.preprocessing, self.threshold,
-                            info, {"online": self.settings_json()}, [],
-                            {"n_patches": int(sum(self.pool.sizes().values())),
-                             "modalities": str(self.preprocessing.modalities)})
+                            info, {"online": self.settings_json()}, [], summary)
         return Detector.from_fitted(state, device=device)
 
     def settings_json(self) -> dict[str, Any]:

@@ -74,6 +74,9 @@ class SimSettings:
             if name not in CONDITIONS:
                 raise InputError(f"unknown condition {name!r}; choose one of "
                                  f"{', '.join(CONDITIONS)} (or a comma-separated schedule)")
+        if isinstance(self.frames, int) and self.frames < len(self.schedule):
+            raise InputError(f"a schedule of {len(self.schedule)} conditions needs at least "
+                             f"as many frames, got {self.frames}")
         if not isinstance(self.frames, int | np.integer) or not 1 <= self.frames <= 100_000:
             raise InputError(f"frames must be an integer from 1 to 100000, got {self.frames!r}")
         for name, value in (("seed", self.seed), ("world seed", self.world_seed)):
@@ -146,7 +149,8 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
     wseed = settings.world_seed_used
     w = build_world(world, wseed)
     wet = {name: CONDITIONS[name].puddles for name in settings.schedule}
-    truth = w.truth_for(any(wet.values()))
+    truths = {flag: w.truth_for(flag) for flag in set(wet.values())}
+    truth = truths[max(truths)]  # puddles are hazards if any span fills them
     cam = settings.camera
 
     pitch_rng = np.random.default_rng([seed, _PITCH])
@@ -178,7 +182,7 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
             name = settings.condition_at(i)
             cond_id = list(CONDITIONS).index(name)
             rng = np.random.default_rng([seed, _FRAME, cond_id, i])
-            frame = render(w, w.truth_for(wet[name]), cam, path.true_T_world_camera[i],
+            frame = render(w, truths[wet[name]], cam, path.true_T_world_camera[i],
                            CONDITIONS[name], rng, time=float(path.frame_stamps[i]),
                            noise=settings.noise)
             writer.add_frame(path.frame_stamps[i], frame.rgb, frame.depth,
