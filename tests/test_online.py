@@ -250,3 +250,24 @@ def test_recovery_is_the_first_window_from_which_a_stream_stays_close() -> None:
     assert window_auroc(late, range(2, 4)) == 1.0
     # frames 0-3: two bad, two good (AUROC 0.5); 4-7: one bad, three good (48 of 64 pairs)
     assert auroc_curves({"late": late}, stamps, 4)["late"] == [(1.5, 0.5), (3.5, 0.75)]
+
+
+def test_bad_inputs_are_one_line_and_leave_nothing(changing_sortie: Path, tmp_path: Path,
+                                                   capsys: pytest.CaptureFixture[str]
+                                                   ) -> None:
+    sortie = tmp_path / "sortie"
+    shutil.copytree(changing_sortie, sortie)
+    base = ["online", str(sortie), "--from-scratch", "--no-progress", "--out"]
+    keep = tmp_path / "theirs"
+    keep.mkdir()
+    (keep / "keep.txt").write_text("someone else's\n")
+    assert "infer output" in _error([*base, str(keep)], capsys)  # not ours to replace
+    assert (keep / "keep.txt").read_text() == "someone else's\n"
+    assert str(sortie) in _error([*base, str(sortie / "online")], capsys)  # inside the input
+    out = tmp_path / "out"
+    frame = sorted((sortie / "frames").glob("*_depth.png"))[6]
+    frame.write_bytes(frame.read_bytes()[:100])  # truncated mid-walk
+    assert frame.name in _error([*base, str(out)], capsys)
+    assert not out.exists() and not list(tmp_path.glob(".out*"))
+    (sortie / "footholds.csv").write_text("stamp,foot,x,y,z\n0.0,LF,nan,1,2\n")
+    assert "footholds.csv" in _error([*base, str(out)], capsys)
