@@ -271,3 +271,15 @@ def test_bad_inputs_are_one_line_and_leave_nothing(changing_sortie: Path, tmp_pa
     assert not out.exists() and not list(tmp_path.glob(".out*"))
     (sortie / "footholds.csv").write_text("stamp,foot,x,y,z\n0.0,LF,nan,1,2\n")
     assert "footholds.csv" in _error([*base, str(out)], capsys)
+
+
+def test_the_demo_step_scores_the_walk_three_ways(tmp_path: Path) -> None:
+    from anomalynav.apps.demo_online import online_walk
+
+    run = wrap(random_model("gauss"), "gauss", threshold=30.0).save(tmp_path / "gauss")
+    result = online_walk(run, tmp_path / "walk", frames=6, seed=0, progress=False)
+    assert [s["condition"] for s in result["spans"]] == ["sun", "twilight", "rain"]
+    assert [s["frames"] for s in result["spans"]] == [[0, 1], [2, 3], [4, 5]]
+    assert set(result["overall"]) == {"frozen", "adapted", "from scratch"}
+    assert result["refits"]["adapted"] > 0
+    assert cv2.imdecode(np.frombuffer(result["figure"], np.uint8), cv2.IMREAD_COLOR) is not None
