@@ -39,17 +39,17 @@ from anomalynav.cores import thread_limit
 from anomalynav.data.anna import load_anna
 from anomalynav.data.sortie import read_sortie
 from anomalynav.models.detector import Detector
-from anomalynav.online import OnlineLearner, OnlineSettings, stream_sortie
+from anomalynav.online import OnlineLearner, OnlineSettings
 from anomalynav.online.evaluate import (
     PerFrame,
     auroc_curves,
     condition_spans,
-    labelled_pixels,
+    learner_pixels,
+    model_pixels,
     recovery,
     window_auroc,
 )
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
-from anomalynav.pipeline.infer import infer_frames
 from anomalynav.sim import SimSettings, simulate_sortie
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.viz.figures import auroc_over_time_figure
@@ -89,23 +89,18 @@ def score_streams(work: Path, sortie_path: Path) -> tuple[dict[str, PerFrame], l
     spans = condition_spans(sortie)
     frozen = gauss_model(work, ("sun",))
     out: dict[str, PerFrame] = {}
-    out["frozen"] = {i: labelled_pixels(s, f) for i, f, s in infer_frames(frozen, sortie,
-                                                                          progress=True)}
+    out["frozen"] = model_pixels(frozen, sortie, progress=True)
     out["retrained"] = {}
     for span in spans:
         det = frozen if span["condition"] == "sun" else gauss_model(
             work, ("sun", span["condition"]))
         frames = range(span["first_frame"], span["last_frame"] + 1)
-        out["retrained"].update({i: labelled_pixels(s, f) for i, f, s in
-                                 infer_frames(det, sortie, frames=list(frames))})
-    seconds: list[float] = []
-    for name, base in (("adapted", frozen), ("scratch", None)):
-        learner = OnlineLearner(base, sortie.K, sortie.width, sortie.height, OnlineSettings())
-        out[name] = {}
-        for s in stream_sortie(learner, sortie):
-            out[name][s.position] = labelled_pixels(s.scores, s.frame)
-            if name == "adapted":
-                seconds.append(s.seconds)
+        out["retrained"].update(model_pixels(det, sortie, frames=list(frames)))
+    streamed = {name: learner_pixels(OnlineLearner(base, sortie.K, sortie.width,
+                                                   sortie.height, OnlineSettings()), sortie)
+                for name, base in (("adapted", frozen), ("scratch", None))}
+    out.update({name: st.pixels for name, st in streamed.items()})
+    seconds = streamed["adapted"].seconds
     _write_cache(cache, out, seconds)
     return out, seconds
 

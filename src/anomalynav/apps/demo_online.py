@@ -8,15 +8,15 @@ from typing import Any
 
 from anomalynav.data.sortie import read_sortie
 from anomalynav.models.detector import Detector
-from anomalynav.online import OnlineLearner, stream_sortie
+from anomalynav.online import OnlineLearner
 from anomalynav.online.evaluate import (
     PerFrame,
     auroc_curves,
     condition_spans,
-    labelled_pixels,
+    learner_pixels,
+    model_pixels,
     window_auroc,
 )
-from anomalynav.pipeline.infer import infer_frames
 from anomalynav.sim import SimSettings, simulate_sortie
 from anomalynav.viz.figures import auroc_over_time_figure
 
@@ -35,16 +35,12 @@ def online_walk(run: Path, out: Path, frames: int, seed: int, progress: bool = T
                                      seed=seed, resolution=(424, 240)), progress=progress)
     sortie = read_sortie(out)
     base = Detector.load(run, device="cpu")
-    streams: dict[str, PerFrame] = {"frozen": {i: labelled_pixels(s, f) for i, f, s
-                                               in infer_frames(base, sortie)}}
+    streams: dict[str, PerFrame] = {"frozen": model_pixels(base, sortie)}
     updates = {}
     for name, start in (("adapted", base), ("from scratch", None)):
-        learner = OnlineLearner(start, sortie.K, sortie.width, sortie.height)
-        streams[name] = {}
-        updates[name] = 0
-        for s in stream_sortie(learner, sortie):
-            streams[name][s.position] = labelled_pixels(s.scores, s.frame)
-            updates[name] += s.update is not None and s.update.refit
+        streamed = learner_pixels(OnlineLearner(start, sortie.K, sortie.width, sortie.height),
+                                  sortie)
+        streams[name], updates[name] = streamed.pixels, streamed.refits
     spans = condition_spans(sortie)
     stamps = sortie.stamps
     rows = [{"condition": sp["condition"], "frames": [sp["first_frame"], sp["last_frame"]],

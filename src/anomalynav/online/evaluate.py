@@ -9,16 +9,22 @@ after scoring, never by the learner.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 
 from anomalynav.data.sortie import LABEL_TRAVERSABLE, LABEL_UNTRAVERSABLE, Frame, Sortie
 from anomalynav.metrics import evaluate_scores
+from anomalynav.models.inputs import ScoringModel
+from anomalynav.online.learner import OnlineLearner
+from anomalynav.online.stream import stream_sortie
+from anomalynav.pipeline.infer import infer_frames
 from anomalynav.pipeline.mapping import FusionParams
 
-__all__ = ["TOLERANCE", "PerFrame", "auroc_curves", "condition_spans", "labelled_pixels",
-           "recovery", "window_auroc"]
+__all__ = ["TOLERANCE", "PerFrame", "StreamPixels", "auroc_curves", "condition_spans",
+           "labelled_pixels", "learner_pixels", "model_pixels", "recovery", "window_auroc"]
 
 #: Within this much AUROC of the reference model counts as recovered (issue 16).
 TOLERANCE = 0.02
@@ -36,6 +42,35 @@ def labelled_pixels(scores: np.ndarray, frame: Frame) -> tuple[np.ndarray, np.nd
     ok = np.isfinite(s) & (d >= _RANGE.min_range_m) & (d <= _RANGE.max_range_m)
     return (s[ok & (lab == LABEL_TRAVERSABLE)].astype(np.float64),
             s[ok & (lab == LABEL_UNTRAVERSABLE)].astype(np.float64))
+
+
+def model_pixels(det: ScoringModel, sortie: Sortie, frames: Sequence[int] | None = None,
+                 progress: bool = False) -> PerFrame:
+    """Labelled pixels of a fixed model's score maps (``infer_frames``), per frame."""
+    return {i: labelled_pixels(s, f) for i, f, s
+            in infer_frames(det, sortie, frames=frames, progress=progress)}
+
+
+@dataclass(frozen=True, eq=False)
+class StreamPixels:
+    """A learner's stream over a sortie: labelled pixels per frame as streamed, each
+    frame's wall time (scoring + update) and how many updates refitted the model."""
+
+    pixels: PerFrame
+    seconds: list[float]
+    refits: int
+
+
+def learner_pixels(learner: OnlineLearner, sortie: Sortie) -> StreamPixels:
+    """Stream ``sortie`` through ``learner`` (``stream_sortie``) and keep what is judged."""
+    pixels: PerFrame = {}
+    seconds: list[float] = []
+    refits = 0
+    for s in stream_sortie(learner, sortie):
+        pixels[s.position] = labelled_pixels(s.scores, s.frame)
+        seconds.append(s.seconds)
+        refits += s.update is not None and s.update.refit
+    return StreamPixels(pixels, seconds, refits)
 
 
 def window_auroc(per_frame: PerFrame, frames: range) -> float | None:

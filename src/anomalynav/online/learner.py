@@ -268,19 +268,20 @@ class OnlineLearner:
             return False
         set_head(self.head, blend(self.prior, fit_rows(train)))
         self.ready = True
-        ref = self._reference_scores()
+        ref = self._reference_scores(train)
         if ref is not None:
             self.threshold = float(np.quantile(ref, self.settings.threshold_quantile))
         return True
 
-    def _reference_scores(self) -> np.ndarray | None:
+    def _reference_scores(self, train: np.ndarray | None = None) -> np.ndarray | None:
         """Scores of the held-out rows (10 or more), else from scratch of the training
-        rows, under the current Gaussian; None: keep the prior's threshold."""
+        rows (``train`` when the caller has built them), under the current Gaussian;
+        None: keep the prior's threshold."""
         held = self.pool.heldout_rows
         if len(held) >= 10:
             rows = held
         elif self.prior is None:
-            rows = self.pool.training
+            rows = self.pool.training if train is None else train
         else:
             return None
         with torch.inference_mode():
