@@ -29,9 +29,10 @@ from anomalynav.viz.maps import map_figure
 
 K = intrinsics(50.0, 50.0, 31.5, 23.5)
 H, W = 48, 64
-#: Fusion without the border margin and with every pixel at full confidence: each pixel's
-#: log-odds count as they are (the projection and clamping tests).
-EXACT = {"border_px": 0, "full_confidence_m": 100.0, "full_confidence_cos": 0.0}
+#: Fusion without the border margin, with every pixel at full confidence and decisive at
+#: any range: each pixel's log-odds count as they are (the projection and clamping tests).
+EXACT = {"border_px": 0, "full_confidence_m": 100.0, "full_confidence_cos": 0.0,
+         "decisive_range_m": None}
 
 
 def looking_down(x: float, y: float, z: float) -> np.ndarray:
@@ -607,13 +608,32 @@ def fused_L(frame: tuple[np.ndarray, np.ndarray, np.ndarray], xy: tuple[float, f
     return float(fusion.L[j[0], i[0]])
 
 
+def test_beyond_the_decisive_range_a_pixel_vouches_for_ground_but_never_condemns() -> None:
+    """``decisive_range_m``: an anomalous reading from 3 m adds no evidence when the
+    decisive range is 2 m (a far false anomaly cannot make a cell lethal before the robot
+    looks closer); a traversable one from 3 m still counts, and so does anything nearer."""
+    params = FusionParams(max_range_m=10.0, border_px=0, min_pixels=1, decisive_range_m=2.0)
+    plain = replace(params, decisive_range_m=None)
+    far, near = looking_down(0.0, 0.0, 3.0), looking_down(0.0, 0.0, 1.5)
+    assert fused_L((*ground_frame(far, -4.0), far), (0.0, 0.0), params) == 0.0
+    assert fused_L((*ground_frame(far, -4.0), far), (0.0, 0.0), plain) < -0.8
+    assert fused_L((*ground_frame(far, 4.0), far), (0.0, 0.0), params) == pytest.approx(
+        fused_L((*ground_frame(far, 4.0), far), (0.0, 0.0), plain))
+    condemned = fused_L((*ground_frame(near, -4.0), near), (0.0, 0.0), params)
+    assert condemned < -1.5
+    assert condemned == pytest.approx(fused_L((*ground_frame(near, -4.0), near), (0.0, 0.0),
+                                              plain))
+    with pytest.raises(InputError, match="decisive_range_m"):
+        FusionParams(decisive_range_m=0.0)
+
+
 def test_far_and_grazing_pixels_move_a_cell_less() -> None:
     """The same anomalous score seen from 3 m instead of 1 m, or at a grazing angle
     instead of head on, moves the cell less: confidence min(1, 1.25 m / depth) x
-    min(1, cos(incidence) / 0.25)."""
+    min(1, cos(incidence) / 0.25) (with every range decisive, so the 3 m reading counts)."""
     from anomalynav.pipeline.mapping import pixel_confidence
 
-    params = FusionParams(max_range_m=10.0, border_px=0, min_pixels=1)
+    params = FusionParams(max_range_m=10.0, border_px=0, min_pixels=1, decisive_range_m=None)
     near = fused_L((*ground_frame(looking_down(0.0, 0.0, 1.0), -4.0),
                     looking_down(0.0, 0.0, 1.0)), (0.0, 0.0), params)
     far = fused_L((*ground_frame(looking_down(0.0, 0.0, 3.0), -4.0),

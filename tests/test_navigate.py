@@ -134,10 +134,20 @@ def test_start_clearance_and_the_world_grid() -> None:
 
 @pytest.mark.parametrize("kw", [{"condition": "snow"}, {"world_seed": -1},
                                 {"frame_interval_s": 0}, {"footprint_m": 3.0},
-                                {"time_limit_s": float("nan")}, {"patience": 0}])
+                                {"time_limit_s": float("nan")}, {"patience": 0},
+                                {"decisive_range_m": -1.0}])
 def test_bad_settings_are_refused(kw: dict) -> None:
     with pytest.raises(InputError):
         NavigateSettings(**kw)
+
+
+def test_the_decisive_range_override_replaces_the_models_and_zero_switches_it_off() -> None:
+    from anomalynav.pipeline.mapping import FusionParams
+
+    base = FusionParams(decisive_range_m=2.0)
+    assert NavigateSettings().fusion_params(base) is base
+    assert NavigateSettings(decisive_range_m=3.0).fusion_params(base).decisive_range_m == 3.0
+    assert NavigateSettings(decisive_range_m=0).fusion_params(base).decisive_range_m is None
 
 
 def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:

@@ -521,6 +521,10 @@ def map_(
         help="The robot's step limit (m): cells standing more than this above the lowest "
              "cell within 0.2 m are untraversable whatever the detector says; 0 switches it "
              "off (default 0.12).")] = None,
+    decisive_range: Annotated[float | None, typer.Option(
+        help="Pixels farther than this (m) may show a cell is ground but never mark it "
+             "anomalous: only a closer look condemns it; 0 switches it off (default 2)."
+    )] = None,
     threads: Threads = None,
     progress: Progress = True,
 ) -> None:
@@ -549,7 +553,7 @@ def map_(
                                target_rate=target_rate, traversable_logit=traversable_logit,
                                border_px=border_px, full_confidence_m=full_confidence_m,
                                full_confidence_cos=full_confidence_cos,
-                               max_step_m=max_step)
+                               max_step_m=max_step, decisive_range_m=decisive_range)
         if len(inputs) == 2:
             det = _load_detector(run_dir, device)
             source = score_maps(det, sortie, every=every, progress=progress)
@@ -661,6 +665,9 @@ def navigate(
         help="Cost per metre of ground never observed (sure ground costs 1); the robot "
              "only steps on observed ground.")] = 3.0,
     seed: Annotated[int, typer.Option(help="Gait phase and sensor noise.")] = 0,
+    decisive_range: Annotated[float | None, typer.Option(
+        help="As map's --decisive-range: pixels farther than this (m) never mark a cell "
+             "anomalous; 0 switches it off (default 2).")] = None,
     device: ScoringDevice = None,
     threads: Threads = None,
     progress: Progress = True,
@@ -680,7 +687,8 @@ def navigate(
             start_xy=None if start is None else _xy(start, "--start"),
             goal_xy=None if goal is None else _xy(goal, "--goal"), seed=seed,
             frame_interval_s=frame_interval, time_limit_s=time_limit, footprint_m=footprint,
-            costs=CostModel(unknown_cost=unknown_cost))
+            costs=CostModel(unknown_cost=unknown_cost),
+            decisive_range_m=decisive_range)
     if run_dir is not None:
         _model_path(run_dir)
     result = run_navigation(run_dir, out, settings,

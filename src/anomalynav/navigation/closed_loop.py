@@ -80,6 +80,8 @@ class NavigateSettings:
             corridors; the terrain's steps are kept as they are.
         back_off_m: how far it walks back along its own path when the ground in front of
             its feet stays unobserved (the camera's blind zone) and it cannot go on.
+        decisive_range_m: override ``FusionParams.decisive_range_m`` (pixels farther than
+            this never condemn a cell); 0 lets every range condemn; None keeps the default.
     """
 
     world_seed: int = 0
@@ -98,6 +100,7 @@ class NavigateSettings:
     cell_step: int = 2
     back_off_m: float = 0.6
     despeckle_cells: int = 3
+    decisive_range_m: float | None = None
 
     def __post_init__(self) -> None:
         if self.condition not in CONDITIONS:
@@ -125,6 +128,15 @@ class NavigateSettings:
                              f"{self.despeckle_cells!r}")
         if not isinstance(self.patience, int) or self.patience < 1:
             raise InputError(f"patience must be a positive integer, got {self.patience!r}")
+        d = self.decisive_range_m
+        if d is not None and not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
+            raise InputError(f"decisive_range_m must be None or >= 0 m, got {d!r}")
+
+    def fusion_params(self, base: FusionParams) -> FusionParams:
+        """``base`` (the model's fusion parameters) with this run's override applied."""
+        if self.decisive_range_m is None:
+            return base
+        return replace(base, decisive_range_m=self.decisive_range_m or None)
 
 
 class Observer:

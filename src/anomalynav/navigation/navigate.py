@@ -132,7 +132,8 @@ def _open_loop(run: Any, settings: NavigateSettings, writer: Any) -> tuple[Loop,
     world = build_world("site", settings.world_seed)
     truth = world.truth_for(CONDITIONS[settings.condition].puddles)
     record = None if run is None else model_record(run[0], run[1])
-    params = FusionParams() if record is None else model_range(record)[0]
+    params = settings.fusion_params(FusionParams() if record is None
+                                    else model_range(record)[0])
     robot = Robot()
     start, goal = _ends(world, settings)
     rng = np.random.default_rng([settings.seed, 2])

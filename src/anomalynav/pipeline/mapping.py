@@ -177,6 +177,18 @@ class FusionParams:
       of the time, 0.2-0.25 4.4 %, above 0.25 3 %. The surface normal, not world up:
       walls, boxes and vegetation are seen head on (median cos 0.81 against their normal,
       0.09 against world up), so against world up their evidence would vanish.
+    - ``decisive_range_m``: a pixel farther than this may vouch for ground (its log-odds
+      count when positive) but never condemns a cell (a negative one counts as 0): only a
+      closer look marks a cell anomalous. The detector's false anomalies are far ones: on
+      a twilight validation sortie (site world 11, the default ae-gauss) it flagged 0.0 /
+      0.6 / 3.1 / 12 / 45 % of free pixels at 1-1.5 / 1.5-2 / 2-2.5 / 2.5-3 / 3-4 m, and
+      the cells they condemned closed the robot's corridors. 2 m: in ``navigate`` on
+      validation worlds 10 and 11 (sun and twilight, 4 runs) the share of observed free
+      cells marked untraversable fell from 6.0 % to 3.2 %, hazard cells marked traversable
+      from 17.7 % to 5.0 %, footholds on mud from 30 to 9 and the mean length ratio from
+      2.70 to 1.71 (one run of four hit its time limit, against none). The robot walks
+      within 2 m of a cell before it steps on it, so the near look always comes. None:
+      every range condemns.
 
     Decision (``decision_rule``): a cell is untraversable below ``untraversable_below`` =
     the P below which only ``target_rate`` of the observed foothold cells' frames-only P
@@ -223,6 +235,7 @@ class FusionParams:
     untraversable_limits: tuple[float, float] = (0.05, 0.35)
     traversable_logit: float = 1.4
     max_step_m: float | None = 0.12
+    decisive_range_m: float | None = 2.0
 
     def __post_init__(self) -> None:
         if not 0 < self.weight <= 1:
@@ -246,6 +259,10 @@ class FusionParams:
         if not (_finite(self.full_confidence_cos) and 0 <= self.full_confidence_cos <= 1):
             raise InputError("full_confidence_cos must be in [0, 1], got "
                              f"{self.full_confidence_cos!r}")
+        if self.decisive_range_m is not None and not (_finite(self.decisive_range_m)
+                                                      and self.decisive_range_m > 0):
+            raise InputError("decisive_range_m must be None or a number of metres > 0, got "
+                             f"{self.decisive_range_m!r}")
 
     def _check_decision(self) -> None:
         if not (_finite(self.target_rate) and 0 <= self.target_rate < 0.5):
@@ -314,7 +331,10 @@ def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K
     p_cam = np.stack([x * z, y * z, z], axis=1)
     xy = p_cam @ T[:2, :3].T + T[:2, 3]
     cos = _cos_incidence(depth, K, T[:3, :3], rows * s, cols * s, p_cam / z[:, None], params)
-    return xy, lg[rows, cols].astype(np.float64), pixel_confidence(z, cos, params)
+    lg = lg[rows, cols].astype(np.float64)
+    if params.decisive_range_m is not None:  # far pixels may vouch for ground, not condemn
+        lg = np.where(z > params.decisive_range_m, np.maximum(lg, 0.0), lg)
+    return xy, lg, pixel_confidence(z, cos, params)
 
 
 def _cos_incidence(depth: np.ndarray, K: np.ndarray, R: np.ndarray, rows: np.ndarray,
@@ -662,6 +682,8 @@ class MapSettings:
             the model's default), keeping the rest; None keeps them.
         max_step_m: override ``FusionParams.max_step_m`` (the robot's step limit); 0
             switches the step test off; None keeps it.
+        decisive_range_m: override ``FusionParams.decisive_range_m``; 0 lets pixels at
+            every range condemn a cell; None keeps it.
     """
 
     resolution: float = 0.1
@@ -678,6 +700,7 @@ class MapSettings:
     full_confidence_m: float | None = None
     full_confidence_cos: float | None = None
     max_step_m: float | None = None
+    decisive_range_m: float | None = None
 
     def __post_init__(self) -> None:
         if not (isinstance(self.resolution, int | float) and math.isfinite(self.resolution)
@@ -695,8 +718,9 @@ class MapSettings:
         names = ("target_rate", "traversable_logit", "border_px", "full_confidence_m",
                  "full_confidence_cos")
         given = {k: getattr(self, k) for k in names if getattr(self, k) is not None}
-        if self.max_step_m is not None:
-            given["max_step_m"] = self.max_step_m or None
+        for name in ("max_step_m", "decisive_range_m"):  # 0: off
+            if getattr(self, name) is not None:
+                given[name] = getattr(self, name) or None
         return replace(base, **given) if given else base
 
 
