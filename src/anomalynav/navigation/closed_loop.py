@@ -318,7 +318,8 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
         try:
             state.path = plan(view, state.body.xy, loop.goal, loop.settings.costs).xy
         except InputError as e:
-            state.path, state.detail = None, f"no path: {e.problem}"
+            problem = e.problem.removeprefix("no path: ")
+            state.path, state.detail = None, f"no path: {problem}"
             if "start cell is impassable" not in e.problem:
                 return False
             continue
