@@ -7,6 +7,7 @@ import math
 
 import numpy as np
 import pytest
+import torch
 
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.sortie import WorldTruth, read_sortie
@@ -180,6 +181,47 @@ def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:
     with pytest.raises(InputError, match="hazard"):
         navigate(None, tmp_path / "bad", NavigateSettings(start_xy=(21.5, 12.0)),
                  progress=False)
+
+
+def test_navigate_online_adapts_a_gauss_run_from_its_own_footholds(tmp_path) -> None:
+    """``--online``: the learner learns from the walk's touchdowns, the map's ramp follows
+    its threshold, and the adapted run is written to model/ (the base is not touched)."""
+    from frames import random_model, wrap
+
+    from anomalynav.apps.cli import main
+    from anomalynav.models.detector import Detector
+
+    base = wrap(random_model("gauss"), "gauss", threshold=30.0)
+    with torch.no_grad():
+        base.model_.gauss.mean.fill_(0.2)
+    run = base.save(tmp_path / "gauss")
+    out = tmp_path / "nav"
+    assert main(["navigate", str(run), "--out", str(out), "--online", "--start", "14.84,7.25",
+                 "--goal", "17.8,7.3", "--time-limit", "4", "--seed", "1",
+                 "--no-progress"]) == 0
+    online = json.loads((out / "navigate.json").read_text())["online"]
+    assert online["updates"] >= 1 and online["refits"] >= 1
+    assert online["ramp"]["threshold"] == pytest.approx(online["threshold"])
+    assert online["rows"]["recent"] > 0
+    adapted = Detector.load(out / "model")
+    assert adapted.method_.name == "gauss"
+    assert adapted.threshold_ == pytest.approx(online["threshold"])
+    assert not np.allclose(adapted.model_.gauss.mean.numpy(), 0.2)  # it learnt
+    assert np.allclose(Detector.load(run).model_.gauss.mean.numpy(), 0.2)
+
+
+def test_navigate_online_refuses_what_it_cannot_adapt(tmp_path, capsys) -> None:
+    from frames import random_model, wrap
+
+    from anomalynav.apps.cli import main
+
+    nvp = wrap(random_model("nvp"), "nvp-fixed").save(tmp_path / "nvp")
+    for args, message in (([str(nvp)], "adapts gauss"), (["--truth-labels"], "needs a model")):
+        assert main(["navigate", *args, "--online", "--out", str(tmp_path / "nav"),
+                     "--no-progress"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert message in err and "\n" not in err and "Traceback" not in err
+        assert not (tmp_path / "nav").exists()
 
 
 @pytest.mark.parametrize("args, message", [

@@ -665,6 +665,10 @@ def navigate(
         help="Cost per metre of ground never observed (sure ground costs 1); the robot "
              "only steps on observed ground.")] = 3.0,
     seed: Annotated[int, typer.Option(help="Gait phase and sensor noise.")] = 0,
+    online: Annotated[bool, typer.Option(
+        help="Adapt the model (a gauss run) to this walk from its own footholds while it "
+             "walks (anomalynav online's learner; the adapted run is written to model/).")
+    ] = False,
     decisive_range: Annotated[float | None, typer.Option(
         help="As map's --decisive-range: pixels farther than this (m) never mark a cell "
              "anomalous; 0 switches it off (default 2).")] = None,
@@ -677,6 +681,7 @@ def navigate(
     use_threads(threads, load_torch=run_dir is not None and _is_torch_run(run_dir))
     from anomalynav.navigation.closed_loop import NavigateSettings
     from anomalynav.navigation.navigate import navigate as run_navigation
+    from anomalynav.online.learner import OnlineSettings
     from anomalynav.pipeline.planning import CostModel
 
     with naming(out):
@@ -688,6 +693,7 @@ def navigate(
             goal_xy=None if goal is None else _xy(goal, "--goal"), seed=seed,
             frame_interval_s=frame_interval, time_limit_s=time_limit, footprint_m=footprint,
             costs=CostModel(unknown_cost=unknown_cost),
+            online=OnlineSettings(seed=seed) if online else None,
             decisive_range_m=decisive_range)
     if run_dir is not None:
         _model_path(run_dir)

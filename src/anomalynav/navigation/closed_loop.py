@@ -34,6 +34,7 @@ from anomalynav.data.sortie import (
 from anomalynav.errors import InputError
 from anomalynav.models.inputs import MAX_CELL_STEP
 from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
+from anomalynav.online.learner import OnlineLearner, OnlineSettings, Update
 from anomalynav.pipeline.experience import Experience, walked_cells
 from anomalynav.pipeline.mapping import FusionGrid, FusionParams, ScoreRamp
 from anomalynav.pipeline.planning import CostModel, plan
@@ -44,8 +45,9 @@ from anomalynav.sim.render import Rendered, render
 from anomalynav.sim.robot import Robot, camera_pose
 from anomalynav.sim.sensor import D435
 
-__all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "despeckle", "footprint_map",
-           "hazard_footholds", "map_grid", "run_loop", "start_is_clear", "walked_path"]
+__all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "OnlineObserver", "despeckle",
+           "footprint_map", "hazard_footholds", "map_grid", "run_loop", "start_is_clear",
+           "walked_path"]
 
 #: Stream ids of the loop's randomness (as in ``sim.simulate``).
 _PHASE, _FRAME = 2, 3
@@ -80,6 +82,8 @@ class NavigateSettings:
             corridors; the terrain's steps are kept as they are.
         back_off_m: how far it walks back along its own path when the ground in front of
             its feet stays unobserved (the camera's blind zone) and it cannot go on.
+        online: adapt a gauss model to the walk from its own footholds
+            (``OnlineObserver``, ``anomalynav.online``); None: the model stays as trained.
         decisive_range_m: override ``FusionParams.decisive_range_m`` (pixels farther than
             this never condemn a cell); 0 lets every range condemn; None keeps the default.
     """
@@ -100,6 +104,7 @@ class NavigateSettings:
     cell_step: int = 2
     back_off_m: float = 0.6
     despeckle_cells: int = 3
+    online: OnlineSettings | None = None
     decisive_range_m: float | None = None
 
     def __post_init__(self) -> None:
@@ -128,6 +133,8 @@ class NavigateSettings:
                              f"{self.despeckle_cells!r}")
         if not isinstance(self.patience, int) or self.patience < 1:
             raise InputError(f"patience must be a positive integer, got {self.patience!r}")
+        if self.online is not None and not isinstance(self.online, OnlineSettings):
+            raise InputError(f"online must be OnlineSettings or None, got {self.online!r}")
         d = self.decisive_range_m
         if d is not None and not (isinstance(d, int | float) and math.isfinite(d) and d >= 0):
             raise InputError(f"decisive_range_m must be None or >= 0 m, got {d!r}")
@@ -172,6 +179,56 @@ class Observer:
             out[top:] = self.ramp.logit(self.detector.score_image(
                 stack[:, top:], valid[top:], cell_step=self.cell_step))
         return out
+
+
+class OnlineObserver:
+    """Per-pixel log-odds from a model that adapts to the walk (``navigate --online``).
+
+    The ``OnlineLearner`` scores each frame with its current Gaussian; before each frame it
+    learns from the touchdowns placed since the last one (the frames it remembers that saw
+    each foothold before it was stepped on), so the next frame is scored by a model that
+    knows the ground under the robot's feet, in this world's light. The probability ramp
+    follows the learner's threshold and held-out spread after every refit.
+    """
+
+    def __init__(self, learner: OnlineLearner, params: FusionParams) -> None:
+        self.learner, self.params = learner, params
+        self.updates: list[Update] = []
+        self.learned = 0  # touchdowns already handed to the learner
+        self.ramp = self._ramp()
+
+    def _ramp(self) -> ScoreRamp:
+        assert self.learner.threshold is not None
+        return ScoreRamp.from_quantiles(self.learner.threshold,
+                                        self.learner.score_quantiles())
+
+    def learn(self, touchdowns: list[Touchdown]) -> None:
+        """Learn from the touchdowns after the first ``learned`` (indices are foothold ids:
+        every ``heldout_every``-th is held out for the threshold)."""
+        new = touchdowns[self.learned:]
+        if not new:
+            return
+        ids = np.arange(self.learned, len(touchdowns))
+        self.learned = len(touchdowns)
+        update = self.learner.learn(np.asarray([td[2] for td in new], np.float64),
+                                    np.asarray([td[0] for td in new], np.float64), ids)
+        if update is not None:
+            self.updates.append(update)
+            if update.refit:
+                self.ramp = self._ramp()
+
+    def logit(self, frame: Rendered, T_world_camera: np.ndarray, stamp: float) -> np.ndarray:
+        """(H, W) float32 log-odds of P(traversable), NaN = unknown; remembers the frame."""
+        scores = self.learner.score_frame(stamp, frame.rgb, frame.depth, T_world_camera)
+        return self.ramp.logit(scores)
+
+    def summary(self) -> dict[str, Any]:
+        """navigate.json's ``online`` record: settings, updates, refits, thresholds."""
+        return {"settings": self.learner.settings_json(), "updates": len(self.updates),
+                "refits": sum(u.refit for u in self.updates),
+                "rows": self.learner.pool.sizes(),
+                "threshold": self.learner.threshold,
+                "ramp": {"threshold": self.ramp.threshold, "scale": self.ramp.scale}}
 
 
 def map_grid(truth: WorldTruth, resolution: float) -> GridGeometry:
@@ -260,7 +317,7 @@ class Loop:
     robot: Robot
     gait: Gait
     settings: NavigateSettings
-    observer: Observer
+    observer: Observer | OnlineObserver
     fusion: FusionGrid
     goal: np.ndarray
     writer: Any
@@ -283,7 +340,12 @@ def _sense(loop: Loop, state: LoopState) -> None:
     frame = render(loop.world, loop.truth, cam, T, cond, rng, time=state.body.t)
     loop.writer.add_frame(state.body.t, frame.rgb, frame.depth, T, label=frame.label,
                           hazard=frame.hazard)
-    loop.fusion.add_frame(frame.depth, loop.observer.logit(frame, cam.K, T[:3, :3]), T)
+    if isinstance(loop.observer, OnlineObserver):
+        loop.observer.learn(state.touchdowns)
+        logit = loop.observer.logit(frame, T, state.body.t)
+    else:
+        logit = loop.observer.logit(frame, cam.K, T[:3, :3])
+    loop.fusion.add_frame(frame.depth, logit, T)
     state.frames += 1
 
 

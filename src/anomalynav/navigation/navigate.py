@@ -2,8 +2,9 @@
 
 Folder: ``sortie/`` (the frames, footholds and world truth of the walk, a sortie folder),
 ``map/`` (the final map, an ``anomalynav map`` folder), ``path.csv`` (the body's walked
-path, header ``x,y``), ``navigate.png`` (map, truth, walked and shortest safe path) and
-``navigate.json`` (outcome, lengths, footholds on hazard cells by class, times).
+path, header ``x,y``), ``navigate.png`` (map, truth, walked and shortest safe path),
+``navigate.json`` (outcome, lengths, footholds on hazard cells by class, times) and, when
+the model learnt while walking (``--online``), ``model/``: the adapted gauss run.
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from anomalynav.navigation.closed_loop import (
     LoopState,
     NavigateSettings,
     Observer,
+    OnlineObserver,
     hazard_footholds,
     map_grid,
     run_loop,
@@ -35,6 +37,7 @@ from anomalynav.navigation.closed_loop import (
     walked_path,
 )
 from anomalynav.navigation.walker import BodyState
+from anomalynav.online.learner import OnlineLearner, check_online_model
 from anomalynav.pipeline.experience import Experience, walked_cells
 from anomalynav.pipeline.mapping import (
     FusionGrid,
@@ -121,6 +124,8 @@ def _result(loop: Loop, state: LoopState, walked: PlannedPath, truth_path: Plann
         "hazard_footholds": sum(hazards.values()), "hazard_footholds_by_class": hazards,
         "sim_time_s": state.body.t, "frames": state.frames, "replans": state.replans,
         "wall_s": wall_s, "model": run or "ground-truth labels",
+        "online": (loop.observer.summary() if isinstance(loop.observer, OnlineObserver)
+                   else None),
         "settings": {**asdict(replace(s, costs=None)), "costs": asdict(s.costs)},
     }
 
@@ -137,9 +142,15 @@ def _open_loop(run: Any, settings: NavigateSettings, writer: Any) -> tuple[Loop,
     robot = Robot()
     start, goal = _ends(world, settings)
     rng = np.random.default_rng([settings.seed, 2])
+    observer: Observer | OnlineObserver
+    if settings.online is not None and run is not None:  # checked by ``navigate``
+        observer = OnlineObserver(OnlineLearner(run[0], D435.K, D435.width, D435.height,
+                                                settings.online), params)
+    else:
+        observer = Observer(None if run is None else run[0], record, params,
+                            settings.cell_step)
     loop = Loop(world=world, truth=truth, robot=robot, gait=Gait(robot, truth),
-                settings=settings, observer=Observer(None if run is None else run[0],
-                                                     record, params, settings.cell_step),
+                settings=settings, observer=observer,
                 fusion=FusionGrid(map_grid(truth, settings.resolution), D435.K, params),
                 goal=goal, writer=writer, phase=float(rng.uniform(0, 2 * np.pi)))
     return loop, start
@@ -172,6 +183,11 @@ def navigate(run: str | Path | None, out: str | Path,
     out = Path(out)
     check_replaceable(out, "navigate.json", NAVIGATE_FORMAT, "a navigate folder")
     det = None if run is None else (load_model(run, device=device), str(run))
+    if settings.online is not None:
+        if det is None:
+            raise InputError("online learning needs a model to start from, not the "
+                             "ground-truth labels")
+        check_online_model(det[0])
     t0 = time.perf_counter()
     with atomic_dir(out) as tmp:
         cam = D435
@@ -209,6 +225,8 @@ def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
     result["map_errors"] = {k: errors[k] for k in ("observed_cells", "free_untraversable",
                                                    "hazard_traversable")}
     save_map(tmap, tmp / "map")
+    if isinstance(loop.observer, OnlineObserver):  # the model as it ended the walk
+        loop.observer.learner.detector().save(tmp / "model")
     (tmp / "path.csv").write_text(path_csv(walked), encoding="utf-8")
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
              f"{result['hazard_footholds']} footholds on hazards")

@@ -295,7 +295,6 @@ class OnlineLearner:
                              "was seen by an earlier frame)")
         model = AnomalyModel(Architecture(int(self.head.mean.numel() // 2), "gauss"))
         model.gauss.load_state_dict(self.head.state_dict())
-        ref = self._reference_scores()
         held = self.pool.sizes()["heldout"] >= 10
         info: dict[str, Any] = {
             "rule": (f"online: quantile of held-out footholds' scores (every "
@@ -306,17 +305,25 @@ class OnlineLearner:
                      "held out)"),
             "quantile": self.settings.threshold_quantile,
             "n_scores": self.pool.sizes()["heldout"]}
-        if ref is not None:
-            values = np.quantile(ref, SCORE_QUANTILES)
-            info["score_quantiles"] = {f"q{round(100 * q):02d}": float(v)
-                                       for q, v in zip(SCORE_QUANTILES, values, strict=True)}
-        elif self.base_quantiles:  # too few held out yet: the starting model's
-            info["score_quantiles"] = self.base_quantiles
+        if quantiles := self.score_quantiles():
+            info["score_quantiles"] = quantiles
         summary = {"n_patches": int(sum(self.pool.sizes().values())),
                    "modalities": str(self.preprocessing.modalities), **self.base_depths}
         state = FittedState(model, method_spec("gauss"), self.preprocessing, self.threshold,
                             info, {"online": self.settings_json()}, [], summary)
         return Detector.from_fitted(state, device=device)
+
+    def score_quantiles(self) -> dict[str, float]:
+        """Quantiles (q50, q95, ...) of the reference scores under the current Gaussian:
+        the held-out footholds' (from scratch, before 10 are held out, the training rows');
+        with a starting model and fewer than 10 held out, the starting model's; empty when
+        there is nothing to take them from. They set the probability ramp (``ScoreRamp``)."""
+        ref = self._reference_scores()
+        if ref is None or len(ref) == 0:
+            return dict(self.base_quantiles)
+        values = np.quantile(ref, SCORE_QUANTILES)
+        return {f"q{round(100 * q):02d}": float(v)
+                for q, v in zip(SCORE_QUANTILES, values, strict=True)}
 
     def settings_json(self) -> dict[str, Any]:
         """The settings as JSON-ready values."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import contextlib
 import math
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -100,9 +100,8 @@ class ScoreRamp:
             return cls(t, float(scale), "given")
         q = model.score_quantiles
         if "q95" in q and "q50" in q:
-            spread, source = float(q["q95"]) - float(q["q50"]), \
-                "held-out positives: (q95 - q50) / ln 19"
-        elif fallback_scores is not None:
+            return cls.from_quantiles(t, q)
+        if fallback_scores is not None:
             s = np.asarray(fallback_scores, dtype=np.float64)
             below = s[np.isfinite(s) & (s <= t)]
             if below.size == 0:
@@ -113,9 +112,23 @@ class ScoreRamp:
         else:
             raise InputError("the model does not record held-out score quantiles (saved by an "
                              "older anomalynav): give the ramp scale explicitly")
+        return cls._spread(t, spread, source)
+
+    @classmethod
+    def from_quantiles(cls, threshold: float, quantiles: Mapping[str, float]) -> ScoreRamp:
+        """Ramp at ``threshold`` whose scale is ``(q95 - q50) / ln 19`` of held-out positive
+        scores (``quantiles`` holds q50 and q95): a model's record, or an online learner's
+        held-out footholds as it adapts."""
+        spread = float(quantiles["q95"]) - float(quantiles["q50"])
+        return cls._spread(float(threshold), spread, "held-out positives: (q95 - q50) / ln 19")
+
+    @classmethod
+    def _spread(cls, threshold: float, spread: float, source: str) -> ScoreRamp:
+        """The ramp for a positive spread (q95 - q50 or its stand-in); a degenerate one
+        becomes a tiny scale, a step at the threshold."""
         if not spread > 0:
-            spread = max(abs(t) * 1e-3, 1e-6)
-        return cls(t, spread / _LOGIT_95, source)
+            spread = max(abs(threshold) * 1e-3, 1e-6)
+        return cls(threshold, spread / _LOGIT_95, source)
 
     def prob(self, scores: np.ndarray) -> np.ndarray:
         """P(traversable) per score, float32, NaN stays NaN."""
