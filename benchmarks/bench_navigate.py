@@ -14,12 +14,15 @@ untraversable, hazard cells marked traversable) when the map records them.
 The model is trained once into ``--work`` (cached), as a robot would have it: positives
 only, from the footholds of simulated ``base`` sorties (park/forest/farm, never a site
 world) walked in each of the conditions, with the default method (``--method``); or pass
-``--run``. Issue 13's acceptance: >= 90 %
-success in sun, >= 80 % in twilight and rain, 0 footholds on hazards in every run, mean
-length <= 1.3 x the true shortest path.
+``--run``. ``--online`` lets a gauss run learn while it walks; ``--decisive-range`` overrides
+the fusion's (0: off); either tags the run folders, so the variants sit side by side in one
+``--work``. Worlds 10-12 are the validation worlds the defaults were chosen on.
+Issue 13's acceptance: >= 90 % success in sun, >= 80 % in twilight and rain, 0 footholds
+on hazards in every run, mean length <= 1.3 x the true shortest path.
 
     .venv/bin/python benchmarks/bench_navigate.py [--work /tmp/anomalynav-navigate]
-        [--worlds 0-9] [--conditions sun,twilight,rain] [--run RUN] [--jobs 1]
+        [--worlds 0-9] [--conditions sun,twilight,rain] [--run RUN] [--online]
+        [--decisive-range M] [--jobs 1]
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from anomalynav.models.detector import Detector
 from anomalynav.models.methods import DEFAULT_METHOD
 from anomalynav.navigation.closed_loop import NavigateSettings, start_is_clear
 from anomalynav.navigation.navigate import navigate
+from anomalynav.online.learner import OnlineSettings
 from anomalynav.pipeline.extract import ExtractSettings, extract_sortie
 from anomalynav.pipeline.mapping import map_errors
 from anomalynav.pipeline.planning import inflate, truth_shortest_path
@@ -109,11 +113,15 @@ def pick_pair(world_seed: int, footprint: float, clear: float) -> dict[str, Any]
     raise RuntimeError(f"no start/goal pair found in site world {world_seed}")
 
 
-def one_run(job: tuple[str | None, Path, dict[str, Any], str]) -> dict[str, Any]:
-    """Navigate one (pair, condition) with the model or the truth labels (run None)."""
-    run, out, pair, cond = job
+def one_run(job: tuple[str | None, Path, dict[str, Any], str, bool, float | None]
+            ) -> dict[str, Any]:
+    """Navigate one (pair, condition) with the model or the truth labels (run None),
+    the model learning while it walks when ``online``, with a decisive range override."""
+    run, out, pair, cond, online, decisive = job
     settings = NavigateSettings(world_seed=pair["world"], condition=cond,
-                                start_xy=tuple(pair["start"]), goal_xy=tuple(pair["goal"]))
+                                start_xy=tuple(pair["start"]), goal_xy=tuple(pair["goal"]),
+                                online=OnlineSettings() if online else None,
+                                decisive_range_m=decisive)
     if (out / "navigate.json").exists():
         r = json.loads((out / "navigate.json").read_text())
     else:
@@ -225,6 +233,10 @@ def main() -> None:
     ap.add_argument("--upper-bound", default="sun,rain",
                     help="conditions also walked on ground-truth labels ('' for none); the "
                          "labels do not depend on the light, so twilight repeats sun")
+    ap.add_argument("--online", action="store_true",
+                    help="the model (a gauss run) learns while it walks (navigate --online)")
+    ap.add_argument("--decisive-range", type=float,
+                    help="override the fusion's decisive range (m; 0: off; default: keep)")
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     args = ap.parse_args()
     t0 = time.perf_counter()
@@ -234,10 +246,12 @@ def main() -> None:
     pairs = [pick_pair(w, defaults.footprint_m, defaults.start_clear_m)
              for w in _worlds(args.worlds)]
     conds = [c for c in args.conditions.split(",") if c]
-    jobs = [(str(run), args.work / "runs" / f"w{p['world']}_{c}", p, c)
-            for p in pairs for c in conds]
-    jobs += [(None, args.work / "runs" / f"w{p['world']}_{c}_truth", p, c)
-             for p in pairs for c in args.upper_bound.split(",") if c]
+    tag = ("_online" if args.online else "") + (
+        "" if args.decisive_range is None else f"_d{args.decisive_range:g}")
+    jobs = [(str(run), args.work / "runs" / f"w{p['world']}_{c}{tag}", p, c, args.online,
+             args.decisive_range) for p in pairs for c in conds]
+    jobs += [(None, args.work / "runs" / f"w{p['world']}_{c}_truth", p, c, False,
+              args.decisive_range) for p in pairs for c in args.upper_bound.split(",") if c]
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=args.jobs, initializer=_one_thread,
                              initargs=(args.jobs > 1,)) as pool:
