@@ -159,15 +159,19 @@ class Observer:
         self.detector, self.params, self.cell_step = detector, params, cell_step
         self.ramp = None if record is None else ScoreRamp.from_model(record)
 
-    def logit(self, frame: Rendered, K: np.ndarray, R_world_camera: np.ndarray) -> np.ndarray:
-        """(H, W) float32 log-odds of P(traversable), NaN = unknown."""
+    def learn(self, touchdowns: list[Touchdown]) -> None:
+        """A model as trained learns nothing from the walk (``OnlineObserver`` does)."""
+
+    def logit(self, frame: Rendered, K: np.ndarray, T_world_camera: np.ndarray,
+              stamp: float) -> np.ndarray:
+        """(H, W) float32 log-odds of P(traversable), NaN = unknown (``stamp`` unused)."""
         if self.detector is None or self.ramp is None:
             lg = np.full(frame.label.shape, np.nan, np.float32)
             lg[frame.label == LABEL_TRAVERSABLE] = self.params.max_obs_logit
             lg[frame.label == LABEL_UNTRAVERSABLE] = -self.params.max_obs_logit
             lg[~(frame.depth > 0)] = np.nan
             return lg
-        stack, _ = self.detector.frame_input(frame.rgb, frame.depth, K, R_world_camera)
+        stack, _ = self.detector.frame_input(frame.rgb, frame.depth, K, T_world_camera[:3, :3])
         valid = np.isfinite(frame.depth) & (frame.depth > 0)
         near = valid & (frame.depth <= self.params.max_range_m)
         rows = np.nonzero(near.any(axis=1))[0]
@@ -217,8 +221,10 @@ class OnlineObserver:
             if update.refit:
                 self.ramp = self._ramp()
 
-    def logit(self, frame: Rendered, T_world_camera: np.ndarray, stamp: float) -> np.ndarray:
-        """(H, W) float32 log-odds of P(traversable), NaN = unknown; remembers the frame."""
+    def logit(self, frame: Rendered, K: np.ndarray, T_world_camera: np.ndarray,
+              stamp: float) -> np.ndarray:
+        """(H, W) float32 log-odds of P(traversable), NaN = unknown; remembers the frame
+        (``K`` is the learner's, given when it was built)."""
         scores = self.learner.score_frame(stamp, frame.rgb, frame.depth, T_world_camera)
         return self.ramp.logit(scores)
 
@@ -340,12 +346,8 @@ def _sense(loop: Loop, state: LoopState) -> None:
     frame = render(loop.world, loop.truth, cam, T, cond, rng, time=state.body.t)
     loop.writer.add_frame(state.body.t, frame.rgb, frame.depth, T, label=frame.label,
                           hazard=frame.hazard)
-    if isinstance(loop.observer, OnlineObserver):
-        loop.observer.learn(state.touchdowns)
-        logit = loop.observer.logit(frame, T, state.body.t)
-    else:
-        logit = loop.observer.logit(frame, cam.K, T[:3, :3])
-    loop.fusion.add_frame(frame.depth, logit, T)
+    loop.observer.learn(state.touchdowns)  # the online model learns before it scores
+    loop.fusion.add_frame(frame.depth, loop.observer.logit(frame, cam.K, T, state.body.t), T)
     state.frames += 1
 
 
