@@ -18,6 +18,7 @@ from __future__ import annotations
 import math
 import warnings
 from dataclasses import dataclass, field, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -162,6 +163,12 @@ class Observer:
     def learn(self, touchdowns: list[Touchdown]) -> None:
         """A model as trained learns nothing from the walk (``OnlineObserver`` does)."""
 
+    def summary(self) -> None:
+        """navigate.json's ``online`` record: none, the model did not adapt."""
+
+    def save_model(self, folder: Path) -> None:
+        """Nothing to save: the model is the run navigate was given."""
+
     def logit(self, frame: Rendered, K: np.ndarray, T_world_camera: np.ndarray,
               stamp: float) -> np.ndarray:
         """(H, W) float32 log-odds of P(traversable), NaN = unknown (``stamp`` unused)."""
@@ -227,6 +234,10 @@ class OnlineObserver:
         (``K`` is the learner's, given when it was built)."""
         scores = self.learner.score_frame(stamp, frame.rgb, frame.depth, T_world_camera)
         return self.ramp.logit(scores)
+
+    def save_model(self, folder: Path) -> None:
+        """The adapted model as it ended the walk, a run folder."""
+        self.learner.detector().save(folder)
 
     def summary(self) -> dict[str, Any]:
         """navigate.json's ``online`` record: settings, updates, refits, thresholds."""

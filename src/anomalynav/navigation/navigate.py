@@ -124,8 +124,7 @@ def _result(loop: Loop, state: LoopState, walked: PlannedPath, truth_path: Plann
         "hazard_footholds": sum(hazards.values()), "hazard_footholds_by_class": hazards,
         "sim_time_s": state.body.t, "frames": state.frames, "replans": state.replans,
         "wall_s": wall_s, "model": run or "ground-truth labels",
-        "online": (loop.observer.summary() if isinstance(loop.observer, OnlineObserver)
-                   else None),
+        "online": loop.observer.summary(),
         "settings": {**asdict(replace(s, costs=None)), "costs": asdict(s.costs)},
     }
 
@@ -225,8 +224,7 @@ def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
     result["map_errors"] = {k: errors[k] for k in ("observed_cells", "free_untraversable",
                                                    "hazard_traversable")}
     save_map(tmap, tmp / "map")
-    if isinstance(loop.observer, OnlineObserver):  # the model as it ended the walk
-        loop.observer.learner.detector().save(tmp / "model")
+    loop.observer.save_model(tmp / "model")  # with --online: the model as it ended the walk
     (tmp / "path.csv").write_text(path_csv(walked), encoding="utf-8")
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
              f"{result['hazard_footholds']} footholds on hazards")
