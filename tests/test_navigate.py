@@ -177,6 +177,12 @@ def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:
     tmap = load_map(out / "map")
     j, i, inside = tmap.grid.cell_of(walked)
     assert inside.all() and (tmap.prob[j, i] > 0.5).all()
+    plans = [json.loads(line) for line in (out / "plans.jsonl").read_text().splitlines()]
+    assert [p["frame"] for p in plans] == list(range(result["frames"] - 1))
+    assert plans[0]["xy"] == pytest.approx([14.84, 7.25]) and plans[0]["t"] == 0.0
+    walking = [p for p in plans if p["action"] == "walk"]
+    assert walking and all(np.hypot(*np.subtract(p["path"][-1], [17.8, 7.3])) < 0.11
+                           for p in walking)  # each plan ends at the goal's cell
     assert (out / "navigate.png").stat().st_size > 10_000
     with pytest.raises(InputError, match="hazard"):
         navigate(None, tmp_path / "bad", NavigateSettings(start_xy=(21.5, 12.0)),

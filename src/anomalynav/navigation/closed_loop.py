@@ -47,7 +47,8 @@ from anomalynav.sim.robot import Robot, camera_pose
 from anomalynav.sim.sensor import D435
 
 __all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "OnlineObserver", "despeckle",
-           "footprint_map", "hazard_footholds", "map_grid", "run_loop", "start_is_clear",
+           "footprint_map", "hazard_footholds", "map_grid", "plan_record", "run_loop",
+           "start_is_clear",
            "walked_path"]
 
 #: Stream ids of the loop's randomness (as in ``sim.simulate``).
@@ -322,6 +323,8 @@ class LoopState:
     outcome: str = ""
     detail: str = ""
     path: np.ndarray | None = None
+    #: one record per frame of what the robot decided (``plan_record``)
+    plans: list[dict[str, Any]] = field(default_factory=list)
 
 
 @dataclass
@@ -493,15 +496,35 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             state.outcome = "stuck"
             state.detail = state.detail or f"did not move for {state.still} frames"
             return state
-        if _replan(loop, state, tmap):
-            if state.blocked and state.still > 0:
-                _back_off(loop, state, motion)
-            else:
-                _walk_interval(loop, state, motion)
+        planned = _replan(loop, state, tmap)
+        action = ("look around" if not planned else
+                  "back off" if state.blocked and state.still > 0 else "walk")
+        state.plans.append(plan_record(state, action))
+        if action == "walk":
+            _walk_interval(loop, state, motion)
+        elif action == "back off":
+            _back_off(loop, state, motion)
         else:
             _look_around(loop, state)
         if bar is not None:
             bar.update()
+
+
+def plan_record(state: LoopState, action: str, spacing_m: float = 0.25) -> dict[str, Any]:
+    """One line of ``plans.jsonl``: the frame, time (s), body pose (world m, rad), what the
+    robot did next (walk, back off, look around), why it found no path, and the planned
+    path (world m) thinned to a point every ``spacing_m``, so a run's decisions can be
+    replayed on its final map without running it again."""
+    path = None
+    if state.path is not None and len(state.path):
+        xy = np.asarray(state.path, np.float64)
+        s = np.r_[0.0, np.cumsum(np.hypot(*np.diff(xy, axis=0).T))]
+        keep = np.unique(np.r_[np.searchsorted(s, np.arange(0.0, s[-1], spacing_m)),
+                               len(xy) - 1])
+        path = xy[keep].round(2).tolist()
+    return {"frame": state.frames - 1, "t": round(state.body.t, 2),
+            "xy": np.round(state.body.xy, 3).tolist(), "yaw": round(state.body.yaw, 3),
+            "action": action, "detail": state.detail, "path": path}
 
 
 def start_is_clear(truth: WorldTruth, xy: np.ndarray, radius_m: float) -> bool:

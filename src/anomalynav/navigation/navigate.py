@@ -2,9 +2,11 @@
 
 Folder: ``sortie/`` (the frames, footholds and world truth of the walk, a sortie folder),
 ``map/`` (the final map, an ``anomalynav map`` folder), ``path.csv`` (the body's walked
-path, header ``x,y``), ``navigate.png`` (map, truth, walked and shortest safe path),
-``navigate.json`` (outcome, lengths, footholds on hazard cells by class, times) and, when
-the model learnt while walking (``--online``), ``model/``: the adapted gauss run.
+path, header ``x,y``), ``plans.jsonl`` (per frame: the pose, what the robot did next and
+the path it planned, ``closed_loop.plan_record``), ``navigate.png`` (map, truth, walked
+and shortest safe path), ``navigate.json`` (outcome, lengths, footholds on hazard cells by
+class, times) and, when the model learnt while walking (``--online``), ``model/``: the
+adapted gauss run.
 """
 
 from __future__ import annotations
@@ -208,14 +210,14 @@ def navigate(run: str | Path | None, out: str | Path,
         walked, shortest = walked_path(state, loop.fusion.grid), _shortest(loop, start)
         result = _result(loop, state, walked, shortest, round(time.perf_counter() - t0, 2),
                          None if det is None else det[1])
-        _write(loop, tmp, out, result, (walked, shortest))
+        _write(loop, state, tmp, out, result, (walked, shortest))
     return result
 
 
-def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
+def _write(loop: Loop, state: LoopState, tmp: Path, out: Path, result: dict[str, Any],
            paths: tuple[PlannedPath, PlannedPath | None]) -> None:
-    """The map, path, figure and navigate.json into the folder being written; ``paths``:
-    the walked one and the shortest safe one on the true grid."""
+    """The map, path, plans, figure and navigate.json into the folder being written;
+    ``paths``: the walked one and the shortest safe one on the true grid."""
     walked, shortest = paths
     tmap = loop.fusion.to_map()
     errors = map_errors(tmap, loop.truth)
@@ -226,6 +228,8 @@ def _write(loop: Loop, tmp: Path, out: Path, result: dict[str, Any],
     save_map(tmap, tmp / "map")
     loop.observer.save_model(tmp / "model")  # with --online: the model as it ended the walk
     (tmp / "path.csv").write_text(path_csv(walked), encoding="utf-8")
+    (tmp / "plans.jsonl").write_text("".join(json.dumps(p) + "\n" for p in state.plans),
+                                     encoding="utf-8")
     title = (f"{result['outcome']}: {walked.length:.1f} m walked, "
              f"{result['hazard_footholds']} footholds on hazards")
     (tmp / "navigate.png").write_bytes(map_figure(tmap, hazard_truth=loop.truth, path=walked,
