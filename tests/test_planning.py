@@ -4,6 +4,7 @@ simulated site sortie (0 hazard cells crossed, at most 1.3x the shortest safe pa
 from __future__ import annotations
 
 from collections.abc import Iterator
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -508,3 +509,15 @@ def test_plan_command_records_the_cost_model(tmp_path: Path) -> None:
     params = json.loads((tmp_path / "q" / "plan.json").read_text())["params"]
     assert params["unknown_cost"] == 3.0 and params["lethal_p_from"] == "default"
     assert (params["k"], params["inflate_m"], params["free_p"]) == (20.0, 0.0, 0.8)
+
+
+def test_ground_leaning_traversable_never_costs_more_than_unknown_ground() -> None:
+    """P >= 0.5 (the fusion's prior) is capped at unknown_cost when the unknown is passable:
+    a glimpsed corridor must not be dearer than the unseen ground beside it."""
+    tmap = small_map([[0.9, 0.7, 0.55, 0.5, 0.45, np.nan]])
+    costs = CostModel(lethal_p=0.35, free_p=0.8, k=20.0)
+    linear = 1 + 20 * (0.8 - np.array([0.9, 0.7, 0.55, 0.5, 0.45])).clip(0) / 0.45
+    np.testing.assert_allclose(cost_grid(tmap, costs)[0, :5], linear, rtol=1e-6)
+    capped = cost_grid(tmap, replace(costs, unknown_cost=3.0))
+    np.testing.assert_allclose(capped[0], [1.0, 3.0, 3.0, 3.0, linear[4], 3.0], rtol=1e-6)
+    assert linear[4] > 3.0  # below the prior the evidence says anomaly: no cap

@@ -8,7 +8,13 @@ P(traversable) = P is
   linearly from 1 at ``free_p`` to ``1 + k`` at ``lethal_p``, so uncertain cells are crossed
   only when a detour costs more (k = 20: up to 21 m over sure ground are taken rather than
   1 m just above ``lethal_p``);
-- ``1`` where ``P >= free_p`` (a path over sure terrain costs its length).
+- ``1`` where ``P >= free_p`` (a path over sure terrain costs its length);
+- at most ``unknown_cost`` where ``P >= 0.5`` (the fusion's prior), when unknown cells are
+  passable: ground whose evidence leans traversable never costs more than ground never
+  seen. Without this a few far glimpses (P 0.55-0.7) made a corridor dearer than the unknown
+  beside it, and in ``navigate`` the robot turned away from ground it had just seen towards
+  ground it had not, again and again (validation world 10, twilight: 82 m walked for a
+  25 m path, the time limit).
 
 ``lethal_p`` and ``free_p`` default to the map's own decision rule (``tmap.meta["decision"]``:
 ``untraversable_below``, ``traversable_from``), else 0.5 and 0.8; a defaulted ``free_p`` is
@@ -46,6 +52,9 @@ from anomalynav.viz.maps import map_figure
 __all__ = ["CostModel", "check_inflation", "cost_grid", "hazard_cells_crossed", "inflate",
            "plan", "save_plan", "truth_shortest_path"]
 
+#: The fusion's prior P(traversable) (log-odds 0): a cell at or above it has more evidence
+#: for ground than against, so it never costs more than a cell never observed.
+PRIOR_P = 0.5
 #: Thresholds used when neither the CostModel nor the map's decision rule gives them.
 DEFAULT_LETHAL_P = 0.5
 DEFAULT_FREE_P = 0.8
@@ -78,7 +87,8 @@ class CostModel:
         k: between lethal_p and free_p the cost per metre rises linearly from 1 (at free_p)
             to 1 + k (at lethal_p).
         unknown_cost: cost per metre of unknown (never observed) cells, >= 1 (never cheaper
-            than sure terrain); None: impassable.
+            than sure terrain), and the most an observed cell with P >= 0.5 costs; None:
+            impassable.
         inflate_m: the robot's footprint radius (metres): cells whose centre lies within it
             of a lethal cell are impassable too.
         escape: cells impassable only by that margin and within inflate_m of the start cost
@@ -151,6 +161,7 @@ def cost_grid(tmap: TraversabilityMap, costs: CostModel = CostModel(),
     rise = np.clip((free_p - p) / span, 0.0, 1.0) if span > 0 else np.zeros_like(p)
     own = 1.0 + costs.k * rise
     unknown = math.inf if costs.unknown_cost is None else costs.unknown_cost
+    own[known & (p >= PRIOR_P)] = np.minimum(own[known & (p >= PRIOR_P)], unknown)
     own[~known] = unknown
     lethal = known & (p < lethal_p)
     own[lethal] = np.inf
