@@ -161,7 +161,8 @@ def cost_grid(tmap: TraversabilityMap, costs: CostModel = CostModel(),
     rise = np.clip((free_p - p) / span, 0.0, 1.0) if span > 0 else np.zeros_like(p)
     own = 1.0 + costs.k * rise
     unknown = math.inf if costs.unknown_cost is None else costs.unknown_cost
-    own[known & (p >= PRIOR_P)] = np.minimum(own[known & (p >= PRIOR_P)], unknown)
+    leaning = known & (p >= PRIOR_P)
+    own[leaning] = np.minimum(own[leaning], unknown)
     own[~known] = unknown
     lethal = known & (p < lethal_p)
     own[lethal] = np.inf
@@ -292,8 +293,8 @@ def plan(tmap: TraversabilityMap, start_xy: Any, goal_xy: Any,
     params = {**t, "start_xy": [float(v) for v in np.ravel(start_xy)],
               "goal_xy": [float(v) for v in np.ravel(goal_xy)],
               "cost": "per metre: inf where P < lethal_p, 1 + k (free_p - P) / (free_p - "
-                      "lethal_p) below free_p, 1 from free_p, unknown_cost where unknown; "
-                      "MCP_Geometric, 8-connected"}
+                      "lethal_p) below free_p, 1 from free_p, unknown_cost where unknown and "
+                      "at most that from P 0.5; MCP_Geometric, 8-connected"}
     return PlannedPath(xy=xy, cells=cells, length=_polyline_length(xy), cost=total,
                        params=params)
 
