@@ -13,7 +13,9 @@ written after every run; a second call skips runs already there) and printed as 
 table: AUROC mean ± standard deviation over seeds per condition, the mean over conditions,
 sun TPR@5%FPR, training wall time, and the worst seed's mean and worst condition (the
 acceptance is per seed); then a second table of the rates at each model's own threshold
-(traversable rejected / untraversable accepted), which AUROC does not show.
+(traversable rejected / untraversable accepted), which AUROC does not show; then AUROC by
+hazard class (each class's negatives, from the condition's ``patches.csv``, against all of
+its traversable patches), which shows what a method misses rather than how much.
 
     .venv/bin/python benchmarks/bench_quality.py [--data build/validation] [--methods all]
         [--presets robust] [--seeds 0,1,2] [--jobs 2] [--threads 1] [--out build/quality.json]
@@ -28,12 +30,16 @@ import time
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from anomalynav.atomic import atomic_file
+from anomalynav.data.sortie import HAZARD_NAMES
 from anomalynav.experiments.backends import make_backend
 from anomalynav.experiments.grid import RunKey, parse_methods
 from anomalynav.experiments.runner import DataSpec, RunTask, TestSpec, TrainConfig
-from anomalynav.metrics import threshold_rates
+from anomalynav.metrics import evaluate_by_class, threshold_rates
 from anomalynav.models.methods import DEFAULT_PRESET
+from anomalynav.pipeline.extract import read_sample_hazards
 
 CONDITIONS = ("sun", "twilight", "rain", "wet", "fire")
 
@@ -52,10 +58,12 @@ def _run_id(method: str, preset: str, modalities: str, seed: int) -> str:
     return f"{method}|{preset}|{modalities}|{seed}"
 
 
-def _record(task: RunTask, outcome: Any) -> dict[str, Any]:
+def _record(task: RunTask, outcome: Any, classes: dict[str, np.ndarray]) -> dict[str, Any]:
     thr = float(outcome.row["threshold"])
     res = {r.test: {"auroc": r.auroc, "tpr_at_5fpr": r.tpr_at_5fpr,
-                    **threshold_rates(r.scores_pos, r.scores_neg, thr)}
+                    **threshold_rates(r.scores_pos, r.scores_neg, thr),
+                    "by_class": {k: m["auroc"] for k, m in evaluate_by_class(
+                        r.scores_pos, r.scores_neg, classes[r.test], HAZARD_NAMES).items()}}
            for r in outcome.results}
     return {"method": task.key.method, "preset": task.config.preset,
             "modalities": task.key.modalities, "seed": task.seed,
@@ -64,8 +72,9 @@ def _record(task: RunTask, outcome: Any) -> dict[str, Any]:
 
 
 def run_all(tasks: list[RunTask], jobs: int, threads: int, out: Path,
-            records: dict[str, dict[str, Any]]) -> None:
-    """Run ``tasks`` not yet in ``records``; save ``records`` to ``out`` after each run."""
+            records: dict[str, dict[str, Any]], classes: dict[str, np.ndarray]) -> None:
+    """Run ``tasks`` not yet in ``records``; save ``records`` to ``out`` after each run
+    (``classes``: each condition's negatives' hazard classes)."""
     todo = [t for t in tasks if _run_id(t.key.method, t.config.preset, t.key.modalities,
                                         t.seed) not in records]
     print(f"{len(tasks) - len(todo)} runs already in {out}; {len(todo)} to do "
@@ -81,7 +90,7 @@ def run_all(tasks: list[RunTask], jobs: int, threads: int, out: Path,
                 pending[backend.submit(task)] = task
             for handle in backend.wait(list(pending), timeout=5.0):
                 task = pending.pop(handle)
-                rec = _record(task, backend.result(handle))
+                rec = _record(task, backend.result(handle), classes)
                 records[_run_id(rec["method"], rec["preset"], rec["modalities"],
                                 rec["seed"])] = rec
                 with atomic_file(out) as tmp:
@@ -143,6 +152,30 @@ def threshold_table(records: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def class_table(records: list[dict[str, Any]]) -> str:
+    """Markdown table of AUROC by hazard class, mean over conditions and seeds, one row per
+    (method, preset, modalities) whose records have it; "none" is the negatives whose
+    noisy label is wrong (traversable ground at a hazard's border)."""
+    groups: dict[tuple[str, str, str], list[dict[str, Any]]] = {}
+    for r in records:
+        if all("by_class" in r["results"][c] for c in CONDITIONS):
+            groups.setdefault((r["method"], r["preset"], r["modalities"]), []).append(r)
+    names = [n for n in HAZARD_NAMES.values()
+             if any(n in r["results"][c]["by_class"] for rs in groups.values() for r in rs
+                    for c in CONDITIONS)]
+    head = "| method | preset | modalities | seeds | " + " | ".join(names) + " |"
+    lines = [head, "|" + "---|" * (head.count("|") - 1)]
+    for (method, preset, mods), runs in groups.items():
+        cells = []
+        for n in names:
+            vals = [r["results"][c]["by_class"][n] for r in runs for c in CONDITIONS
+                    if n in r["results"][c]["by_class"]]
+            cells.append(f"{statistics.fmean(vals):.3f}" if vals else "-")
+        lines.append(f"| {method} | {preset} | {mods} | {len(runs)} | " + " | ".join(cells)
+                     + " |")
+    return "\n".join(lines)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, default=Path("build/validation"))
@@ -166,7 +199,8 @@ def main() -> None:
              for preset in args.presets.split(",") for i, seed in enumerate(seeds)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
     records = json.loads(args.out.read_text()) if args.out.is_file() else {}
-    run_all(tasks, args.jobs, args.threads, args.out, records)
+    classes = {c: read_sample_hazards(root / c) for c in CONDITIONS}
+    run_all(tasks, args.jobs, args.threads, args.out, records, classes)
     wanted = [records[_run_id(t.key.method, t.config.preset, t.key.modalities, t.seed)]
               for t in tasks]
     manifest = json.loads((root / "manifest.json").read_text())
@@ -176,6 +210,9 @@ def main() -> None:
     print("\nAt each model's own threshold (traversable rejected / untraversable accepted, "
           "mean over seeds):\n")
     print(threshold_table(wanted))
+    print("\nAUROC by hazard class (its negatives against all positives), mean over the "
+          "conditions and seeds:\n")
+    print(class_table(wanted))
 
 
 if __name__ == "__main__":

@@ -83,6 +83,42 @@ def test_evaluate_prints_and_writes_metrics(run_dir: Path, dataset: Path,
     assert bands["1-2 m"]["n_pos"] == len(near) > 0
 
 
+def test_evaluate_by_hazard_class_of_an_extract(run_dir: Path, tmp_path: Path,
+                                                 capsys: pytest.CaptureFixture[str]) -> None:
+    """On an extract output (pos/, neg/, patches.csv) evaluate also reports each hazard
+    class's negatives against all positives, pairing classes with scores by sample name;
+    a patches.csv that does not list every negative gives no per-class metrics."""
+    from anomalynav.data.anna import load_anna
+    from anomalynav.metrics import evaluate_scores
+    from anomalynav.models.detector import Detector
+
+    ext = tmp_path / "ext"
+    write_anna(ext / "pos", make_patches(40, "flat", seed=2))
+    # names 00000-00019 are walls (class 1), 00020-00039 steps (class 3)
+    write_anna(ext / "neg", PatchSet.concat([make_patches(20, "wall", seed=4),
+                                             make_patches(20, "step", seed=3)]))
+    head = "sample,class,source,frame,u,v,foothold,hazard,gt_label,z_proj,z_measured\n"
+    rows = [f"pos/{i:05d},pos,foothold,0,1,1,{i},0,1,," for i in range(40)]
+    rows += [f"neg/{i:05d},neg,gt,0,1,1,-1,{1 if i < 20 else 3},2,," for i in range(40)]
+    (ext / "patches.csv").write_text(head + "\n".join(rows[::-1]) + "\n")  # order-free
+    out = tmp_path / "m.json"
+    assert main(["evaluate", str(run_dir), str(ext), "--pos", "pos", "--neg", "neg",
+                 "--json", str(out), "--no-progress"]) == 0
+    by = json.loads(out.read_text())["by_class"]
+    det = Detector.load(run_dir)
+    s_pos = det.score(load_anna(ext, ["pos"], progress=False))
+    s_neg = det.score(load_anna(ext, ["neg"], progress=False))
+    assert list(by) == ["wall/building", "step/curb"]
+    for name, part in (("wall/building", s_neg[:20]), ("step/curb", s_neg[20:])):
+        assert by[name]["n_neg"] == 20
+        assert by[name]["auroc"] == pytest.approx(evaluate_scores(s_pos, part)["auroc"])
+    assert "by hazard class of the negatives" in capsys.readouterr().out
+    (ext / "patches.csv").write_text(head + "\n".join(rows[:-1]) + "\n")
+    assert main(["evaluate", str(run_dir), str(ext), "--pos", "pos", "--neg", "neg",
+                 "--json", str(out), "--no-progress"]) == 0
+    assert "by_class" not in json.loads(out.read_text())
+
+
 def test_same_seed_same_model(run_dir: Path, dataset: Path, tmp_path: Path) -> None:
     again = tmp_path / "again"
     assert main(["train", str(dataset), "--train", "train", "--modalities", "RGB+G+N",

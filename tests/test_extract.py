@@ -29,7 +29,12 @@ from anomalynav.data.sortie import (
     read_sortie,
 )
 from anomalynav.errors import InputError
-from anomalynav.pipeline.extract import ExtractSettings, cut_patches, extract_sortie
+from anomalynav.pipeline.extract import (
+    ExtractSettings,
+    cut_patches,
+    extract_sortie,
+    read_sample_hazards,
+)
 from anomalynav.pipeline.footholds import (
     NO_DEPTH,
     OCCLUDED,
@@ -407,6 +412,13 @@ def test_sim_acceptance(sim_sortie: Path, tmp_path: Path) -> None:
         u, v = int(r["u"]), int(r["v"])
         assert label[v, u] == LABEL_UNTRAVERSABLE
         assert int(r["hazard"]) == hazard[v, u] != Hazard.NONE
+    # read back in load_anna's order, as the benchmarks pair classes with scores
+    row_class = {r["sample"]: int(r["hazard"]) for r in negs}
+    names = load_anna(out, ["neg"], modalities="RGB", progress=False).names
+    assert read_sample_hazards(out).tolist() == [row_class[nm] for nm in names]
+    (tmp_path / "patches.csv").write_text("sample,hazard\nneg/00000,3\n")
+    with pytest.raises(InputError, match=r"not an extract's patches\.csv"):
+        read_sample_hazards(tmp_path)
     by_class = s["counts"]["neg_by_hazard"]
     assert len(by_class) >= 5 and max(by_class.values()) <= 0.5 * n
     assert len({r["frame"] for r in negs}) >= 0.5 * len(sortie)

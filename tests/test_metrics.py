@@ -9,6 +9,7 @@ import pytest
 from anomalynav.metrics import (
     depth_band,
     depth_band_names,
+    evaluate_by_class,
     evaluate_by_depth,
     evaluate_scores,
     threshold_rates,
@@ -52,6 +53,22 @@ def test_depth_bands_by_hand() -> None:
     assert by["3-4 m"] == {"n_pos": 0, "n_neg": 1}
     assert by["no depth"] == {"n_pos": 0, "n_neg": 1}
     assert sum(b["n_pos"] for b in by.values()) == 4
+
+
+def test_by_class_by_hand() -> None:
+    """Each class's negatives against all positives: class 8 lies among the positives
+    (AUROC 1/2 by hand) while class 1 is above them all, and the pooled AUROC sits between."""
+    pos = np.array([0.0, 1.0, 2.0, 3.0])
+    neg = np.array([10.0, 11.0, 0.5, 2.5])
+    by = evaluate_by_class(pos, neg, np.array([1, 1, 8, 8]), {8: "mud"}, threshold=2.0)
+    assert list(by) == ["1", "mud"]
+    assert by["1"]["auroc"] == 1.0 and by["1"]["n_neg"] == 2
+    # mud: of the 8 (pos, neg) pairs, 0.5 ranks above 0.0 only, 2.5 above 0.0, 1.0, 2.0.
+    assert by["mud"]["auroc"] == pytest.approx(4 / 8)
+    assert by["mud"]["untraversable_accepted"] == 1 / 2
+    assert evaluate_scores(pos, neg)["auroc"] == pytest.approx(12 / 16)
+    with pytest.raises(ValueError, match="3 classes for 4"):
+        evaluate_by_class(pos, neg, np.array([1, 1, 8]))
 
 
 def test_depth_match_arithmetic() -> None:

@@ -6,13 +6,15 @@ untraversable ones are accepted). AUROC ranks and hides where the model's own th
 acts, so ``threshold_rates`` gives the two error rates at it (a threshold learned in sun can
 reject most ground in rain while the ranking holds); ``evaluate_by_depth`` splits both by
 centre depth, so that negatives far away and positives close cannot pass for terrain
-judgement. Figures of these metrics are in ``anomalynav.viz.figures``.
+judgement, and ``evaluate_by_class`` by hazard class (one hazard that looks like ground can
+sink a whole score). Figures of these metrics are in ``anomalynav.viz.figures``.
 """
 
 from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
@@ -125,6 +127,24 @@ def evaluate_by_depth(pos_scores: np.ndarray, neg_scores: np.ndarray, pos_depth:
     return out
 
 
+def evaluate_by_class(pos_scores: np.ndarray, neg_scores: np.ndarray, neg_classes: np.ndarray,
+                      names: Mapping[int, str] | None = None, threshold: float | None = None
+                      ) -> dict[str, Any]:
+    """``evaluate_scores`` of each class's negatives against all the positives: which
+    hazards a detector misses, which one number over all negatives hides.
+
+    ``neg_classes``: one int class per negative score; ``names`` maps a class to its key
+    (default: the number as text). Returns {key: metrics}, classes in ascending order.
+    """
+    neg = np.asarray(neg_scores, dtype=np.float64).ravel()
+    cls = np.asarray(neg_classes).ravel()
+    if cls.shape != neg.shape:
+        raise ValueError(f"{cls.size} classes for {neg.size} negative scores")
+    names = names or {}
+    return {names.get(int(c), str(int(c))): evaluate_scores(pos_scores, neg[cls == c], threshold)
+            for c in np.unique(cls)}
+
+
 def threshold_line(metrics: dict[str, Any]) -> str:
     """One line of ``threshold_rates`` for people: "at the model's threshold 1.23: ..."."""
     def pct(x: float | None) -> str:
@@ -135,11 +155,13 @@ def threshold_line(metrics: dict[str, Any]) -> str:
             f"{pct(metrics['untraversable_accepted'])}")
 
 
-def by_depth_lines(by_depth: dict[str, Any]) -> str:
-    """``evaluate_by_depth``'s result as aligned lines, one per band."""
-    lines = ["by centre depth:"]
-    for name, m in by_depth.items():
-        head = f"  {name:<9} n_pos {m['n_pos']:>6} n_neg {m['n_neg']:>6}"
+def group_lines(title: str, groups: dict[str, Any]) -> str:
+    """``evaluate_by_depth``'s or ``evaluate_by_class``'s result as aligned lines under
+    ``title``, one per band or class."""
+    lines = [title]
+    width = max((len(name) for name in groups), default=0)
+    for name, m in groups.items():
+        head = f"  {name:<{max(width, 9)}} n_pos {m['n_pos']:>6} n_neg {m['n_neg']:>6}"
         if "auroc" not in m:
             lines.append(f"{head}  (one class missing)")
             continue

@@ -30,6 +30,8 @@ from anomalynav.models.methods import (
 )
 
 if TYPE_CHECKING:
+    import numpy as np
+
     from anomalynav.models.inputs import ScoringModel
     from anomalynav.pipeline.planning import CostModel
 
@@ -170,6 +172,21 @@ def train(
                f"model in {out}")
 
 
+def _negative_classes(neg_dir: Path, n: int) -> np.ndarray | None:
+    """The hazard class of each negative when ``neg_dir`` is the ``neg/`` folder of an
+    extract output whose ``patches.csv`` records them for exactly its ``n`` samples, else
+    None (an ANNA folder, a sortie without hazard images, a csv that does not match)."""
+    from anomalynav.pipeline.extract import read_sample_hazards
+
+    if neg_dir.resolve().name != "neg" or not (neg_dir.parent / "patches.csv").is_file():
+        return None
+    try:
+        classes = read_sample_hazards(neg_dir.parent)
+    except InputError:
+        return None
+    return classes if len(classes) == n and (classes >= 0).all() else None
+
+
 @app.command()
 def evaluate(
     run_dir: Annotated[Path, typer.Argument(
@@ -188,10 +205,12 @@ def evaluate(
     use_threads(threads, load_torch=_is_torch_run(run_dir))
     from anomalynav.atomic import atomic_file
     from anomalynav.data.anna import load_anna
+    from anomalynav.data.sortie import HAZARD_NAMES
     from anomalynav.metrics import (
-        by_depth_lines,
+        evaluate_by_class,
         evaluate_by_depth,
         evaluate_scores,
+        group_lines,
         threshold_line,
     )
     from anomalynav.viz.figures import EVALUATE_ROC, roc_figure
@@ -215,7 +234,12 @@ def evaluate(
                f"TPR@5%FPR {result['tpr_at_5fpr']:.4f}  "
                f"(n_pos {result['n_pos']}, n_neg {result['n_neg']})")
     typer.echo(threshold_line(result))
-    typer.echo(by_depth_lines(result["by_depth"]))
+    typer.echo(group_lines("by centre depth:", result["by_depth"]))
+    classes = _negative_classes(data_root / neg, len(s_neg))
+    if classes is not None:
+        result["by_class"] = evaluate_by_class(s_pos, s_neg, classes, HAZARD_NAMES, thr)
+        typer.echo(group_lines("by hazard class of the negatives (each against all "
+                               "positives):", result["by_class"]))
     if roc is None and json_path is not None:
         roc = json_path.with_name(json_path.stem + "_roc.png")
     if roc is not None:
@@ -415,13 +439,13 @@ def infer(
         if evaluate:  # from the score maps just computed, not scored again
             if summary["pixel_metrics"] is None:
                 raise InputError("the sortie has no ground-truth label images")
-            from anomalynav.metrics import by_depth_lines, threshold_line
+            from anomalynav.metrics import group_lines, threshold_line
 
             metrics = summary["pixel_metrics"]
             if metrics["overall"] is not None:
                 typer.echo(f"pixel AUROC {metrics['overall']['auroc']:.4f}; "
                            + threshold_line(metrics["overall"]))
-            typer.echo(by_depth_lines(metrics["by_depth"]))
+            typer.echo(group_lines("by centre depth:", metrics["by_depth"]))
             typer.echo(json.dumps(metrics, indent=1))
 
 

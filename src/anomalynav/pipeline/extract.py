@@ -75,7 +75,7 @@ from anomalynav.pipeline.labelfile import LabelEntries, centre_bounds, read_labe
 __all__ = ["FORMAT_NAME", "MAX_DEPTH_BANDS", "CutPlan", "Cuts", "DepthBands", "ExtractPlan",
            "ExtractSettings", "FrameCuts", "PatchSample", "Selection", "cut_frame",
            "cut_patches", "cut_sortie", "extract_sortie", "extract_summary", "plan_extract",
-           "select_samples", "write_extract"]
+           "read_sample_hazards", "select_samples", "write_extract"]
 
 FORMAT_NAME = EXTRACT_FORMAT
 FORMAT_VERSION = 1
@@ -755,6 +755,27 @@ def write_extract(out: Path, sortie: Sortie, selection: Selection, summary: dict
             writer.writerows(rows)
         (tmp / "summary.json").write_text(json.dumps(summary, indent=2) + "\n",
                                           encoding="utf-8")
+
+
+def read_sample_hazards(out: str | Path, cls: str = "neg") -> np.ndarray:
+    """Hazard class of each ``cls`` ("pos" or "neg") sample of an extract output, in the
+    order ``load_anna(out, [cls])`` loads them (by name), from its ``patches.csv``.
+
+    Returns (N,) int64 ``Hazard`` values, ``UNKNOWN_HAZARD`` (-1) where the sortie had no
+    hazard image. Raises InputError naming the file when it is missing or not an extract's.
+    """
+    path = Path(out) / "patches.csv"
+    try:
+        with path.open(newline="", encoding="utf-8") as f:
+            reader = csv.DictReader(f)
+            if reader.fieldnames != _CSV_COLUMNS:
+                raise InputError(f"not an extract's patches.csv (columns {reader.fieldnames})",
+                                 path)
+            rows = sorted((r["sample"], int(r["hazard"]) if r["hazard"] else UNKNOWN_HAZARD)
+                          for r in reader if r["class"] == cls)
+    except (OSError, UnicodeDecodeError, ValueError) as e:
+        raise InputError(f"cannot read the samples' hazard classes: {e}", path) from None
+    return np.array([h for _, h in rows], dtype=np.int64)
 
 
 # --------------------------------------------------------------------------------------------
