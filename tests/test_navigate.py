@@ -16,6 +16,7 @@ from anomalynav.navigation.closed_loop import (
     NavigateSettings,
     despeckle,
     footprint_map,
+    known_ground,
     map_grid,
     start_is_clear,
 )
@@ -91,6 +92,34 @@ def test_walker_turns_in_place_then_walks_and_waits_at_the_unknown() -> None:
     rows, cols = step.blocked_by  # beside the two front feet, just beyond the seen ground
     assert len(cols) == 2 * (2 * m.foot_margin_cells + 1) and (cols == 30).all()
     assert not known[rows, cols].any()
+
+
+def test_ground_the_robot_walked_on_is_known_to_the_walker() -> None:
+    """Cells the robot stood on are known ground even where no frame saw them (the camera
+    never sees under the body; in rain depth holes leave such cells): a walk back over them
+    is not blocked. Counting only the frames' cells made the robot stop at its own tracks
+    and back off forever (a rain run walked 5.9 m in 95 frames)."""
+    from types import SimpleNamespace
+
+    from anomalynav.pipeline.mapping import FusionGrid
+    from anomalynav.sim.sensor import D435
+
+    grid = GridGeometry((0.0, 0.0), 0.1, (40, 40))
+    fusion = FusionGrid(grid, D435.K)
+    fusion.add_walked(np.array([[i, j] for i in range(5, 35) for j in range(15, 25)]))
+    start = np.zeros(grid.shape, bool)
+    start[:3, :3] = True
+    loop = SimpleNamespace(fusion=fusion, start_known=start)
+    known = known_ground(loop)  # type: ignore[arg-type]
+    assert (fusion.count == 0).all()
+    assert known.sum() == 30 * 10 + 9 and known[:3, :3].all() and known[15:25, 5:35].all()
+    path = np.array([[1.0, 2.0], [3.0, 2.0]])
+    body = BodyState(0.0, np.array([1.0, 2.0]), 0.0)
+    for _ in range(25):
+        step = step_towards(body, path, known, grid, Motion())
+        assert step.blocked_by is None
+        body = step.body
+    assert body.xy == pytest.approx([2.5, 2.0])
 
 
 def test_footing_is_the_body_and_hip_cells_at_the_pose() -> None:

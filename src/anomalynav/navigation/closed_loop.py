@@ -47,7 +47,8 @@ from anomalynav.sim.robot import Robot, camera_pose
 from anomalynav.sim.sensor import D435
 
 __all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "OnlineObserver", "despeckle",
-           "footprint_map", "hazard_footholds", "map_grid", "plan_record", "run_loop",
+           "footprint_map", "hazard_footholds", "known_ground", "map_grid", "plan_record",
+           "run_loop",
            "start_is_clear", "walked_path"]
 
 #: Stream ids of the loop's randomness (as in ``sim.simulate``).
@@ -385,7 +386,7 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     """
     fp = loop.settings.footprint_m
     tmap = despeckle(tmap, loop.settings.despeckle_cells, loop.fusion.steps())
-    blind = loop.unobservable & (loop.fusion.count == 0)
+    blind = loop.unobservable & ~known_ground(loop)
     if blind.any():
         tmap = TraversabilityMap(prob=np.where(blind, 0.0, tmap.prob).astype(np.float32),
                                  count=np.where(blind, 1, tmap.count).astype(np.int32),
@@ -404,6 +405,13 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
         state.detail = ""
         return True
     return False
+
+
+def known_ground(loop: Loop) -> np.ndarray:
+    """(H, W) bool: the cells a foot may take: seen by a frame, walked on (the robot stood
+    there, whether or not a frame saw it: the camera never sees under the body), or the
+    start's clear ground."""
+    return (loop.fusion.count > 0) | loop.fusion.walked | loop.start_known
 
 
 def _move_body(loop: Loop, state: LoopState, body: BodyState) -> None:
@@ -455,16 +463,16 @@ def _back_off(loop: Loop, state: LoopState, motion: Motion) -> None:
 def _walk_interval(loop: Loop, state: LoopState, motion: Motion) -> None:
     """Follow the current path for one frame interval, placing footholds.
 
-    Only ground a frame has observed (or the start's clear ground) may take a foot; where
-    the path asks for more, the unobserved cells there are marked unobservable: they lie
-    in the camera's blind zone in front of the feet, so no later frame will see them from
-    here, and the planner treats them as impassable from now on.
+    Only ``known_ground`` may take a foot; where the path asks for more, the unknown cells
+    there are marked unobservable: they lie in the camera's blind zone in front of the
+    feet, so no later frame will see them from here, and the planner treats them as
+    impassable from now on.
     """
     assert state.path is not None
     t_end = state.body.t + loop.settings.frame_interval_s
     moved = False
     since, feet_since = len(state.trajectory), len(state.touchdowns)
-    seen = (loop.fusion.count > 0) | loop.start_known
+    seen = known_ground(loop)
     state.blocked = False
     while state.body.t < t_end - 1e-9:
         step = step_towards(state.body, state.path, seen, loop.fusion.grid, motion)
