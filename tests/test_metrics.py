@@ -61,12 +61,14 @@ def test_by_class_by_hand() -> None:
     pos = np.array([0.0, 1.0, 2.0, 3.0])
     neg = np.array([10.0, 11.0, 0.5, 2.5])
     by = evaluate_by_class(pos, neg, np.array([1, 1, 8, 8]), {8: "mud"}, threshold=2.0)
-    assert list(by) == ["1", "mud"]
-    assert by["1"]["auroc"] == 1.0 and by["1"]["n_neg"] == 2
+    assert list(by) == ["class 1", "mud"]
+    assert by["class 1"]["auroc"] == 1.0 and by["class 1"]["n_neg"] == 2
     # mud: of the 8 (pos, neg) pairs, 0.5 ranks above 0.0 only, 2.5 above 0.0, 1.0, 2.0.
     assert by["mud"]["auroc"] == pytest.approx(4 / 8)
     assert by["mud"]["untraversable_accepted"] == 1 / 2
     assert evaluate_scores(pos, neg)["auroc"] == pytest.approx(12 / 16)
+    assert evaluate_by_class(pos[:0], neg, np.array([1, 1, 8, 8])) == {"class 1": None,
+                                                                        "class 8": None}
     with pytest.raises(ValueError, match="3 classes for 4"):
         evaluate_by_class(pos, neg, np.array([1, 1, 8]))
 

@@ -134,14 +134,17 @@ def evaluate_by_class(pos_scores: np.ndarray, neg_scores: np.ndarray, neg_classe
     hazards a detector misses, which one number over all negatives hides.
 
     ``neg_classes``: one int class per negative score; ``names`` maps a class to its key
-    (default: the number as text). Returns {key: metrics}, classes in ascending order.
+    (default: "class N"). Returns {key: metrics}, classes in ascending order; the metrics
+    are None for every class when there are no positives.
     """
     neg = np.asarray(neg_scores, dtype=np.float64).ravel()
     cls = np.asarray(neg_classes).ravel()
     if cls.shape != neg.shape:
         raise ValueError(f"{cls.size} classes for {neg.size} negative scores")
     names = names or {}
-    return {names.get(int(c), str(int(c))): evaluate_scores(pos_scores, neg[cls == c], threshold)
+    has_pos = np.size(pos_scores) > 0
+    return {names.get(int(c), f"class {int(c)}"):
+            evaluate_scores(pos_scores, neg[cls == c], threshold) if has_pos else None
             for c in np.unique(cls)}
 
 
@@ -159,9 +162,9 @@ def group_lines(title: str, groups: dict[str, Any]) -> str:
     """``evaluate_by_depth``'s or ``evaluate_by_class``'s result as aligned lines under
     ``title``, one per band or class."""
     lines = [title]
-    width = max((len(name) for name in groups), default=0)
+    width = max([9, *map(len, groups)])
     for name, m in groups.items():
-        head = f"  {name:<{max(width, 9)}} n_pos {m['n_pos']:>6} n_neg {m['n_neg']:>6}"
+        head = f"  {name:<{width}} n_pos {m['n_pos']:>6} n_neg {m['n_neg']:>6}"
         if "auroc" not in m:
             lines.append(f"{head}  (one class missing)")
             continue

@@ -39,7 +39,7 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.deploy.runtime import load_model
 from anomalynav.errors import InputError
-from anomalynav.metrics import evaluate_by_depth, evaluate_scores
+from anomalynav.metrics import evaluate_by_class, evaluate_by_depth, evaluate_scores
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel
 
@@ -215,12 +215,11 @@ class PixelEvaluation:
                 return None
             return evaluate_scores(pos, neg, self.threshold)
 
-        def name(c: int) -> str:
-            return "untraversable" if c == 254 else HAZARD_NAMES.get(c, f"class {c}")
-
-        per_class = {name(c): metrics(scores[hazard == c])
-                     for c in sorted(set(hazard[neg_mask].tolist()))}
-        coverage = {name(c): self._scored.get(c, 0) / n for c, n in sorted(self._labelled.items())}
+        names = {**HAZARD_NAMES, 254: "untraversable"}
+        per_class = evaluate_by_class(pos, scores[neg_mask], hazard[neg_mask], names,
+                                      self.threshold)
+        coverage = {names.get(c, f"class {c}"): self._scored.get(c, 0) / n
+                    for c, n in sorted(self._labelled.items())}
         return {"overall": metrics(scores[neg_mask]), "per_class": per_class,
                 "by_depth": evaluate_by_depth(pos, scores[neg_mask], depth[is_pos],
                                               depth[neg_mask], self.threshold),
