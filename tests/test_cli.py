@@ -390,6 +390,22 @@ def test_demo_refuses_an_out_folder_that_is_not_its_own(target: str, tmp_path: P
     assert _tree(tmp_path) == before
 
 
+def test_demo_accepts_its_own_earlier_folder(tmp_path: Path) -> None:
+    """A second `make demo` must not be refused by what the first one wrote, the ONNX
+    export included (it was: its folder was missing from the demo's own entries)."""
+    from anomalynav.apps.demo import DEMO_ENTRIES, ONNX_FOLDER, check_out_folder
+    from anomalynav.errors import InputError
+
+    out = tmp_path / "demo-output"
+    for name in DEMO_ENTRIES:
+        (out / name).mkdir(parents=True)
+    (out / ONNX_FOLDER / "nvp-fixed_RGB+G+N.onnx").write_bytes(b"onnx")
+    check_out_folder(out)
+    (out / "thesis.tex").write_text("keep")
+    with pytest.raises(InputError, match=r"thesis\.tex"):
+        check_out_folder(out)
+
+
 def test_train_with_negatives_records_them_and_one_class_methods_refuse(
         dataset: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     run = tmp_path / "svdd"

@@ -59,14 +59,16 @@ def model_name(method: str, modalities: str) -> str:
     return f"{method} {modalities}"
 
 
+#: The folder of the exported ONNX model.
+ONNX_FOLDER = "onnx"
 #: What the demo writes into its folder (each part atomically): an interrupted demo leaves a
 #: subset of these, which a rerun may replace; a folder holding anything else is refused.
 DEMO_ENTRIES = frozenset({"sorties", "patches", "sheets", "runs", "infer_site_sun",
                           "map_site_sun", "map_site_sun_plan", "navigate_site_sun",
-                          "results.json", "report.html"})
+                          ONNX_FOLDER, "results.json", "report.html"})
 
 
-def _check_out(out: Path) -> None:
+def check_out_folder(out: Path) -> None:
     """Refuse an output folder that is not the demo's own (absent, empty or an earlier demo)."""
     if out.exists() and not out.is_dir():
         raise InputError("exists and is a file, not a demo output folder", out)
@@ -228,7 +230,7 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     from the gauss model, report.
     """
     out = Path(out)
-    _check_out(out)
+    check_out_folder(out)
     out.mkdir(parents=True, exist_ok=True)
     d = DemoRun(out=out, config=config, progress=progress)
     _simulate(d)
@@ -247,7 +249,7 @@ def run_demo(out: str | Path, config: DemoConfig = DEFAULT_CONFIG, progress: boo
     if EXPORTED in d.runs:
         with d.timer.stage(f"export {EXPORTED} to ONNX"):
             exported = export_check(d.runs[EXPORTED], d.sorties / "site_sun",
-                                    out / "onnx" / "nvp-fixed_RGB+G+N.onnx")
+                                    out / ONNX_FOLDER / "nvp-fixed_RGB+G+N.onnx")
     online = None
     if ONLINE_MODEL in d.runs:
         with d.timer.stage(f"online ({ONLINE_MODEL}, site sun -> twilight -> rain)"):
