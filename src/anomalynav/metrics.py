@@ -127,6 +127,11 @@ def evaluate_by_depth(pos_scores: np.ndarray, neg_scores: np.ndarray, pos_depth:
     return out
 
 
+def class_key(c: int, names: Mapping[int, str] | None = None) -> str:
+    """The key of class ``c`` in per-class results: its name in ``names``, else "class N"."""
+    return (names or {}).get(c, f"class {c}")
+
+
 def evaluate_by_class(pos_scores: np.ndarray, neg_scores: np.ndarray, neg_classes: np.ndarray,
                       names: Mapping[int, str] | None = None, threshold: float | None = None
                       ) -> dict[str, Any]:
@@ -141,9 +146,8 @@ def evaluate_by_class(pos_scores: np.ndarray, neg_scores: np.ndarray, neg_classe
     cls = np.asarray(neg_classes).ravel()
     if cls.shape != neg.shape:
         raise ValueError(f"{cls.size} classes for {neg.size} negative scores")
-    names = names or {}
     has_pos = np.size(pos_scores) > 0
-    return {names.get(int(c), f"class {int(c)}"):
+    return {class_key(int(c), names):
             evaluate_scores(pos_scores, neg[cls == c], threshold) if has_pos else None
             for c in np.unique(cls)}
 

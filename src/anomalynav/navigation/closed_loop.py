@@ -48,8 +48,7 @@ from anomalynav.sim.sensor import D435
 
 __all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "OnlineObserver", "despeckle",
            "footprint_map", "hazard_footholds", "known_ground", "map_grid", "plan_record",
-           "run_loop",
-           "start_is_clear", "walked_path"]
+           "run_loop", "start_is_clear", "walked_path"]
 
 #: Stream ids of the loop's randomness (as in ``sim.simulate``).
 _PHASE, _FRAME = 2, 3

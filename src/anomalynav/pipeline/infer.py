@@ -39,7 +39,12 @@ from anomalynav.data.sortie import (
 )
 from anomalynav.deploy.runtime import load_model
 from anomalynav.errors import InputError
-from anomalynav.metrics import evaluate_by_class, evaluate_by_depth, evaluate_scores
+from anomalynav.metrics import (
+    class_key,
+    evaluate_by_class,
+    evaluate_by_depth,
+    evaluate_scores,
+)
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel
 
@@ -218,7 +223,7 @@ class PixelEvaluation:
         names = {**HAZARD_NAMES, 254: "untraversable"}
         per_class = evaluate_by_class(pos, scores[neg_mask], hazard[neg_mask], names,
                                       self.threshold)
-        coverage = {names.get(c, f"class {c}"): self._scored.get(c, 0) / n
+        coverage = {class_key(c, names): self._scored.get(c, 0) / n
                     for c, n in sorted(self._labelled.items())}
         return {"overall": metrics(scores[neg_mask]), "per_class": per_class,
                 "by_depth": evaluate_by_depth(pos, scores[neg_mask], depth[is_pos],
