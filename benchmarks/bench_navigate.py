@@ -15,14 +15,15 @@ The model is trained once into ``--work`` (cached), as a robot would have it: po
 only, from the footholds of simulated ``base`` sorties (park/forest/farm, never a site
 world) walked in each of the conditions, with the default method (``--method``); or pass
 ``--run``. ``--online`` lets a gauss run learn while it walks; ``--decisive-range`` overrides
-the fusion's (0: off); either tags the run folders, so the variants sit side by side in one
+the fusion's (0: off); ``--set NAME=VALUE`` any numeric ``NavigateSettings`` field (e.g.
+``--set despeckle_cells=1``); each tags the run folders, so the variants sit side by side in one
 ``--work``. Worlds 10-12 are the validation worlds the defaults were chosen on.
 Issue 13's acceptance: >= 90 % success in sun, >= 80 % in twilight and rain, 0 footholds
 on hazards in every run, mean length <= 1.3 x the true shortest path.
 
     .venv/bin/python benchmarks/bench_navigate.py [--work /tmp/anomalynav-navigate]
         [--worlds 0-9] [--conditions sun,twilight,rain] [--run RUN] [--online]
-        [--decisive-range M] [--jobs 1]
+        [--decisive-range M] [--set NAME=VALUE ...] [--jobs 1]
 """
 
 from __future__ import annotations
@@ -31,7 +32,7 @@ import argparse
 import json
 import time
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import replace
+from dataclasses import fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -113,15 +114,14 @@ def pick_pair(world_seed: int, footprint: float, clear: float) -> dict[str, Any]
     raise RuntimeError(f"no start/goal pair found in site world {world_seed}")
 
 
-def one_run(job: tuple[str | None, Path, dict[str, Any], str, bool, float | None]
+def one_run(job: tuple[str | None, Path, dict[str, Any], str, bool, dict[str, float]]
             ) -> dict[str, Any]:
     """Navigate one (pair, condition) with the model or the truth labels (run None),
-    the model learning while it walks when ``online``, with a decisive range override."""
-    run, out, pair, cond, online, decisive = job
+    the model learning while it walks when ``online``, with ``NavigateSettings`` overrides."""
+    run, out, pair, cond, online, overrides = job
     settings = NavigateSettings(world_seed=pair["world"], condition=cond,
                                 start_xy=tuple(pair["start"]), goal_xy=tuple(pair["goal"]),
-                                online=OnlineSettings() if online else None,
-                                decisive_range_m=decisive)
+                                online=OnlineSettings() if online else None, **overrides)
     if (out / "navigate.json").exists():
         r = json.loads((out / "navigate.json").read_text())
     else:
@@ -213,6 +213,23 @@ def markdown(summary: list[dict[str, Any]]) -> str:
     return "\n".join(lines)
 
 
+def _overrides(items: list[str], decisive: float | None) -> dict[str, float]:
+    """``--set NAME=VALUE`` pairs (and ``--decisive-range``) as NavigateSettings fields."""
+    numeric = {f.name for f in fields(NavigateSettings)
+               if f.type in ("float", "int", "float | None") and f.name != "world_seed"}
+    out: dict[str, float] = {} if decisive is None else {"decisive_range_m": decisive}
+    for item in items:
+        name, _, value = item.partition("=")
+        if name not in numeric:
+            raise SystemExit(f"--set {item}: not a numeric NavigateSettings field "
+                             f"({', '.join(sorted(numeric))})")
+        try:
+            out[name] = int(value) if value.lstrip("-").isdigit() else float(value)
+        except ValueError:
+            raise SystemExit(f"--set {item}: {value!r} is not a number") from None
+    return out
+
+
 def _worlds(text: str) -> list[int]:
     if "-" in text:
         a, b = text.split("-")
@@ -237,8 +254,12 @@ def main() -> None:
                     help="the model (a gauss run) learns while it walks (navigate --online)")
     ap.add_argument("--decisive-range", type=float,
                     help="override the fusion's decisive range (m; 0: off; default: keep)")
+    ap.add_argument("--set", action="append", default=[], metavar="NAME=VALUE",
+                    help="override a numeric NavigateSettings field, e.g. despeckle_cells=1 "
+                         "(repeatable)")
     ap.add_argument("--jobs", type=int, default=1, help="runs in parallel (processes)")
     args = ap.parse_args()
+    overrides = _overrides(args.set, args.decisive_range)
     t0 = time.perf_counter()
     args.work.mkdir(parents=True, exist_ok=True)
     run = args.run or train_model(args.work, args.train_sorties, args.train_frames, args.method)
@@ -246,12 +267,13 @@ def main() -> None:
     pairs = [pick_pair(w, defaults.footprint_m, defaults.start_clear_m)
              for w in _worlds(args.worlds)]
     conds = [c for c in args.conditions.split(",") if c]
-    tag = ("_online" if args.online else "") + (
-        "" if args.decisive_range is None else f"_d{args.decisive_range:g}")
+    tag = ("_online" if args.online else "") + "".join(
+        "_d" + format(v, "g") if k == "decisive_range_m" else f"_{k}{v:g}"
+        for k, v in overrides.items())
     jobs = [(str(run), args.work / "runs" / f"w{p['world']}_{c}{tag}", p, c, args.online,
-             args.decisive_range) for p in pairs for c in conds]
+             overrides) for p in pairs for c in conds]
     jobs += [(None, args.work / "runs" / f"w{p['world']}_{c}_truth", p, c, False,
-              args.decisive_range) for p in pairs for c in args.upper_bound.split(",") if c]
+              overrides) for p in pairs for c in args.upper_bound.split(",") if c]
     rows: list[dict[str, Any]] = []
     with ProcessPoolExecutor(max_workers=args.jobs, initializer=_one_thread,
                              initargs=(args.jobs > 1,)) as pool:
