@@ -128,22 +128,30 @@ def test_saved_model_scores_a_frame_identically_in_a_fresh_process(
 
 
 def test_training_data_brings_its_extract_window(flat: dict, tmp_path: Path) -> None:
-    """load_anna reads the window of an extract's summary.json; fit records it."""
+    """load_anna reads the window and the speckle filling of an extract's summary.json (an
+    older one, without the key, cut raw depth); fit records both."""
     from anomalynav.data.anna import EXTRACT_FORMAT, load_anna, write_anna
 
     patches = flat["D"][0].subset(slice(0, 12))
-    for name, window in (("a", 11), ("b", 21), ("plain", None)):
+    for name, options in (("a", {"window": 11, "fill_speckles": True}), ("b", {"window": 21}),
+                          ("old", {"window": 11}), ("plain", None)):
         write_anna(tmp_path / name / "pos", patches)
-        if window is not None:
+        if options is not None:
             (tmp_path / name / "summary.json").write_text(json.dumps(
-                {"format": EXTRACT_FORMAT, "options": {"window": window}}))
+                {"format": EXTRACT_FORMAT, "options": options}))
     loaded = load_anna(tmp_path, ["a/pos"], modalities="D", progress=False)
-    assert loaded.normals_window == 11
-    assert load_anna(tmp_path, ["plain/pos"], progress=False).normals_window == 15
+    assert loaded.normals_window == 11 and loaded.fill_speckles
+    plain = load_anna(tmp_path, ["plain/pos"], modalities="D", progress=False)
+    assert plain.normals_window == 15 and not plain.fill_speckles
+    assert not load_anna(tmp_path, ["old/pos"], progress=False).fill_speckles
     with pytest.raises(InputError, match="different normals windows"):
         load_anna(tmp_path, ["a/pos", "b/pos"], progress=False)
+    with pytest.raises(InputError, match="with and without filled depth speckles"):
+        load_anna(tmp_path, ["a/pos", "old/pos"], progress=False)
     det = Detector("svdd-hard", "D", epochs=1).fit(loaded, progress=False)
-    assert det.preprocessing_.normals_window == 11
+    assert det.preprocessing_.normals_window == 11 and det.preprocessing_.fill_speckles
+    old = Detector("svdd-hard", "D", epochs=1).fit(plain, progress=False)
+    assert not old.preprocessing_.fill_speckles
 
 
 def test_nvp_fixed_on_gn_separates_steps_and_walls_from_ground() -> None:
@@ -287,6 +295,7 @@ def _set(path: str, value: object):
     ("params.method", "ae", "differs"),
     ("history", {"a": 1}, "history"),
     ("preprocessing.normals_window", 14, "normals_window"),
+    ("preprocessing.fill_speckles", 1, "fill_speckles"),
     ("preprocessing.depth_scale_m", 5.0, "depth_scale_m"),
     ("preprocessing.modalities", "RGB", "differ"),
     ("preprocessing", None, "preprocessing"),
@@ -339,10 +348,26 @@ def test_format_2_models_load_with_the_default_preprocessing(saved: tuple, tmp_p
         desc["scaling"] = desc.pop("preprocessing") and "RGB/255, D/10 m, ..."
 
     loaded = Detector.load(_edited_copy(folder, tmp_path / "m", v2))
-    assert loaded.preprocessing_ == det.preprocessing_
+    assert loaded.preprocessing_ == dataclasses.replace(det.preprocessing_,
+                                                        fill_speckles=False)
     assert loaded.preprocessing_.normals_window == 15
     test = flat["RGB+G+N"][1]
     assert np.array_equal(loaded.score(test), det.score(test))
+
+
+def test_format_3_models_score_raw_depth(saved: tuple, tmp_path: Path) -> None:
+    """Version 3 had no ``fill_speckles``: such a model scores frames as it was trained,
+    speckles and all; a version 4 file without the key is read the same way."""
+    det, folder = saved
+    assert det.preprocessing_.fill_speckles
+
+    def v3(desc: dict) -> None:
+        desc["format_version"] = 3
+        del desc["preprocessing"]["fill_speckles"]
+
+    loaded = Detector.load(_edited_copy(folder, tmp_path / "m", v3))
+    assert loaded.preprocessing_ == dataclasses.replace(det.preprocessing_,
+                                                        fill_speckles=False)
 
 
 def test_device_specs_are_checked_in_one_place(flat: dict) -> None:

@@ -10,6 +10,7 @@ from the sortie's files: projection, pixel, occlusion test, patch contents.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -20,6 +21,7 @@ import pytest
 
 from anomalynav import camera
 from anomalynav.data.anna import load_anna
+from anomalynav.data.depthclean import speckles_filled
 from anomalynav.data.modalities import frame_geometry
 from anomalynav.data.sortie import (
     LABEL_TRAVERSABLE,
@@ -129,8 +131,9 @@ def check_positives(sortie_path: Path, out: Path) -> tuple[int, int, int]:
     """Independently re-check every written positive; returns (n, on traversable, occluded).
 
     From the sortie's own files: re-project the foothold with the frame's pose, check the
-    centre pixel, re-run the occlusion test against the stored depth, and compare the patch
-    with the frame's crop (rgb, depth, gravity-aligned points).
+    centre pixel, re-run the occlusion test against the stored depth (its speckles
+    filled, as extraction fills them), and compare the patch with the frame's crop (rgb,
+    depth, gravity-aligned points).
     """
     sortie = read_sortie(sortie_path)
     rows = [r for r in _rows(out) if r["class"] == "pos"]
@@ -144,7 +147,8 @@ def check_positives(sortie_path: Path, out: Path) -> tuple[int, int, int]:
         i = position[int(r["frame"])]
         u, v, f = int(r["u"]), int(r["v"]), int(r["foothold"])
         if i not in cache:
-            cache[i] = sortie.frame(i)
+            frame = sortie.frame(i)
+            cache[i] = dataclasses.replace(frame, depth=speckles_filled(frame.depth))
         fr = cache[i]
         if r["source"] == "foothold":
             p_cam = camera.transform(camera.invert(sortie.poses[i]), sortie.footholds.xyz[f:f + 1])
@@ -252,13 +256,14 @@ def test_extract_analytic(analytic: Path, tmp_path: Path) -> None:
     # at most max_views (3) views per foothold
     per_foothold = np.bincount([int(r["foothold"]) for r in rows if r["class"] == "pos"])
     assert per_foothold.max() <= 3
-    # stacks to RGB+G+N; the points are the core's frame_geometry of the frame
+    # stacks to RGB+G+N; the points are the core's frame_geometry of the frame, its depth
+    # speckles filled (as the model's pre-processing fills them)
     pos = load_anna(out, ["pos"], progress=False)
     neg = load_anna(out, ["neg"], progress=False)
     assert pos.x.shape == (n, 7, 32, 32) and neg.x.shape == (n, 7, 32, 32)
     r0 = next(r for r in rows if r["class"] == "pos")
     fr = sortie.frame(int(r0["frame"]))
-    geo = frame_geometry(fr.depth, sortie.K, fr.T_world_camera[:3, :3], 15)
+    geo = frame_geometry(speckles_filled(fr.depth), sortie.K, fr.T_world_camera[:3, :3], 15)
     u, v = int(r0["u"]), int(r0["v"])
     np.testing.assert_array_equal(pos.points[0], geo.points[v - HALF:v + HALF, u - HALF:u + HALF])
     np.testing.assert_array_equal(pos.normals[0],

@@ -30,9 +30,10 @@ from anomalynav.viz.maps import map_figure
 K = intrinsics(50.0, 50.0, 31.5, 23.5)
 H, W = 48, 64
 #: Fusion without the border margin, with every pixel at full confidence and decisive at
-#: any range: each pixel's log-odds count as they are (the projection and clamping tests).
+#: any range, and single pixels kept (not speckles): each pixel's log-odds count as they
+#: are (the projection and clamping tests).
 EXACT = {"border_px": 0, "full_confidence_m": 100.0, "full_confidence_cos": 0.0,
-         "decisive_range_m": None}
+         "decisive_range_m": None, "despeckle": False}
 
 
 def looking_down(x: float, y: float, z: float) -> np.ndarray:

@@ -156,14 +156,17 @@ def _find_samples(root: Path, folders: Sequence[str | os.PathLike[str]]) -> list
     return result
 
 
-def recorded_normals_window(root: Path, folders: Sequence[str | os.PathLike[str]]) -> int:
-    """FALS window (px) the patches of ``folders`` were extracted with.
+def recorded_extraction(root: Path, folders: Sequence[str | os.PathLike[str]]
+                        ) -> tuple[int, bool]:
+    """How the patches of ``folders`` were extracted: the FALS window (px) and whether the
+    frames' depth speckles were filled first (``data.depthclean.speckles_filled``).
 
-    Read from the nearest extract summary.json (``options.window``) at or above each folder,
-    up to ``root``; ``DEFAULT_WINDOW`` where none is found. InputError if they differ.
+    Read from the nearest extract summary.json (``options.window``,
+    ``options.fill_speckles``) at or above each folder, up to ``root``; ``DEFAULT_WINDOW``
+    and no filling where none is found or it predates the key. InputError if they differ.
     """
     top = root.resolve()
-    windows: dict[int, Path] = {}
+    found: dict[tuple[int, bool], Path] = {}
     for folder in folders:
         path = (root / folder).resolve()
         for parent in (path, *path.parents):
@@ -172,20 +175,27 @@ def recorded_normals_window(root: Path, folders: Sequence[str | os.PathLike[str]
                 desc = read_json(summary, what="extract summary")
                 if isinstance(desc, dict) and desc.get("format") == EXTRACT_FORMAT:
                     options = desc.get("options")
-                    window = (options.get("window", DEFAULT_WINDOW)
-                              if isinstance(options, dict) else None)
+                    options = options if isinstance(options, dict) else {}
+                    window = options.get("window", DEFAULT_WINDOW)
                     if isinstance(window, bool) or not isinstance(window, int):
                         raise InputError(f"options.window must be an integer, got "
                                          f"{str(window)[:40]!r}", summary)
-                    windows.setdefault(window, summary)
+                    filled = options.get("fill_speckles", False)
+                    if not isinstance(filled, bool):
+                        raise InputError(f"options.fill_speckles must be true or false, got "
+                                         f"{str(filled)[:40]!r}", summary)
+                    found.setdefault((window, filled), summary)
                     break
             if parent == top or top not in parent.parents:
                 break
-    if len(windows) > 1:
+    if len({w for w, _ in found}) > 1:
         raise InputError(f"the folders were extracted with different normals windows "
-                         f"({', '.join(map(str, sorted(windows)))} px); a model "
+                         f"({', '.join(map(str, sorted({w for w, _ in found})))} px); a model "
                          f"trains on one", root)
-    return next(iter(windows), DEFAULT_WINDOW)
+    if len(found) > 1:
+        raise InputError("the folders were extracted with and without filled depth "
+                         "speckles; a model trains on one kind (extract them again)", root)
+    return next(iter(found), (DEFAULT_WINDOW, False))
 
 
 def _run_chunks(n: int, work: Callable[[int, int], int], progress: bool, desc: str,
@@ -236,11 +246,12 @@ def load_anna(root: str | os.PathLike[str],
         progress: show a tqdm bar (only on a terminal).
         workers: reader threads (default: one per core this process may use).
     Returns:
-        The raw patches (``normals_window``: ``recorded_normals_window``). NaN and +-inf
-        in the float files are set to 0 (= invalid); other values are kept bit for bit,
-        and those outside their physical range (``anomalynav.data.modalities.invalid_raw``:
-        depth 0..1000 m, points within 1000 m, normals within 1), which ``PatchSet.x``
-        turns into 0 too, are counted in a warning that names the first sample holding one.
+        The raw patches (``normals_window``, ``fill_speckles``: ``recorded_extraction``).
+        NaN and +-inf in the float files are set to 0 (= invalid); other values are kept
+        bit for bit, and those outside their physical range
+        (``anomalynav.data.modalities.invalid_raw``: depth 0..1000 m, points within
+        1000 m, normals within 1), which ``PatchSet.x`` turns into 0 too, are counted in
+        a warning that names the first sample holding one.
     Raises:
         InputError: naming the file or folder: missing folder, folder without samples, a
             sample missing one of its 8 files, an undecodable PNG, a PNG of the wrong kind
@@ -286,8 +297,9 @@ def load_anna(root: str | os.PathLike[str],
                     "points within %g m, normals within 1); the network sees them as invalid "
                     "(0)", min(first_bad), n_bad, MAX_RANGE_M, MAX_RANGE_M)
     names = tuple(Path(os.path.relpath(pre, root)).as_posix() for pre in prefixes)
+    window, filled = recorded_extraction(root, folders)
     return PatchSet(rgb=rgb, depth=depth, points=points, normals=normals, names=names,
-                    modalities=mods, normals_window=recorded_normals_window(root, folders))
+                    modalities=mods, normals_window=window, fill_speckles=filled)
 
 
 def _float_png(arr: np.ndarray) -> np.ndarray:

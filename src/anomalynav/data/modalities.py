@@ -18,6 +18,7 @@ import numba
 import numpy as np
 
 from anomalynav.camera import ray_axes
+from anomalynav.data.depthclean import speckles_filled
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number
 
@@ -502,7 +503,10 @@ class Preprocessing:
 
     ``modalities`` and the FALS normal settings (``normals_window`` px, odd;
     ``normals_min_valid_fraction``; ``normals_max_jump``; see ``fals_normals``) are applied
-    by ``frame_input``. The scaling fields state the fixed scaling of ``stack`` (RGB x
+    by ``frame_input``, after the depth's speckles are filled when ``fill_speckles``
+    (``data.depthclean.speckles_filled``, as ``extract`` cuts patches; model files written
+    before it have no such key and are read with False, as they were trained).
+    The scaling fields state the fixed scaling of ``stack`` (RGB x
     ``rgb_scale``; D and G / ``depth_scale_m`` metres; G kept inside the ``g_*`` limits;
     A = atan2 / ``angle_scale``; raw values beyond ``max_range_m`` / ``max_normal_component``
     invalid); other values are refused. Validated once, here (InputError).
@@ -512,6 +516,7 @@ class Preprocessing:
     normals_window: int = DEFAULT_WINDOW
     normals_min_valid_fraction: float = 0.5
     normals_max_jump: float = DEFAULT_MAX_JUMP
+    fill_speckles: bool = True
     rgb_scale: float = RGB_SCALE
     depth_scale_m: float = DEPTH_SCALE_M
     g_horz_min: float = G_HORZ_MIN
@@ -537,6 +542,9 @@ class Preprocessing:
         if finite_number(self.normals_max_jump, "preprocessing.normals_max_jump") <= 0:
             raise InputError(f"preprocessing.normals_max_jump must be positive, got "
                              f"{self.normals_max_jump}")
+        if not isinstance(self.fill_speckles, bool):
+            raise InputError(f"preprocessing.fill_speckles must be true or false, got "
+                             f"{self.fill_speckles!r}")
         for key, value in _FIXED_SCALING.items():
             if finite_number(getattr(self, key), f"preprocessing.{key}") != value:
                 raise InputError(f"preprocessing.{key} is {getattr(self, key)!r}; this "
@@ -552,6 +560,7 @@ class Preprocessing:
         if not isinstance(record, dict):
             raise InputError("'preprocessing' must be a JSON object")
         names = {f.name for f in fields(cls)}
+        record = {"fill_speckles": False, **record}  # written before the key existed
         unknown, missing = sorted(set(record) - names), sorted(names - set(record))
         if unknown or missing:
             raise InputError(f"preprocessing: unknown keys {unknown}, missing keys {missing}")
@@ -565,9 +574,12 @@ class Preprocessing:
                     ) -> tuple[np.ndarray, np.ndarray]:
         """(C, H, W) float32 network input and (H, W) bool validity of one frame.
 
-        ``frame_stack`` with these modalities and normal settings; rgb (H, W, 3) uint8,
-        depth (H, W) float32 metres, K 3x3, R_oc 3x3 optical -> gravity-aligned rotation.
+        ``frame_stack`` with these modalities and normal settings, of the depth with its
+        speckles filled if ``fill_speckles``; rgb (H, W, 3) uint8, depth (H, W) float32
+        metres, K 3x3, R_oc 3x3 optical -> gravity-aligned rotation.
         """
+        if self.fill_speckles and depth is not None:
+            depth = speckles_filled(depth)
         return frame_stack(self.modalities, rgb, depth, K, R_oc, self.normals_window,
                            min_valid_fraction=self.normals_min_valid_fraction,
                            max_jump=self.normals_max_jump)

@@ -26,6 +26,8 @@ class PatchSet:
         modalities: what ``x`` stacks.
         normals_window: FALS window (px) the normals were computed with (recorded by a
             model trained on these patches, which then computes frames' normals alike).
+        fill_speckles: whether the frames' depth speckles were filled before the patches
+            were cut (``data.depthclean``; recorded by the model alike).
     """
 
     rgb: np.ndarray
@@ -35,6 +37,7 @@ class PatchSet:
     names: tuple[str, ...]
     modalities: ModalitySet = field(default_factory=lambda: ModalitySet.parse("RGB+G+N"))
     normals_window: int = DEFAULT_WINDOW
+    fill_speckles: bool = True
 
     def __post_init__(self) -> None:
         n = len(self.names)
@@ -84,4 +87,5 @@ class PatchSet:
                    points=np.concatenate([s.points for s in sets]),
                    normals=np.concatenate([s.normals for s in sets]),
                    names=tuple(n for s in sets for n in s.names), modalities=sets[0].modalities,
-                   normals_window=sets[0].normals_window)
+                   normals_window=sets[0].normals_window,
+                   fill_speckles=sets[0].fill_speckles)

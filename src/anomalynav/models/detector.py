@@ -65,10 +65,11 @@ from anomalynav.models.train import (
 MODEL_JSON = "model.json"
 MODEL_TENSORS = "model.safetensors"
 FORMAT = "anomalynav-detector"
+#: 4: ``preprocessing.fill_speckles`` (3: absent, read as False: frames scored as they were).
 #: 3: ``preprocessing`` records how frames become the network input (1, 2: none recorded,
-#: read as ``Preprocessing(modalities)``, the defaults they were made with). 2: ``method`` and
+#: read as the defaults they were made with). 2: ``method`` and
 #: ``modalities`` are stored once, at the top level (1: also in ``params``).
-FORMAT_VERSION = 3
+FORMAT_VERSION = 4
 #: Fewest training patches ``fit`` accepts: the held-out share for the threshold takes at
 #: least one, and the flow's standardisation and SVDD's centre need a spread of embeddings
 #: (with 2 patches Real-NVP's loss is NaN).
@@ -320,7 +321,8 @@ class Detector:
             "val_fraction": float(self.val_fraction), "split_seed": int(self.seed),
             "score_quantiles": _score_quantiles(scores)}
         self._adopt(FittedState(
-            model, spec, Preprocessing(modalities, normals_window=train.normals_window),
+            model, spec, Preprocessing(modalities, normals_window=train.normals_window,
+                                       fill_speckles=train.fill_speckles),
             float(np.quantile(scores, self.threshold_quantile)), threshold_info,
             settings.to_dict(), history,
             {"n_patches": len(train), "n_train": len(train_idx),
@@ -597,7 +599,7 @@ def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, Pre
         if key in params:
             finite_number(params[key], f"params.{key}")
     if desc["format_version"] < 3:
-        return params, spec, Preprocessing(modalities)
+        return params, spec, Preprocessing(modalities, fill_speckles=False)
     preprocessing = Preprocessing.from_dict(desc.get("preprocessing"))
     if preprocessing.modalities != modalities:
         raise InputError(f"preprocessing.modalities {preprocessing.modalities} differ from "

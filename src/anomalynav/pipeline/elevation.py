@@ -12,38 +12,21 @@ stay the detector's job.
 
 from __future__ import annotations
 
-import cv2
 import numpy as np
 from scipy import ndimage
 
 from anomalynav.camera import ray_axes
 
-__all__ = ["HeightGrid", "despeckled", "frame_points", "height_sums"]
-
-
-#: Depth blobs of at most this many pixels that stand apart from their surroundings by
-#: more than ``SPECKLE_DIFF_M`` are dropped (``cv2.filterSpeckles``, RealSense's speckle
-#: post-processing): rain drops and spray give false near returns a few pixels across,
-#: which would stand as phantom steps in the blind zone just in front of the feet, where
-#: nothing else is measured. A pole 0.1 m wide at 3 m is 14 pixels across and far taller.
-SPECKLE_PX = 60
-SPECKLE_DIFF_M = 0.1
-
-
-def despeckled(depth: np.ndarray) -> np.ndarray:
-    """(H, W) float64 z-depth (m, 0 invalid) without small isolated blobs (``SPECKLE_PX``)."""
-    d = np.nan_to_num(np.asarray(depth, dtype=np.float64), nan=0.0, posinf=0.0, neginf=0.0)
-    mm = np.clip(np.rint(d * 1000.0), 0, 32767).astype(np.int16)
-    cv2.filterSpeckles(mm, 0, SPECKLE_PX, int(SPECKLE_DIFF_M * 1000))
-    return np.where(mm > 0, d, 0.0)
+__all__ = ["HeightGrid", "frame_points", "height_sums"]
 
 
 def frame_points(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
                  depth_range: tuple[float, float], step: int = 1) -> np.ndarray:
     """(N, 3) float64 world points (m) of the (H, W) z-depth frame's valid pixels with a
-    depth in ``depth_range`` (m), every ``step``-th pixel along each axis, after
-    ``despeckled``."""
-    d = despeckled(depth)[::step, ::step]
+    depth in ``depth_range`` (m), every ``step``-th pixel along each axis. Pass the depth
+    ``data.depthclean.despeckled``: a rain drop's false return would stand as a phantom step
+    in the blind zone just in front of the feet, where nothing else is measured."""
+    d = np.asarray(depth, dtype=np.float64)[::step, ::step]
     lo, hi = depth_range
     rows, cols = np.nonzero(np.isfinite(d) & (d >= lo) & (d <= hi))
     x_ax, y_ax = ray_axes(K, *np.shape(depth))

@@ -29,7 +29,7 @@ import math
 from collections import Counter, deque
 from collections.abc import Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,7 @@ from tqdm import tqdm
 from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.cores import current_threads
 from anomalynav.data.anna import EXTRACT_FORMAT, write_anna
+from anomalynav.data.depthclean import speckles_filled
 from anomalynav.data.modalities import MAX_WINDOW, FrameGeometry, frame_geometry
 from anomalynav.data.patchset import PATCH_SIZE, PatchSet
 from anomalynav.data.sortie import (
@@ -265,7 +266,8 @@ def _draw_candidates(sortie: Sortie, budget: int, seed: int, patch: int,
 
     Candidates are pixels labelled 2 whose patch fits in the image (and, with ``bands``,
     whose depth lies within the bands); per (frame, band, class) up to ``budget`` are
-    drawn. Reads every frame's label, hazard (and depth) image once.
+    drawn. Reads every frame's label, hazard (and depth, its speckles filled as the patches
+    are cut) image once.
     Returns the draws of each band, the candidate pixels in all frames (any depth) and the
     candidates per band.
     """
@@ -286,7 +288,7 @@ def _draw_candidates(sortie: Sortie, budget: int, seed: int, patch: int,
             continue
         vv, uu = vv + v_min, uu + u_min
         band = (np.zeros(len(vv), dtype=np.int64) if bands is None
-                else band_index(sortie.depth(i)[vv, uu], bands.edges))
+                else band_index(speckles_filled(sortie.depth(i))[vv, uu], bands.edges))
         per_band += np.bincount(band[band >= 0], minlength=k)
         hazard = sortie.truth(i, "hazard")
         cls = (hazard[vv, uu] if hazard is not None
@@ -611,8 +613,11 @@ class Cuts:
 
 
 def _load_frame(sortie: Sortie, window: int, i: int) -> tuple[int, Frame, FrameGeometry]:
-    """Frame i and its ``frame_geometry`` (gravity-aligned points and FALS normals)."""
+    """Frame i, its depth's speckles filled (``speckles_filled``: a rain drop is no
+    surface, and the model's ``Preprocessing`` fills them alike), and its
+    ``frame_geometry`` (gravity-aligned points and FALS normals)."""
     frame = sortie.frame(i)
+    frame = replace(frame, depth=speckles_filled(frame.depth))
     return i, frame, frame_geometry(frame.depth, sortie.K, frame.T_world_camera[:3, :3],
                                     window)
 
@@ -911,7 +916,7 @@ def extract_summary(sortie: Sortie, plan: ExtractPlan, cuts: Cuts, selection: Se
         "frames": len(sortie),
         "size": [sortie.width, sortie.height],
         "options": {"negatives": settings.negatives, "limit": settings.limit,
-                    "window": settings.window, "seed": settings.seed,
+                    "window": settings.window, "fill_speckles": True, "seed": settings.seed,
                     "depth_bands": settings.depth_bands, "rules": settings.rules.as_dict()},
         "counts": counts,
         "footholds": {"total": len(sortie.footholds), "seen": int(seen.sum()),

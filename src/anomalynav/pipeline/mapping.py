@@ -39,6 +39,7 @@ from anomalynav.data.artifacts import (
     map_description,
     read_score_maps,
 )
+from anomalynav.data.depthclean import despeckled
 from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.modalities import fals_normals
 from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
@@ -231,6 +232,13 @@ class FusionParams:
     says, unless the robot walked on it. 0.12 m: the simulated robot's curbs and stair
     rises (0.15-0.2 m) are hazards, and over 0.2 m a 25 degree slope, the steepest
     traversable ground, rises 0.09 m. None: off. Set it to your robot's step limit.
+
+    ``despeckle``: drop each frame's depth speckles before projecting scores and heights
+    (``data.depthclean.despeckled``: blobs of at most 60 px standing 0.1 m apart, such as
+    rain drops, which return 0.25-1.2 m and would land on the unseen ground just in front
+    of the feet, condemning it with their anomalous scores or lifting it into a phantom
+    step). Off for sparse depth (projected lidar, synthetic test pixels), where every
+    valid pixel stands alone.
     """
 
     weight: float = 0.5
@@ -249,8 +257,11 @@ class FusionParams:
     traversable_logit: float = 1.4
     max_step_m: float | None = 0.12
     decisive_range_m: float | None = 2.0
+    despeckle: bool = True
 
     def __post_init__(self) -> None:
+        if not isinstance(self.despeckle, bool):
+            raise InputError(f"despeckle must be true or false, got {self.despeckle!r}")
         if not 0 < self.weight <= 1:
             raise InputError(f"fusion weight must be in (0, 1], got {self.weight}")
         if not self.clamp_min < 0 < self.clamp_max:
@@ -331,7 +342,8 @@ def pixel_confidence(depth: np.ndarray, cos_incidence: np.ndarray, params: Fusio
 def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
              params: FusionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """World (x, y) (N, 2) float64, log-odds (N,) and confidence (N,) of a frame's usable
-    pixels: finite, inside the finite-score region by ``border_px``, depth in range."""
+    pixels: finite, inside the finite-score region by ``border_px``, depth in range.
+    ``depth``: the frame's depth, ``despeckled`` if ``params.despeckle``."""
     s = params.pixel_step
     d = np.asarray(depth, dtype=np.float64)[::s, ::s]
     lg = np.asarray(logit)[::s, ::s]
@@ -396,8 +408,8 @@ def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
 
 def _height_sums(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
                  params: FusionParams, res: float) -> tuple[np.ndarray, np.ndarray]:
-    """A frame's in-range points per cell for the step test (``elevation.height_sums``);
-    none when ``max_step_m`` is None."""
+    """A frame's in-range points per cell for the step test (``elevation.height_sums``) of
+    its depth (``despeckled`` by the caller); none when ``max_step_m`` is None."""
     if params.max_step_m is None:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     pts = frame_points(depth, T_world_camera, K, (params.min_range_m, params.max_range_m),
@@ -442,7 +454,8 @@ def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray
     per_frame: list[tuple[np.ndarray, ...]] = []
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
-    for depth, logit, T in observations:
+    for raw, logit, T in observations:
+        depth = despeckled(raw) if params.despeckle else raw
         xy, lg, conf = _project(depth, logit, T, K, params)
         f = _floor_cells(xy, res, src)
         if window is not None:
@@ -546,7 +559,10 @@ class FusionGrid:
 
     def add_frame(self, depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray,
                   source: Path | None = None) -> None:
-        """Fuse one frame: (H, W) z-depth (m), (H, W) log-odds (NaN unknown), (4, 4) pose."""
+        """Fuse one frame: (H, W) z-depth (m), (H, W) log-odds (NaN unknown), (4, 4) pose;
+        the depth's speckles are dropped (``FusionParams.despeckle``)."""
+        if self.params.despeckle:
+            depth = despeckled(depth)
         xy, lg, conf = _project(depth, logit, T_world_camera, self.K, self.params)
         f = _floor_cells(xy, self.grid.resolution, source)
         last = self.first_cell + np.asarray(self.grid.shape[::-1]) - 1

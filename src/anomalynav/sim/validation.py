@@ -442,6 +442,7 @@ def _write_train(folder: Path, results: list[JobResult]) -> int:
     (folder / "patches.csv").write_text("\n".join(lines) + "\n", encoding="utf-8")
     summary = {"format": EXTRACT_FORMAT, "version": 1, "sortie": "several (see sorties)",
                "options": {"negatives": None, "window": ExtractSettings().window,
+                           "fill_speckles": True,
                            "rules": ExtractSettings().rules.as_dict()},
                "counts": {"pos": len(samples), "neg": 0},
                "sorties": {r.name: {"cut": r.n_cut, "kept": len(r.positives)}
