@@ -209,6 +209,8 @@ def test_navigate_short_walk_on_truth_labels(tmp_path) -> None:
     plans = [json.loads(line) for line in (out / "plans.jsonl").read_text().splitlines()]
     assert [p["frame"] for p in plans] == list(range(result["frames"] - 1))
     assert plans[0]["xy"] == pytest.approx([14.84, 7.25]) and plans[0]["t"] == 0.0
+    assert not plans[0]["blocked"] and plans[0]["blind_cells"] == 0  # nothing walked yet
+    assert all(isinstance(p["blocked"], bool) and p["blind_cells"] >= 0 for p in plans)
     walking = [p for p in plans if p["action"] == "walk"]
     assert walking and all(np.hypot(*np.subtract(p["path"][-1], [17.8, 7.3])) < 0.11
                            for p in walking)  # each plan ends at the goal's cell

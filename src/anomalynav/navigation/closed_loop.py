@@ -505,7 +505,8 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
         planned = _replan(loop, state, tmap)
         action = ("look around" if not planned else
                   "back off" if state.blocked and state.still > 0 else "walk")
-        state.plans.append(plan_record(state, action))
+        blind = int((loop.unobservable & ~known_ground(loop)).sum())
+        state.plans.append(plan_record(state, action, blind))
         if action == "walk":
             _walk_interval(loop, state, motion)
         elif action == "back off":
@@ -516,11 +517,14 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             bar.update()
 
 
-def plan_record(state: LoopState, action: str, spacing_m: float = 0.25) -> dict[str, Any]:
+def plan_record(state: LoopState, action: str, blind_cells: int = 0,
+                spacing_m: float = 0.25) -> dict[str, Any]:
     """One line of ``plans.jsonl``: the frame, time (s), body pose (world m, rad), what the
-    robot did next (walk, back off, look around), why it found no path, and the planned
-    path (world m) thinned to a point every ``spacing_m``, so a run's decisions can be
-    replayed on its final map without running it again."""
+    robot did next (walk, back off, look around), why it found no path, whether the last
+    interval's walk stopped at ground no frame had seen (``blocked``), how many such cells
+    the planner now avoids (``blind_cells``), and the planned path (world m) thinned to a
+    point every ``spacing_m``, so a run's decisions can be replayed on its final map
+    without running it again."""
     path = None
     if state.path is not None and len(state.path):
         xy = np.asarray(state.path, np.float64)
@@ -530,7 +534,8 @@ def plan_record(state: LoopState, action: str, spacing_m: float = 0.25) -> dict[
         path = xy[keep].round(2).tolist()
     return {"frame": state.frames - 1, "t": round(state.body.t, 2),
             "xy": np.round(state.body.xy, 3).tolist(), "yaw": round(state.body.yaw, 3),
-            "action": action, "detail": state.detail, "path": path}
+            "action": action, "detail": state.detail, "blocked": state.blocked,
+            "blind_cells": int(blind_cells), "path": path}
 
 
 def start_is_clear(truth: WorldTruth, xy: np.ndarray, radius_m: float) -> bool:
