@@ -660,8 +660,9 @@ def test_far_and_grazing_pixels_move_a_cell_less() -> None:
 
 
 def test_border_pixels_are_not_projected() -> None:
-    """Pixels within border_px of the finite-score region's edge (image border, NaN holes)
-    never reach the map: an anomalous rim around them leaves every cell traversable."""
+    """Pixels within border_px of the finite-score region's edge (image border, NaN holes
+    larger than hole_px) never reach the map: an anomalous rim around them leaves every
+    cell traversable. Around a small hole the pixels count."""
     from anomalynav.pipeline.mapping import usable_pixels
 
     lg = np.ones((20, 30), np.float32)
@@ -672,17 +673,28 @@ def test_border_pixels_are_not_projected() -> None:
     expect[8:13, 13:18] = False                       # chessboard distance <= 2 of the hole
     np.testing.assert_array_equal(ok, expect)
     np.testing.assert_array_equal(usable_pixels(lg, 0), np.isfinite(lg))
+    expect[8:13, 13:18] = True
+    expect[10, 15] = False                            # a hole of 1 px <= hole_px: no edge
+    np.testing.assert_array_equal(usable_pixels(lg, 2, hole_px=1), expect)
+    lg[0, 3] = np.nan                                 # touching the image border: an edge
+    assert not usable_pixels(lg, 2, hole_px=1)[2, 3]
 
     T = looking_down(0.0, 0.0, 1.0)
     depth, logit = ground_frame(T, 4.0)
-    logit[20:26, 30:36] = np.nan                      # a hole in the scores
-    rim = ~usable_pixels(logit, 3) & np.isfinite(logit)
+    logit[10:26, 20:36] = np.nan                      # a hole of 256 px in the scores
+    logit[32:35, 50:53] = np.nan                      # and one of 9 px
+    rim = ~usable_pixels(logit, 3, hole_px=200) & np.isfinite(logit)
     logit[rim] = -4.0                                 # edge artefacts: anomalous
     params = dict(max_range_m=10.0, min_pixels=1)
     kept = fuse_observations([(depth, logit, T)], K, params=FusionParams(border_px=3, **params))
+    strict = fuse_observations([(depth, logit, T)], K,
+                               params=FusionParams(border_px=3, hole_px=0, **params))
     raw = fuse_observations([(depth, logit, T)], K, params=FusionParams(border_px=0, **params))
-    assert np.nanmin(kept.prob) > 0.5
+    assert np.nanmin(kept.prob) > 0.5 and np.nanmin(strict.prob) > 0.5
+    assert strict.known.sum() < kept.known.sum()      # the small hole's ring counts
     assert np.nanmin(raw.prob) < 0.5 and raw.known.sum() > kept.known.sum()
+    with pytest.raises(InputError, match="hole_px"):
+        FusionParams(hole_px=-1)
 
 
 def walked_grid(foothold_logits: np.ndarray, params: FusionParams | None = None

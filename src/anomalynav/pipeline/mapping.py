@@ -178,6 +178,14 @@ class FusionParams:
       were flagged anomalous 14 % of the time, 3-4 px 7.5 %, 5-7 px 4.1 %, 8-11 px 2.2 %,
       12 px or more 1.5 %. 8 px keeps 83 % of the observed cells; 12 px would drop
       another 19 % for a third fewer false anomalies.
+    - ``hole_px``: a hole in the scores (invalid depth) of at most this many pixels, not
+      touching the image border, is no edge: the pixels around it count. Rain, wet and
+      low-contrast ground leave depth holes all over a frame, and with every hole an
+      edge, 8 px around each left 13 % of the pixels within 2 m usable on a rain sortie
+      (validation world 10, 5 frames, ae-gauss), against 56 % in sun (test world 0,
+      4 frames). With holes of up to 200 px (14 x 14) ignored: 69 % in rain, free pixels
+      flagged 7.6 % (against 8.7 % of the fewer pixels kept before); 87 % in sun, 4.0 %
+      (3.6 %). 0: every hole is an edge.
     - Confidence ``c = c_range * c_incidence``: ``c_range = min(1, full_confidence_m /
       depth)`` and ``c_incidence = min(1, cos_incidence / full_confidence_cos)``, where
       ``cos_incidence`` is the cosine between the reversed camera ray and the surface
@@ -250,6 +258,7 @@ class FusionParams:
     max_range_m: float = 4.0
     pixel_step: int = 1
     border_px: int = 8
+    hole_px: int = 200
     full_confidence_m: float = 1.25
     full_confidence_cos: float = 0.25
     target_rate: float = 0.02
@@ -277,6 +286,9 @@ class FusionParams:
         if not (isinstance(self.border_px, int) and not isinstance(self.border_px, bool)
                 and 0 <= self.border_px <= 64):
             raise InputError(f"border_px must be an integer in [0, 64], got {self.border_px!r}")
+        if not (isinstance(self.hole_px, int) and not isinstance(self.hole_px, bool)
+                and self.hole_px >= 0):
+            raise InputError(f"hole_px must be an integer >= 0, got {self.hole_px!r}")
         if not (_finite(self.full_confidence_m) and self.full_confidence_m > 0):
             raise InputError("full_confidence_m must be a finite number of metres > 0, got "
                              f"{self.full_confidence_m!r}")
@@ -313,16 +325,26 @@ def _finite(value: Any) -> bool:
             and math.isfinite(value))
 
 
-def usable_pixels(logit: np.ndarray, border_px: int) -> np.ndarray:
+def usable_pixels(logit: np.ndarray, border_px: int, hole_px: int = 0) -> np.ndarray:
     """(H, W) bool: finite pixels more than ``border_px`` pixels (chessboard distance) from
-    any non-finite pixel or the image border, i.e. inside the frame's finite-score region
-    (``FusionParams.border_px``: patches near its edge reach into invalid depth)."""
+    the edge of the frame's finite-score region: the image border, and non-finite blobs
+    (8-connected) except those of at most ``hole_px`` pixels that do not touch the image
+    border (``FusionParams.border_px``, ``hole_px``: patches near the edge reach into
+    invalid depth; a small depth hole inside the region is not an edge)."""
     finite = np.isfinite(np.asarray(logit))
     if border_px == 0:
         return finite
-    padded = np.pad(finite, 1).astype(np.uint8)  # the image border counts as an edge
+    region = finite
+    if hole_px > 0 and not finite.all():
+        _, label, stats, _ = cv2.connectedComponentsWithStats((~finite).astype(np.uint8),
+                                                              connectivity=8)
+        small = stats[:, cv2.CC_STAT_AREA] <= hole_px
+        small[0] = False  # the finite pixels
+        small[np.unique(np.r_[label[0], label[-1], label[:, 0], label[:, -1]])] = False
+        region = finite | small[label]
+    padded = np.pad(region, 1).astype(np.uint8)  # the image border counts as an edge
     inside = cv2.distanceTransform(padded, cv2.DIST_C, 3)[1:-1, 1:-1]
-    return inside > border_px
+    return finite & (inside > border_px)
 
 
 def pixel_confidence(depth: np.ndarray, cos_incidence: np.ndarray, params: FusionParams
@@ -347,7 +369,7 @@ def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K
     s = params.pixel_step
     d = np.asarray(depth, dtype=np.float64)[::s, ::s]
     lg = np.asarray(logit)[::s, ::s]
-    ok = (usable_pixels(logit, params.border_px)[::s, ::s] & np.isfinite(d)
+    ok = (usable_pixels(logit, params.border_px, params.hole_px)[::s, ::s] & np.isfinite(d)
           & (d >= params.min_range_m) & (d <= params.max_range_m))
     rows, cols = np.nonzero(ok)
     x_ax, y_ax = ray_axes(K, *np.shape(depth))
