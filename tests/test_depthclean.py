@@ -11,6 +11,7 @@ from anomalynav.camera import R_LINK_OPTICAL, intrinsics
 from anomalynav.data.depthclean import despeckled, speckles_filled
 from anomalynav.data.grid import GridGeometry
 from anomalynav.data.modalities import Preprocessing
+from anomalynav.errors import InputError
 from anomalynav.pipeline.mapping import FusionGrid, FusionParams
 
 H, W = 120, 160
@@ -92,8 +93,6 @@ def test_a_drop_neither_condemns_nor_lifts_the_ground_in_front_of_the_feet() -> 
 
 @pytest.mark.parametrize("value", [1, "yes", None])
 def test_fill_speckles_must_be_a_bool(value: object) -> None:
-    from anomalynav.errors import InputError
-
     with pytest.raises(InputError, match="fill_speckles"):
         Preprocessing("RGB", fill_speckles=value)  # type: ignore[arg-type]
 
@@ -115,7 +114,5 @@ def test_sparse_depth_keeps_its_pixels_with_despeckle_off() -> None:
         fusion.add_frame(depth, logit, T)
         counts.append(int((fusion.count > 0).sum()))
     assert counts == [0, 96]
-    from anomalynav.errors import InputError
-
     with pytest.raises(InputError, match="despeckle"):
         FusionParams(despeckle="no")  # type: ignore[arg-type]

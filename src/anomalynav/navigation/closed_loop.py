@@ -373,9 +373,11 @@ def _mark_walked(loop: Loop, state: LoopState, since: int, feet_since: int) -> N
                                         loop.experience, MAX_CELLS))
 
 
-def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
+def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap, blind: np.ndarray
+            ) -> bool:
     """Plan from the body to the goal; False (the reason in ``detail``) when there is no
-    path on the map as it is now.
+    path on the map as it is now. ``blind``: (H, W) bool cells the walker found unseen
+    (``unobservable``, less ``known_ground``), impassable here.
 
     The footprint view keeps the goal's own cells (a false anomaly beside it must not make
     it unreachable); only when the robot's own cell is blocked in that view (a false
@@ -385,7 +387,6 @@ def _replan(loop: Loop, state: LoopState, tmap: TraversabilityMap) -> bool:
     """
     fp = loop.settings.footprint_m
     tmap = despeckle(tmap, loop.settings.despeckle_cells, loop.fusion.steps())
-    blind = loop.unobservable & ~known_ground(loop)
     if blind.any():
         tmap = TraversabilityMap(prob=np.where(blind, 0.0, tmap.prob).astype(np.float32),
                                  count=np.where(blind, 1, tmap.count).astype(np.int32),
@@ -502,11 +503,11 @@ def run_loop(loop: Loop, state: LoopState, limit_s: float, bar: Any = None) -> L
             state.outcome = "stuck"
             state.detail = state.detail or f"did not move for {state.still} frames"
             return state
-        planned = _replan(loop, state, tmap)
+        blind = loop.unobservable & ~known_ground(loop)  # impassable to the planner
+        planned = _replan(loop, state, tmap, blind)
         action = ("look around" if not planned else
                   "back off" if state.blocked and state.still > 0 else "walk")
-        blind = int((loop.unobservable & ~known_ground(loop)).sum())
-        state.plans.append(plan_record(state, action, blind))
+        state.plans.append(plan_record(state, action, int(blind.sum())))
         if action == "walk":
             _walk_interval(loop, state, motion)
         elif action == "back off":
