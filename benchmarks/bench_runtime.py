@@ -13,10 +13,13 @@ weights do not change the speed) and per backend, with 1 and 2 threads, the medi
 - projection + fusion: the score ramp, back-projection and one ``FusionGrid.add_frame``;
 - whole frame: the four in a row.
 
+``--cell-steps 1,2`` also times the graphs that score every 2nd cell along each axis and
+interpolate the rest (``export-model --cell-step``; torch: ``score_cells(x, step)``).
+
 A float32 matrix product measured in the same run tells how fast this CPU was meanwhile.
 
     .venv/bin/python benchmarks/bench_runtime.py [--methods nvp-fixed,ae,...] [--reps 5]
-        [--threads 1,2] [--json out.json]
+        [--threads 1,2] [--cell-steps 1] [--json out.json]
 """
 
 from __future__ import annotations
@@ -84,21 +87,22 @@ def stage_times(det: Any, network: Callable[[np.ndarray], np.ndarray], frame: An
     return times
 
 
-def torch_network(det: Any) -> Callable[[np.ndarray], np.ndarray]:
+def torch_network(det: Any, step: int) -> Callable[[np.ndarray], np.ndarray]:
     model = det.model_
 
     def run(x: np.ndarray) -> np.ndarray:
         t = torch.from_numpy(x).contiguous(memory_format=torch.channels_last)
-        return model.score_cells(t)[0].numpy()
+        return model.score_cells(t, step)[0].numpy()
     return run
 
 
 def markdown(rows: list[dict[str, Any]]) -> str:
-    lines = ["| method | backend | threads | " + " | ".join(f"{s} ms" for s in STAGES)
-             + " | whole frame ms | frames/s |", "|---" * (len(STAGES) + 5) + "|"]
+    lines = ["| method | cell step | backend | threads | "
+             + " | ".join(f"{s} ms" for s in STAGES) + " | whole frame ms | frames/s |",
+             "|---" * (len(STAGES) + 6) + "|"]
     for r in rows:
         t = r["ms"]
-        lines.append(f"| {r['method']} | {r['backend']} | {r['threads']} | "
+        lines.append(f"| {r['method']} | {r['cell_step']} | {r['backend']} | {r['threads']} | "
                      + " | ".join(f"{t[s]:.1f}" for s in STAGES)
                      + f" | {t['whole frame']:.0f} | {1e3 / t['whole frame']:.1f} |")
     return "\n".join(lines)
@@ -109,6 +113,7 @@ def main() -> None:
     ap.add_argument("--methods", default="gauss,svdd-hard,nvp-fixed,ae,ae-gauss")
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--cell-steps", default="1", help="comma-separated cell steps")
     ap.add_argument("--json", type=Path)
     args = ap.parse_args()
     rows: list[dict[str, Any]] = []
@@ -117,21 +122,24 @@ def main() -> None:
             world="site", condition="sun", frames=3, seed=0), progress=False))
         frame = sortie.frame(2)
         gflops = {}
-        for method in args.methods.split(","):
+        runs = [(m, int(k)) for m in args.methods.split(",")
+                for k in args.cell_steps.split(",")]
+        for method, step in runs:
             det = fitted(method)
-            path = export_onnx(det, Path(tmp) / f"{method}.onnx")
+            path = export_onnx(det, Path(tmp) / f"{method}_{step}.onnx", cell_step=step)
             for threads in (int(t) for t in args.threads.split(",")):
                 torch.set_num_threads(threads)
                 gflops[threads] = matmul_gflops()
                 rt = OnnxDetector.load(path, threads=threads)
-                for backend, network in (("torch", torch_network(det)),
+                for backend, network in (("torch", torch_network(det, step)),
                                          ("onnxruntime", rt.score_cells)):
                     ms = stage_times(det, network, frame, sortie.K, args.reps)
-                    rows.append({"method": method, "backend": backend, "threads": threads,
-                                 "ms": ms, "matmul_gflops": gflops[threads]})
-                    print(f"  {method:<10} {backend:<11} {threads} threads: whole frame "
-                          f"{ms['whole frame']:.0f} ms (network {ms['network']:.0f})",
-                          flush=True)
+                    rows.append({"method": method, "cell_step": step, "backend": backend,
+                                 "threads": threads, "ms": ms,
+                                 "matmul_gflops": gflops[threads]})
+                    print(f"  {method:<10} step {step} {backend:<11} {threads} threads: "
+                          f"whole frame {ms['whole frame']:.0f} ms (network "
+                          f"{ms['network']:.0f})", flush=True)
     print(markdown(rows))
     print("float32 matmul in the same run: " + ", ".join(
         f"{t} thread{'s' if t > 1 else ''} {g:.0f} GFLOP/s" for t, g in gflops.items()))

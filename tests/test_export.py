@@ -73,13 +73,36 @@ def test_exported_graph_scores_patches_and_frames_as_torch(method: str, tmp_path
     assert _decisions_agree(got, ref, float(np.median(ref[finite]))) >= 0.9999
 
 
+@pytest.mark.parametrize("method", ["gauss", "svdd-hard", "nvp-fixed", "ae-gauss"])
+def test_graph_at_a_cell_step_scores_as_torch_at_that_step(method: str, tmp_path: Path) -> None:
+    det = fitted(method)
+    path = export_onnx(det, tmp_path / "model.onnx", cell_step=2)
+    rt = OnnxDetector.load(path, threads=1)
+    assert rt.cell_step_ == 2
+    rng = np.random.default_rng(4)
+    patches = rng.uniform(-1, 1, (3, 7, 32, 32)).astype(np.float32)
+    expected = det.score(patches)
+    np.testing.assert_allclose(rt.score(patches), expected, rtol=0,
+                               atol=1e-4 * np.ptp(expected))
+    stack = rng.uniform(-1, 1, (7, 91, 113)).astype(np.float32)  # 15 x 21 cells
+    ref = det.score_image(stack, cell_step=2)
+    got = rt.score_image(stack)
+    finite = np.isfinite(ref)
+    assert np.abs(got[finite] - ref[finite]).max() <= 1e-4 * np.ptp(ref[finite])
+    if method != "gauss":  # it scores every cell at any step; the others interpolate
+        assert np.abs(ref[finite] - det.score_image(stack)[finite]).max() > 1e-3 * np.ptp(
+            ref[finite])
+    with pytest.raises(InputError, match="cell_step"):
+        export_onnx(det, tmp_path / "bad.onnx", cell_step=0)
+
+
 def test_metadata_makes_the_graph_a_complete_model(tmp_path: Path) -> None:
     det = fitted("nvp-fixed")
     det.threshold_info_ = {"score_quantiles": {"q50": -1.0, "q95": 2.5}}
     path = export_onnx(det, tmp_path / "m.onnx")
     meta = json.loads({p.key: p.value for p in onnx.load(str(path)).metadata_props}
                       [ONNX_META_KEY])
-    assert meta["cells"] == {"patch": 32, "stride": 4, "centre_offset": 16}
+    assert meta["cells"] == {"patch": 32, "stride": 4, "centre_offset": 16, "cell_step": 1}
     assert meta["model"]["preprocessing"] == det.preprocessing_.to_dict()
     rt = load_model(path)
     assert isinstance(rt, OnnxDetector)
@@ -124,8 +147,14 @@ def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
     run = fitted("svdd-soft").save(tmp_path / "run")
     assert main(["export-model", str(run), "--to", str(tmp_path / "m.onnx")]) == 0
     assert OnnxDetector.load(tmp_path / "m.onnx").method == "svdd-soft"
+    assert OnnxDetector.load(tmp_path / "m.onnx").cell_step_ == 1
+    assert main(["export-model", str(run), "--to", str(tmp_path / "s2.onnx"),
+                 "--cell-step", "2"]) == 0
+    assert OnnxDetector.load(tmp_path / "s2.onnx").cell_step_ == 2
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp left"
     for argv, needle in (([str(run), "--to", str(tmp_path / "m.txt")], "must end in .onnx"),
+                         ([str(run), "--to", str(tmp_path / "x.onnx"), "--cell-step", "9"],
+                          "--cell-step must be from 1 to 8"),
                          ([str(tmp_path / "nope"), "--to", str(tmp_path / "x.onnx")],
                           "does not exist")):
         capsys.readouterr()

@@ -66,6 +66,20 @@ def test_fully_convolutional_on_an_image() -> None:
                                        rtol=1e-4, atol=1e-5)
 
 
+@pytest.mark.parametrize(("height", "width"), [(75, 93), (64, 64), (33, 36)])
+def test_dense_encoder_at_a_cell_step_is_the_full_map_subsampled(height: int,
+                                                                 width: int) -> None:
+    torch.manual_seed(1)
+    enc = Encoder(7)
+    image = torch.rand(1, 7, height, width)
+    with torch.no_grad():
+        full = enc(image)
+        torch.testing.assert_close(enc.dense(image), full, rtol=1e-5, atol=1e-6)
+        for step in (2, 3):
+            torch.testing.assert_close(enc.dense(image, step), full[:, :, ::step, ::step],
+                                       rtol=1e-5, atol=1e-6)
+
+
 def test_flow_is_invertible() -> None:
     gen = torch.Generator().manual_seed(0)
     flow = RealNVP(128, n_couplings=6).double()

@@ -259,6 +259,12 @@ def evaluate(
 def export_model(
     run_dir: Annotated[Path, typer.Argument(help="Run folder written by 'train'.")],
     to: Annotated[Path, typer.Option("--to", help="ONNX file to write, e.g. model.onnx.")],
+    cell_step: Annotated[int, typer.Option(
+        "--cell-step",
+        help="Score every N-th cell of a frame along each axis and interpolate the rest "
+             "(as navigate scores with torch: 2; about N^2 fewer operations after the "
+             "encoder's first layers). 1: every cell, exact. Patches are exact either "
+             "way.")] = 1,
 ) -> None:
     """Export a trained run as one ONNX graph (frames and patches -> cell scores), its
     threshold and pre-processing in the metadata: score with ONNX Runtime, without torch."""
@@ -270,9 +276,13 @@ def export_model(
     if to.is_dir():
         raise InputError("is a folder; give the name of the file to write", to)
     from anomalynav.deploy.export import export_onnx
+    from anomalynav.models.inputs import MAX_CELL_STEP
+
+    if not 1 <= cell_step <= MAX_CELL_STEP:
+        raise InputError(f"--cell-step must be from 1 to {MAX_CELL_STEP}, got {cell_step}")
 
     det = _load_detector(run_dir, "cpu")
-    export_onnx(det, to)
+    export_onnx(det, to, cell_step)
     typer.echo(f"{det.method} {det.modalities} exported to {to} "
                f"({to.stat().st_size / 1e6:.1f} MB); score with: anomalynav infer {to} SORTIE")
 

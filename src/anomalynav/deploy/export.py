@@ -41,11 +41,12 @@ from torch import nn
 from anomalynav.atomic import atomic_file
 from anomalynav.deploy.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
 from anomalynav.errors import InputError
-from anomalynav.models.anomaly import AnomalyModel
+from anomalynav.models.anomaly import AnomalyModel, refine_cells
 from anomalynav.models.autoencoder import subpixel
-from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
+from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE, feature_map_size
 from anomalynav.models.detector import Detector
 from anomalynav.models.flow import FlowHead
+from anomalynav.models.inputs import MAX_CELL_STEP
 
 __all__ = ["OPSET", "DenseScores", "FlowColumns", "export_onnx", "metadata"]
 
@@ -58,17 +59,19 @@ PARITY_RTOL = 1e-4
 
 
 def _row_errors_eager(x: torch.Tensor, y: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor,
-                s3: torch.Tensor, s4: torch.Tensor, slope: float) -> torch.Tensor:
+                s3: torch.Tensor, s4: torch.Tensor, slope: float, step: int) -> torch.Tensor:
     """(1, h, w) per-cell reconstruction errors, one row of cells per loop step (an ONNX
     ``Loop``): the GEMMs and sub-pixel convolutions of ``Decoder.cell_errors``, compared in
-    pixel-unshuffled space with windows cut by strided slices (no gather)."""
+    pixel-unshuffled space with windows cut by strided slices (no gather). ``y`` holds every
+    ``step``-th cell, ``4 step`` px apart."""
     h, w = y.shape[2], y.shape[3]
-    xu = F.pixel_unshuffle(x[:, :, :4 * (h - 1) + 32, :4 * (w - 1) + 32], 2)
+    xu = F.pixel_unshuffle(x[:, :, :4 * step * (h - 1) + 32, :4 * step * (w - 1) + 32], 2)
     cu = xu.shape[1]
+    span = step * (w - 1) + 1
     rows: list[torch.Tensor] = []
     for i in range(h):
-        band = xu[0, :, 2 * i:2 * i + 16, :].reshape(cu, 16, w + 7, 2)
-        win = torch.stack([band[:, :, k:k + w, :] for k in range(8)], dim=2)
+        band = xu[0, :, 2 * step * i:2 * step * i + 16, :].reshape(cu, 16, span + 7, 2)
+        win = torch.stack([band[:, :, k:k + span:step, :] for k in range(8)], dim=2)
         win = win.permute(3, 0, 1, 2, 4).reshape(w, cu, 16, 16)
         v = F.leaky_relu(y[0, :, i, :].t() @ w1, slope)
         v = F.leaky_relu(v @ w2, slope).reshape(w, 64, 5, 5)
@@ -78,9 +81,17 @@ def _row_errors_eager(x: torch.Tensor, y: torch.Tensor, w1: torch.Tensor, w2: to
     return torch.stack(rows).unsqueeze(0)
 
 
+def _refined_eager(coarse: torch.Tensor, x: torch.Tensor, step: int) -> torch.Tensor:
+    """(1, h, w) cells of frame ``x`` from the scores of every ``step``-th one
+    (``refine_cells``; the frame's grid size is computed in the graph)."""
+    h, w = feature_map_size(x.shape[2], x.shape[3])
+    return refine_cells(coarse, h, w, step)
+
+
 with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; its exporter
     warnings.simplefilter("ignore", DeprecationWarning)  # still needs it for the Loop
     _row_errors = torch.jit.script(_row_errors_eager)
+    _refined = torch.jit.script(_refined_eager)
 
 
 class FlowColumns(nn.Module):
@@ -129,11 +140,14 @@ class FlowColumns(nn.Module):
 
 
 class DenseScores(nn.Module):
-    """The exported graph: (1, C, H, W) float32 -> (1, h, w) cell scores of ``model``."""
+    """The exported graph: (1, C, H, W) float32 -> (1, h, w) cell scores of ``model``, as
+    ``model.score_cells(x, step)``: the encoder's last layers and the head at every
+    ``step``-th cell, linear in between."""
 
-    def __init__(self, model: AnomalyModel) -> None:
+    def __init__(self, model: AnomalyModel, step: int = 1) -> None:
         super().__init__()
         self.model = model
+        self.step = step
         if model.decoder is not None:
             w1, w2, w3, s4, self.slope = model.decoder.cell_plan()
             self.register_buffer("w1", w1.clone())
@@ -147,16 +161,20 @@ class DenseScores(nn.Module):
         m = self.model
         if m.head == "gauss":
             return m.gauss.score_map(x)
-        y = m.encoder(x)
+        y = m.encoder.dense(x, self.step)
         if self.flow is not None:
-            return self.flow(y)
-        if m.decoder is None:
-            return m.head_score(y)
-        err = _row_errors(x, y, self.w1, self.w2, self.s3, self.s4, self.slope)
-        return m.fuse(err, m.gauss.score_map(x)) if m.fused else err
+            cells = self.flow(y)
+        elif m.decoder is None:
+            cells = m.head_score(y)
+        else:
+            cells = _row_errors(x, y, self.w1, self.w2, self.s3, self.s4, self.slope,
+                                self.step)
+        if self.step > 1:
+            cells = _refined(cells, x, self.step)
+        return m.fuse(cells, m.gauss.score_map(x)) if m.fused else cells
 
 
-def metadata(det: Detector) -> dict[str, Any]:
+def metadata(det: Detector, cell_step: int = 1) -> dict[str, Any]:
     """The JSON carried in the graph: model.json's description and the graph's interface."""
     description = {k: v for k, v in det.description().items() if k not in _NOT_CARRIED}
     return {
@@ -167,8 +185,11 @@ def metadata(det: Detector) -> dict[str, Any]:
         "output": {"name": OUTPUT, "shape": ["1", "h", "w"], "dtype": "float32",
                    "what": "anomaly score (higher = more anomalous) of the 32x32 patch of "
                            "each cell: rows 4i..4i+31, columns 4j..4j+31, centre pixel "
-                           "(4j + 16, 4i + 16)"},
-        "cells": {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET},
+                           "(4j + 16, 4i + 16); with cell_step > 1 every cell_step-th "
+                           "cell along each axis is scored and the rest interpolated "
+                           "linearly"},
+        "cells": {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET,
+                  "cell_step": cell_step},
         "model": description}
 
 
@@ -185,9 +206,10 @@ def _export_graph(graph: DenseScores, channels: int, path: Path) -> None:
 
 
 def _parity_inputs(channels: int, seed: int = 0) -> list[np.ndarray]:
-    """Three random patches and one small odd-sized frame, values in the stack's range."""
+    """Three random patches and one small odd-sized frame (7 x 12 cells: an odd and an even
+    count, for a cell step), values in the stack's range."""
     rng = np.random.default_rng(seed)
-    shapes = [(PATCH, PATCH)] * 3 + [(PATCH + 27, PATCH + 41)]
+    shapes = [(PATCH, PATCH)] * 3 + [(PATCH + 27, PATCH + 45)]
     return [rng.uniform(-1, 1, (1, channels, h, w)).astype(np.float32) for h, w in shapes]
 
 
@@ -200,7 +222,7 @@ def _check_parity(graph: DenseScores, written: Path, to: Path, channels: int) ->
     session = ort.InferenceSession(str(written), providers=["CPUExecutionProvider"])
     pairs = []
     for x in _parity_inputs(channels):
-        expected = graph.model.score_cells(torch.from_numpy(x)).numpy()
+        expected = graph.model.score_cells(torch.from_numpy(x), graph.step).numpy()
         got = session.run([OUTPUT], {INPUT: x})[0]
         if got.shape != expected.shape:
             raise InputError(f"exported graph gives cells of shape {got.shape}, torch "
@@ -215,17 +237,24 @@ def _check_parity(graph: DenseScores, written: Path, to: Path, channels: int) ->
     return worst
 
 
-def export_onnx(det: Detector, to: str | Path) -> Path:
+def export_onnx(det: Detector, to: str | Path, cell_step: int = 1) -> Path:
     """Write ``det`` as one ONNX graph with its metadata to ``to`` (atomically); returns it.
 
-    The graph is checked against torch before it is renamed into place (``PARITY_RTOL``).
+    ``cell_step`` > 1: the graph scores every ``cell_step``-th cell along each axis and
+    interpolates the rest (``AnomalyModel.score_cells``; about step^2 fewer operations in
+    the head, a patch is still one exact cell). The graph is checked against torch before
+    it is renamed into place (``PARITY_RTOL``).
     """
     import onnx
 
-    meta = metadata(det)
+    if isinstance(cell_step, bool) or not isinstance(cell_step, int) or not (
+            1 <= cell_step <= MAX_CELL_STEP):
+        raise InputError(f"cell_step must be an integer from 1 to {MAX_CELL_STEP}, got "
+                         f"{cell_step!r}")
+    meta = metadata(det, cell_step)
     to = Path(to)
     model = copy.deepcopy(det.model_).to("cpu", memory_format=torch.contiguous_format).eval()
-    graph = DenseScores(model).eval()
+    graph = DenseScores(model, cell_step).eval()
     channels = det.modalities_.n_channels
     with tempfile.TemporaryDirectory() as tmp:
         raw = Path(tmp) / "graph.onnx"

@@ -23,6 +23,7 @@ from anomalynav.errors import InputError
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.description import checked_threshold
 from anomalynav.models.inputs import (
+    MAX_CELL_STEP,
     ScoringModel,
     checked_patches,
     checked_stack,
@@ -83,9 +84,17 @@ class OnnxDetector:
         self.description_: dict[str, Any] = model
         self._input, self._output = meta["input"]["name"], meta["output"]["name"]
         geometry = {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET}
-        if meta.get("cells") != geometry:
+        cells = dict(meta.get("cells") or {})
+        #: Every how many cells the graph scores (``export-model --cell-step``; files
+        #: written before the option have none: 1).
+        self.cell_step_: int = cells.pop("cell_step", 1)
+        if cells != geometry:
             raise InputError(f"cell geometry {meta.get('cells')!r} is not this anomalynav's "
                              f"{geometry}")
+        if (isinstance(self.cell_step_, bool) or not isinstance(self.cell_step_, int)
+                or not 1 <= self.cell_step_ <= MAX_CELL_STEP):
+            raise InputError(f"cell_step {self.cell_step_!r} is not an integer from 1 to "
+                             f"{MAX_CELL_STEP}")
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if [i.name for i in inputs] != [self._input] or self._output not in [
                 o.name for o in outputs]:
@@ -149,9 +158,10 @@ class OnnxDetector:
     def score_image(self, stack: np.ndarray, valid: np.ndarray | None = None, *,
                     cell_step: int = 1) -> np.ndarray:
         """(H, W) float32 per-pixel anomaly map of a (C, H, W) stack, NaN = unknown, as
-        ``Detector.score_image``. The graph scores every cell: ``cell_step`` is checked
-        and otherwise ignored (the map is exact, not interpolated; ``navigate``'s step-2
-        scoring therefore costs the full frame with an ONNX model)."""
+        ``Detector.score_image``. The graph scores every ``cell_step_``-th cell, as it was
+        exported (``export-model --cell-step``): ``cell_step`` is checked and otherwise
+        ignored (a graph of step 1 gives the exact map, so ``navigate``'s step-2 scoring
+        costs the full frame with it)."""
         arr = checked_stack(stack, self.modalities_, valid, cell_step)
         return frame_scores(self.score_cells(np.ascontiguousarray(arr[None])), arr.shape[1:], valid)
 

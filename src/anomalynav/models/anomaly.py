@@ -27,6 +27,7 @@ from torch import nn
 
 from anomalynav.errors import InputError
 from anomalynav.models.autoencoder import AutoEncoder, Decoder, reconstruction_error
+from anomalynav.models.cells import feature_map_size
 from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 from anomalynav.models.flow import HIDDEN, SCALE_CLAMP, FlowHead
 from anomalynav.models.gauss import GaussHead
@@ -45,17 +46,20 @@ def _common_keys(head: str | None) -> tuple[str, ...]:
     return _COMMON_KEYS[:2] if head == "gauss" else _COMMON_KEYS
 
 
+def _refine_weights(n: int, m: int, step: int, like: torch.Tensor
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Along one axis: each of n cells' lower and upper scored cell (of m) and its weight."""
+    t = torch.clamp(torch.arange(n, device=like.device).to(like) / step, max=m - 1.0)
+    i0 = torch.clamp(torch.floor(t).long(), max=max(m - 2, 0))
+    return i0, torch.clamp(i0 + 1, max=m - 1), (t - i0).clamp(0.0, 1.0)
+
+
 def refine_cells(coarse: torch.Tensor, h: int, w: int, step: int) -> torch.Tensor:
     """(B, h, w) cells from (B, ceil(h / step), ceil(w / step)) scores of every ``step``-th
-    cell: exact there, linear in between, the last scored cell held beyond it."""
-    def weights(n: int, m: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        t = torch.clamp(torch.arange(n, dtype=torch.float32) / step, max=m - 1.0)
-        i0 = torch.clamp(torch.floor(t).long(), max=max(m - 2, 0))
-        return i0, torch.clamp(i0 + 1, max=m - 1), (t - i0).clamp(0.0, 1.0)
-
-    r0, r1, a = weights(h, coarse.shape[1])
-    c0, c1, b = weights(w, coarse.shape[2])
-    a, b = a.to(coarse), b.to(coarse)
+    cell: exact there, linear in between, the last scored cell held beyond it (TorchScript
+    compiles it, for the exported graph)."""
+    r0, r1, a = _refine_weights(h, coarse.shape[1], step, coarse)
+    c0, c1, b = _refine_weights(w, coarse.shape[2], step, coarse)
     rows = coarse[:, r0] * (1 - a)[None, :, None] + coarse[:, r1] * a[None, :, None]
     return rows[:, :, c0] * (1 - b)[None, None, :] + rows[:, :, c1] * b[None, None, :]
 
@@ -183,18 +187,17 @@ class AnomalyModel(nn.Module):
         """Cell scores (B, h, w) of a (B, C, H, W) float32 frame batch (H, W >= 32).
 
         Cell (i, j) scores the 32x32 patch at rows 4i.., columns 4j.. and equals ``score``
-        of that patch (to float32 rounding). With ``step`` > 1 the heads score only every
-        ``step``-th cell along each axis (the rest are interpolated by
-        ``refine_cells``), the head being most of the cost; ``gauss`` (two average
+        of that patch (to float32 rounding). With ``step`` > 1 the heads and the encoder's
+        last two layers score only every ``step``-th cell along each axis (the rest are
+        interpolated by ``refine_cells``), the head being most of the cost; ``gauss`` (two average
         pools) and the gauss half of ``ae-gauss`` always score every cell. Fast dense paths
         of the modules; runs under ``torch.inference_mode``.
         """
         with torch.inference_mode():
             if self.head == "gauss":
                 return self.gauss.score_map(x)
-            y = self.encoder.dense(x)
-            b, _, h, w = y.shape
-            y = y[:, :, ::step, ::step]
+            b, (h, w) = x.shape[0], feature_map_size(x.shape[2], x.shape[3])
+            y = self.encoder.dense(x, step)
             hs, ws = y.shape[2], y.shape[3]
             if self.decoder is not None:
                 coarse = self.decoder.cell_errors(x, y, step=step)

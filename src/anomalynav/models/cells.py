@@ -28,11 +28,15 @@ __all__ = ["CENTRE_OFFSET", "PATCH", "STRIDE", "cell_centres", "cells_to_pixels"
            "feature_map_size"]
 
 
+def _cells_along(n: int) -> int:
+    """Cells of the encoder's output along an axis of n pixels."""
+    return ((n - 4) // 2 - 4) // 2 - 4
+
+
 def feature_map_size(height: int, width: int) -> tuple[int, int]:
-    """Size (h, w) of the encoder's output (its cell grid) for an H x W input."""
-    def one(n: int) -> int:
-        return ((n - 4) // 2 - 4) // 2 - 4
-    return one(height), one(width)
+    """Size (h, w) of the encoder's output (its cell grid) for an H x W input (TorchScript
+    compiles it, for the exported graph)."""
+    return _cells_along(height), _cells_along(width)
 
 
 def cell_centres(height: int, width: int) -> tuple[np.ndarray, np.ndarray]:

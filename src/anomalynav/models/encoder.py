@@ -56,10 +56,12 @@ class Encoder(nn.Module):
         """Embed patches or images; see the module docstring for shapes."""
         return self.net(x)
 
-    def dense(self, x: torch.Tensor) -> torch.Tensor:
-        """Feature map (B, 128, h, w) of a (B, C, H, W) frame batch; equals ``self(x)``.
+    def dense(self, x: torch.Tensor, step: int = 1) -> torch.Tensor:
+        """Feature map of a (B, C, H, W) frame batch: ``self(x)[:, :, ::step, ::step]``.
 
-        The fast form: channels-last, leaky ReLU after max-pool instead of before.
+        The fast form: channels-last, leaky ReLU after max-pool instead of before, and the
+        last two convolutions only at every ``step``-th cell (the third at stride ``step``:
+        exact, and step^2 fewer of its operations, a third of the network's).
         """
         net = self.net
         slope = float(net[1].negative_slope)
@@ -68,5 +70,5 @@ class Encoder(nn.Module):
         y = F.leaky_relu_(F.max_pool2d(y, 2), slope)
         y = F.conv2d(y, net[3].weight)
         y = F.leaky_relu_(F.max_pool2d(y, 2), slope)
-        y = F.leaky_relu_(F.conv2d(y, net[6].weight), slope)
+        y = F.leaky_relu_(F.conv2d(y, net[6].weight, stride=step), slope)
         return F.conv2d(y, net[8].weight)

@@ -168,7 +168,8 @@ def navigate(run: str | Path | None, out: str | Path,
 
     Args:
         run: a trained model's folder or an exported .onnx file (``load_model``; ONNX
-            models score every cell, whatever ``cell_step``); None fuses the frames'
+            models score as exported, ``export-model --cell-step``, whatever
+            ``cell_step``); None fuses the frames'
             ground-truth labels instead (the upper bound of what a perfect detector gives).
         out: the folder to write (replaced if it is an earlier navigate folder).
         settings: world, condition, start and goal, timing, footprint, costs.
