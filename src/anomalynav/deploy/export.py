@@ -15,6 +15,11 @@ is one cell, so the same graph scores patches (call it once per patch, or on a f
   embedding decoded to its own 32x32 patch and compared with the frame's window there, so
   memory stays that of one row (the fused score adds ``log(d / d50)`` of the gauss head) |
 
+Exported with ``cell_step`` N > 1, the graph scores only every N-th cell along each axis (the
+encoder's third convolution at stride N, the head on those cells) and interpolates the
+rest linearly (``refine_cells``), as ``score_cells(x, N)`` does in torch; the gauss half of
+``ae-gauss`` still scores every cell.
+
 Everything a user needs beside the graph travels in its metadata (key ``anomalynav``, JSON):
 the model description of model.json (method, modalities, pre-processing, threshold and the
 held-out score quantiles that set the map's probability ramp, training depths), the input
