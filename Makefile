@@ -16,7 +16,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 # The main job: simulate sorties, extract foothold patches, train three models, evaluate them
-# on five conditions and write demo-output/report.html (about 15 minutes on 2 cores).
+# on five conditions, navigate the sunny site and write demo-output/report.html (about 31
+# minutes on 2 cores, idle; docs/benchmarks.md).
 demo: $(STAMP)
 	$(VENV)/bin/anomalynav demo --out demo-output
 
