@@ -154,7 +154,7 @@ def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp left"
     for argv, needle in (([str(run), "--to", str(tmp_path / "m.txt")], "must end in .onnx"),
                          ([str(run), "--to", str(tmp_path / "x.onnx"), "--cell-step", "9"],
-                          "--cell-step must be from 1 to 8"),
+                          "--cell-step must be an integer from 1 to 8"),
                          ([str(tmp_path / "nope"), "--to", str(tmp_path / "x.onnx")],
                           "does not exist")):
         capsys.readouterr()

@@ -276,10 +276,9 @@ def export_model(
     if to.is_dir():
         raise InputError("is a folder; give the name of the file to write", to)
     from anomalynav.deploy.export import export_onnx
-    from anomalynav.models.inputs import MAX_CELL_STEP
+    from anomalynav.models.inputs import checked_cell_step
 
-    if not 1 <= cell_step <= MAX_CELL_STEP:
-        raise InputError(f"--cell-step must be from 1 to {MAX_CELL_STEP}, got {cell_step}")
+    checked_cell_step(cell_step, "--cell-step")
 
     det = _load_detector(run_dir, "cpu")
     export_onnx(det, to, cell_step)

@@ -51,7 +51,7 @@ from anomalynav.models.autoencoder import subpixel
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE, feature_map_size
 from anomalynav.models.detector import Detector
 from anomalynav.models.flow import FlowHead
-from anomalynav.models.inputs import MAX_CELL_STEP
+from anomalynav.models.inputs import checked_cell_step
 
 __all__ = ["OPSET", "DenseScores", "FlowColumns", "export_onnx", "metadata"]
 
@@ -252,10 +252,7 @@ def export_onnx(det: Detector, to: str | Path, cell_step: int = 1) -> Path:
     """
     import onnx
 
-    if isinstance(cell_step, bool) or not isinstance(cell_step, int) or not (
-            1 <= cell_step <= MAX_CELL_STEP):
-        raise InputError(f"cell_step must be an integer from 1 to {MAX_CELL_STEP}, got "
-                         f"{cell_step!r}")
+    cell_step = checked_cell_step(cell_step)
     meta = metadata(det, cell_step)
     to = Path(to)
     model = copy.deepcopy(det.model_).to("cpu", memory_format=torch.contiguous_format).eval()

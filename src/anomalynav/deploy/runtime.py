@@ -23,8 +23,8 @@ from anomalynav.errors import InputError
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.description import checked_threshold
 from anomalynav.models.inputs import (
-    MAX_CELL_STEP,
     ScoringModel,
+    checked_cell_step,
     checked_patches,
     checked_stack,
     finite_scores,
@@ -87,14 +87,10 @@ class OnnxDetector:
         cells = dict(meta.get("cells") or {})
         #: Every how many cells the graph scores (``export-model --cell-step``; files
         #: written before the option have none: 1).
-        self.cell_step_: int = cells.pop("cell_step", 1)
+        self.cell_step_: int = checked_cell_step(cells.pop("cell_step", 1))
         if cells != geometry:
             raise InputError(f"cell geometry {meta.get('cells')!r} is not this anomalynav's "
                              f"{geometry}")
-        if (isinstance(self.cell_step_, bool) or not isinstance(self.cell_step_, int)
-                or not 1 <= self.cell_step_ <= MAX_CELL_STEP):
-            raise InputError(f"cell_step {self.cell_step_!r} is not an integer from 1 to "
-                             f"{MAX_CELL_STEP}")
         inputs, outputs = session.get_inputs(), session.get_outputs()
         if [i.name for i in inputs] != [self._input] or self._output not in [
                 o.name for o in outputs]:

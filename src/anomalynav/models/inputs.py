@@ -17,7 +17,7 @@ from anomalynav.errors import InputError
 from anomalynav.models.cells import cells_to_pixels
 from anomalynav.models.methods import Method
 
-__all__ = ["MAX_CELL_STEP", "ScoringModel", "checked_patches", "checked_stack",
+__all__ = ["MAX_CELL_STEP", "ScoringModel", "checked_cell_step", "checked_patches", "checked_stack",
            "finite_scores", "frame_scores"]
 
 
@@ -48,6 +48,16 @@ class ScoringModel(Protocol):
 
 #: Largest ``cell_step`` of dense scoring.
 MAX_CELL_STEP = 8
+
+
+def checked_cell_step(value: object, name: str = "cell_step") -> int:
+    """``value`` as a dense-scoring cell step, an integer 1..MAX_CELL_STEP; InputError
+    naming ``name`` otherwise (the one rule for the API, the CLI, navigate and ONNX files)."""
+    if isinstance(value, bool) or not isinstance(value, int | np.integer) or not (
+            1 <= value <= MAX_CELL_STEP):
+        raise InputError(f"{name} must be an integer from 1 to {MAX_CELL_STEP}, got "
+                         f"{value!r}")
+    return int(value)
 
 
 def checked_patches(x: PatchSet | np.ndarray, ms: ModalitySet) -> np.ndarray:
@@ -89,10 +99,7 @@ def checked_stack(stack: np.ndarray, ms: ModalitySet, valid: np.ndarray | None,
                          f"{(height, width)}")
     if not np.isfinite(arr).all():
         raise InputError("stack contains NaN or infinite values (invalid pixels must be 0)")
-    if isinstance(cell_step, bool) or not isinstance(cell_step, int) or not (
-            1 <= cell_step <= MAX_CELL_STEP):
-        raise InputError(f"cell_step must be an integer from 1 to {MAX_CELL_STEP}, got "
-                         f"{cell_step!r}")
+    checked_cell_step(cell_step)
     return arr
 
 

@@ -33,7 +33,7 @@ from anomalynav.data.sortie import (
     WorldTruth,
 )
 from anomalynav.errors import InputError
-from anomalynav.models.inputs import MAX_CELL_STEP
+from anomalynav.models.inputs import checked_cell_step
 from anomalynav.navigation.walker import BodyState, Motion, along, step_towards
 from anomalynav.online.learner import OnlineLearner, OnlineSettings, Update
 from anomalynav.pipeline.experience import Experience, walked_cells
@@ -126,9 +126,7 @@ class NavigateSettings:
         if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s)
                                                   and self.time_limit_s > 0):
             raise InputError(f"time limit must be > 0 s, got {self.time_limit_s!r}")
-        if not isinstance(self.cell_step, int) or not 1 <= self.cell_step <= MAX_CELL_STEP:
-            raise InputError(f"cell_step must be an integer from 1 to {MAX_CELL_STEP}, got "
-                             f"{self.cell_step!r}")
+        checked_cell_step(self.cell_step)
         if not (isinstance(self.despeckle_cells, int) and self.despeckle_cells in (1, 3, 5)):
             raise InputError(f"despeckle_cells must be 1 (off), 3 or 5, got "
                              f"{self.despeckle_cells!r}")
