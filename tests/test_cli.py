@@ -237,6 +237,16 @@ def test_infer_and_map_on_a_sortie(run_dir: Path, tmp_path: Path,
     assert len(maps) == 3
     scores = np.load(maps[0], allow_pickle=False)
     assert scores.shape == (120, 160) and np.isfinite(scores).any()
+    assert main(["infer", str(run_dir), str(sortie), "--out", str(tmp_path / "inf2"),
+                 "--cell-step", "2", "--no-progress"]) == 0
+    infer_json = json.loads((tmp_path / "inf2" / "infer.json").read_text())
+    assert infer_json["geometry"]["cell_step"] == 2
+    capsys.readouterr()
+    assert main(["infer", str(run_dir), str(sortie), "--out", str(tmp_path / "inf3"),
+                 "--cell-step", "0", "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.splitlines() == [err] and "--cell-step must be an integer from 1 to 8" in err
+    assert not (tmp_path / "inf3").exists()
     assert main(["map", str(run_dir), str(sortie), "--out", str(tmp_path / "map"),
                  "--no-progress"]) == 0
     tmap = load_map(tmp_path / "map")

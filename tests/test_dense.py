@@ -224,6 +224,19 @@ def test_infer_sortie_writes_maps_and_overlays(tmp_path: Path) -> None:
         _, _, mem = next(infer_frames(fitted, sortie, frames=[i]))
         np.testing.assert_array_equal(mem, scores)
     assert summary["pixel_metrics"]["n_frames"] == len(sortie)
+    assert summary["geometry"]["cell_step"] == 1
+    # Every 2nd cell: as score_image at that step, recorded, and not the exact map.
+    step2 = infer_sortie(fitted, tiny_sortie, out, cell_step=2, overlays=False, progress=False)
+    assert step2["geometry"]["cell_step"] == 2
+    frame = sortie.frame(0)
+    stack, _ = fitted.frame_input(frame.rgb, frame.depth, sortie.K,
+                                  frame.T_world_camera[:3, :3])
+    got = np.load(out / "scores" / "000000.npy", allow_pickle=False)
+    np.testing.assert_array_equal(got, fitted.score_image(stack, frame.depth > 0, cell_step=2))
+    exact = fitted.score_image(stack, frame.depth > 0)
+    assert np.nanmax(np.abs(got - exact)) > 0
+    with pytest.raises(InputError, match="cell_step"):
+        infer_sortie(fitted, tiny_sortie, out, cell_step=0, progress=False)
     # A user threshold is recorded; a foreign folder is never replaced.
     assert infer_sortie(fitted, tiny_sortie, out, threshold=3.0,
                         progress=False)["threshold"] == {"value": 3.0, "source": "user"}

@@ -427,6 +427,12 @@ def infer(
     threshold: Annotated[float | None, typer.Option(
         help="Anomaly threshold (default: the model's, from held-out positives).")] = None,
     every: Annotated[int, typer.Option(help="Score every N-th frame.")] = 1,
+    cell_step: Annotated[int, typer.Option(
+        "--cell-step",
+        help="Score every N-th cell of a frame along each axis and interpolate the rest "
+             "(about N^2 fewer operations after the encoder's first layers; navigate "
+             "uses 2). 1: every cell, exact. An ONNX model scores as it was exported "
+             "(export-model --cell-step).")] = 1,
     evaluate: Annotated[bool, typer.Option(
         help="Also compute per-pixel AUROC against the sortie's ground-truth labels.")
                         ] = False,
@@ -438,12 +444,14 @@ def infer(
     use_threads(threads, load_torch=_is_torch_run(run_dir))
     _model_path(run_dir)
     _existing_dir(sortie, "sortie")
+    from anomalynav.models.inputs import checked_cell_step
     from anomalynav.pipeline.infer import infer_sortie
 
+    checked_cell_step(cell_step, "--cell-step")
     det = _load_detector(run_dir, device)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
         summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
-                               progress=progress)
+                               cell_step=cell_step, progress=progress)
         typer.echo(f"score maps and overlays in {out}")
         if evaluate:  # from the score maps just computed, not scored again
             if summary["pixel_metrics"] is None:

@@ -46,7 +46,7 @@ from anomalynav.metrics import (
     evaluate_scores,
 )
 from anomalynav.models.cells import PATCH, STRIDE
-from anomalynav.models.inputs import ScoringModel
+from anomalynav.models.inputs import ScoringModel, checked_cell_step
 
 __all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
            "model_record", "overlay", "score_maps"]
@@ -65,7 +65,7 @@ def _frame_mask(frame: Frame, stack_valid: np.ndarray, valid_from: str) -> np.nd
     raise InputError(f"valid_from must be 'depth' or 'modalities', got {valid_from!r}")
 
 
-def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1,
+def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1, cell_step: int = 1,
                  frames: Sequence[int] | None = None, valid_from: str = "depth",
                  progress: bool = False) -> Iterator[tuple[int, Frame, np.ndarray]]:
     """Dense score maps of a sortie's frames, in memory: yields (position, frame, scores).
@@ -74,6 +74,8 @@ def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1,
         det: a fitted model, torch or ONNX (its recorded pre-processing makes the stack).
         sortie: an open sortie (``read_sortie``).
         every: take every n-th frame (positions 0, n, 2n, ...), unless ``frames`` is given.
+        cell_step: score every n-th cell along each axis and interpolate the rest
+            (``Detector.score_image``; an ONNX model scores as it was exported).
         frames: explicit frame positions (0-based) instead.
         valid_from: ``"depth"`` (default): pixels without depth are unknown (NaN);
             ``"modalities"``: also pixels where a requested modality is invalid (e.g. no
@@ -87,6 +89,7 @@ def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1,
 
     if not isinstance(every, int) or every < 1:
         raise InputError(f"every must be a positive integer, got {every!r}")
+    checked_cell_step(cell_step)
     positions = list(range(0, len(sortie), every)) if frames is None else [int(i) for i in
                                                                            frames]
 
@@ -111,7 +114,7 @@ def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1,
                 nxt = next(it, None)
                 if nxt is not None:
                     pending.append(pool.submit(load, nxt))
-                yield i, frame, det.score_image(stack, mask)
+                yield i, frame, det.score_image(stack, mask, cell_step=cell_step)
                 bar.update()
         finally:
             bar.close()
@@ -309,17 +312,16 @@ def _shares(position: int, frame: Frame, scores: np.ndarray, thr: float) -> dict
             "unknown": float((~known).sum() / n)}
 
 
-def _geometry(valid_from: str) -> dict[str, Any]:
+def _geometry(cell_step: int) -> dict[str, Any]:
     """How score-map pixels relate to the network's cells (recorded in infer.json)."""
-    return {"stride_px": STRIDE, "receptive_field_px": PATCH,
+    return {"stride_px": STRIDE, "receptive_field_px": PATCH, "cell_step": cell_step,
             "cell_centre": "cell (i, j) at pixel (u, v) = (4j + 16, 4i + 16)",
             "upsampling": "bilinear between cell centres",
-            "unknown": "NaN: no full 32x32 patch, or no depth"
-            + (" or an invalid modality" if valid_from == "modalities" else "")}
+            "unknown": "NaN: no full 32x32 patch, or no depth"}
 
 
 def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, out: str | Path, *,
-                 threshold: float | None = None, every: int = 1, valid_from: str = "depth",
+                 threshold: float | None = None, every: int = 1, cell_step: int = 1,
                  overlays: bool = True, progress: bool = True) -> dict[str, Any]:
     """Score every frame of a sortie densely and write an infer folder (``infer``).
 
@@ -336,12 +338,14 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
         threshold: anomaly threshold for the overlays; default the model's ``threshold_``
             (a quantile of held-out positive scores, recorded in model.json).
         every: score every n-th frame.
-        valid_from: see ``infer_frames``.
+        cell_step: score every n-th cell and interpolate (``infer_frames``; recorded in
+            infer.json's ``geometry``). Pixels without depth are unknown (NaN).
         overlays: also write the overlay PNGs.
         progress: tqdm bar.
     Returns:
         The summary written to ``infer.json``.
     """
+    checked_cell_step(cell_step)
     det = _detector(run_dir)
     sortie_path, out = Path(sortie_path), Path(out)
     sortie = read_sortie(sortie_path)
@@ -352,7 +356,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
     has_labels = True
     t0 = time.perf_counter()
     with InferWriter.open(out, overlays) as writer:
-        for i, frame, scores in infer_frames(det, sortie, every=every, valid_from=valid_from,
+        for i, frame, scores in infer_frames(det, sortie, every=every, cell_step=cell_step,
                                              progress=progress):
             writer.add(frame.index, scores, overlay(frame.rgb, scores, thr) if overlays
                        else None)
@@ -364,7 +368,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
         run = run_dir if isinstance(run_dir, str | os.PathLike) else None
         summary = {
             "model": model_record(det, run).to_json(), "sortie": str(sortie_path),
-            "threshold": {"value": thr, **source}, "geometry": _geometry(valid_from),
+            "threshold": {"value": thr, **source}, "geometry": _geometry(cell_step),
             "score": "higher = more anomalous", "frames": per_frame,
             "seconds": time.perf_counter() - t0,
             "pixel_metrics": ev.result() if has_labels and per_frame else None}
