@@ -25,6 +25,7 @@ A float32 matrix product measured in the same run tells how fast this CPU was me
 from __future__ import annotations
 
 import argparse
+import itertools
 import json
 import tempfile
 from collections.abc import Callable
@@ -122,10 +123,9 @@ def main() -> None:
             world="site", condition="sun", frames=3, seed=0), progress=False))
         frame = sortie.frame(2)
         gflops = {}
-        runs = [(m, int(k)) for m in args.methods.split(",")
-                for k in args.cell_steps.split(",")]
-        for method, step in runs:
-            det = fitted(method)
+        dets = {m: fitted(m) for m in args.methods.split(",")}
+        for (method, det), step in itertools.product(
+                dets.items(), (int(k) for k in args.cell_steps.split(","))):
             path = export_onnx(det, Path(tmp) / f"{method}_{step}.onnx", cell_step=step)
             for threads in (int(t) for t in args.threads.split(",")):
                 torch.set_num_threads(threads)
