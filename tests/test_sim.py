@@ -233,6 +233,12 @@ def test_base_world_and_camera(tmp_path: Path) -> None:
     assert (s.world.hazard_at(s.footholds.xyz[:, :2]) == Hazard.NONE).all()
     assert {"grass", "asphalt", "gravel", "dirt", "sand"} <= {
         s.world.material_names[m] for m in np.unique(s.world.material)}
+    # the route crosses lawns as well as paths: a model trained on the footholds has
+    # walked on grass (without it a one-class model calls every lawn anomalous)
+    j, i = s.world.index(s.footholds.xyz[:, :2])
+    walked = [s.world.material_names[m] for m in s.world.material[j, i]]
+    assert walked.count("grass") > 0.05 * len(walked)
+    assert walked.count("asphalt") > 0.05 * len(walked)
 
 
 # -- conditions ---------------------------------------------------------------------------

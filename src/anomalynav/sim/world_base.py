@@ -1,8 +1,9 @@
 """The ``base`` world: park, forest and farmland with few hazards (the training places).
 
 Each world seed gives a new place: a serpentine route through areas of park (short grass,
-asphalt paths, sand pits, trees), forest (dirt trails, trees, bushes) and farm (ploughed
-dirt, gravel roads, fence posts, a shed, hay bales).
+asphalt paths that stop where the route crosses a lawn, sand pits, trees), forest (dirt
+trails, trees, bushes) and farm (ploughed dirt, gravel roads, fence posts, a shed, hay
+bales).
 """
 
 from __future__ import annotations
@@ -12,10 +13,15 @@ import numpy as np
 from anomalynav.data.sortie import Hazard
 from anomalynav.sim.canvas import Canvas, World
 from anomalynav.sim.materials import Mat
+from anomalynav.sim.noise import smooth_noise
 from anomalynav.sim.objects import footprint, place
 
 SIZE = (36.0, 28.0)
 PARK, FOREST, FARM = 0, 1, 2
+#: Half-width (m) of the paved paths along the route through parks.
+PARK_PATH_M = 1.1
+#: Share of the park route that crosses lawn instead of asphalt (about; a noise threshold).
+LAWN_SHARE = 0.4
 
 
 def _route(rng: np.random.Generator) -> np.ndarray:
@@ -45,6 +51,20 @@ def _scatter_in(c: Canvas, biome: np.ndarray, which: int, kind: str, n: int,
             place(c, kind, x, y, rng.uniform(0, np.pi), size)
 
 
+def _lawn_crossings(c: Canvas, biome: np.ndarray, seed: int) -> None:
+    """Turn stretches of the park paths into lawn, so the robot also walks on grass.
+
+    Without them no foothold of a base sortie lands on grass (the route is paved wherever
+    it crosses a park), and a one-class model trained on those footholds calls every lawn
+    anomalous: on the sun test pairs of ``bench_navigate`` 36 % of the observed grass cells
+    were marked untraversable and a lawn closed the way to the goal. The stretches come
+    from their own random stream, so the rest of each world is as it was.
+    """
+    lawn = smooth_noise((c.ny, c.nx), np.random.default_rng([seed, 13, 1]), 5.0 / c.res)
+    paved = (biome == PARK) & (c.route_dist < PARK_PATH_M) & (c.material == Mat.ASPHALT)
+    c.material[paved & (lawn > np.quantile(lawn, 1.0 - LAWN_SHARE))] = Mat.GRASS
+
+
 def build_base(seed: int) -> World:
     """Build a base world for a world seed."""
     rng = np.random.default_rng([seed, 13])
@@ -59,7 +79,7 @@ def build_base(seed: int) -> World:
     c.height += np.where(biome == FARM, furrows, 0.0).astype(np.float32)
 
     c.material[biome == PARK] = Mat.GRASS
-    c.material[(biome == PARK) & (near < 1.1)] = Mat.ASPHALT
+    c.material[(biome == PARK) & (near < PARK_PATH_M)] = Mat.ASPHALT
     c.material[biome == FOREST] = Mat.DIRT
     c.material[(biome == FOREST) & (c.noise(3.0) > 1.0) & (near > 1.0)] = Mat.GRASS
     c.material[biome == FARM] = Mat.DIRT
@@ -91,4 +111,5 @@ def build_base(seed: int) -> World:
         if biome[int(y0 / c.res), int(x0 / c.res)] == FARM and c.free(x0, y0, 3.0, clearance=2):
             c.block(x0, y0, 4.0, 3.0, rng.uniform(0, np.pi), 2.6, Hazard.WALL, Mat.WOOD)
             break
+    _lawn_crossings(c, biome, seed)
     return c.finish("base", seed, sun_azimuth=float(rng.uniform(0, 2 * np.pi)))
