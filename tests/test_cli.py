@@ -425,3 +425,146 @@ def test_train_with_negatives_records_them_and_one_class_methods_refuse(
     _expect_error(_train_argv(dataset, tmp_path / "nvp", method="nvp-fixed",
                               negatives="val/sun_neg"), capsys, "positives only")
     assert not (tmp_path / "nvp").exists()
+
+
+# ------------------------------------------------------------- outputs that feed the next command
+
+@pytest.fixture(scope="module")
+def walked(run_dir: Path, tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A 3-frame simulated sortie, its infer folder and its map (made from the infer folder)."""
+    root = tmp_path_factory.mktemp("walked")
+    paths = {"sortie": root / "sortie", "infer": root / "inf", "map": root / "map"}
+    assert main(["simulate", "--world", "site", "--frames", "3", "--resolution", "160x120",
+                 "--out", str(paths["sortie"]), "--no-progress"]) == 0
+    assert main(["infer", str(run_dir), str(paths["sortie"]), "--out", str(paths["infer"]),
+                 "--no-progress"]) == 0
+    assert main(["map", str(paths["infer"]), "--out", str(paths["map"]), "--resolution",
+                 "0.2", "--no-progress"]) == 0
+    return paths
+
+
+def _copy(src: Path, dst: Path) -> Path:
+    import shutil
+
+    shutil.copytree(src, dst)
+    return dst
+
+
+def test_a_write_error_is_one_line_exit_2(monkeypatch: pytest.MonkeyPatch,
+                                          capsys: pytest.CaptureFixture[str]) -> None:
+    """A full disk or a read-only folder (OSError) is reported like bad input."""
+    import anomalynav.apps.cli as cli
+
+    def full(args: list[str]) -> None:
+        raise OSError(28, "No space left on device", "/robot/logs/map")
+
+    monkeypatch.setattr(cli, "app", full)
+    assert main(["map"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err == "anomalynav: error: /robot/logs/map: No space left on device"
+
+
+def test_an_output_inside_a_file_is_one_line(tmp_path: Path,
+                                             capsys: pytest.CaptureFixture[str]) -> None:
+    (tmp_path / "f.txt").write_text("mine\n")
+    _expect_error(["simulate", "--frames", "1", "--resolution", "64x48", "--out",
+                   str(tmp_path / "f.txt" / "s"), "--no-progress"], capsys,
+                  "f.txt", "not a folder")
+    assert (tmp_path / "f.txt").read_text() == "mine\n"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
+
+
+def test_infer_evaluate_without_labels_writes_nothing(walked: dict[str, Path], run_dir: Path,
+                                                      tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    sortie = _copy(walked["sortie"], tmp_path / "nolabels")
+    for label in (sortie / "frames").glob("*_label.png"):
+        label.unlink()
+    earlier = _copy(walked["infer"], tmp_path / "inf")
+    before = _tree(earlier)
+    _expect_error(["infer", str(run_dir), str(sortie), "--out", str(earlier), "--evaluate",
+                   "--no-progress"], capsys, "000000_label.png", "--evaluate")
+    assert _tree(earlier) == before
+    _expect_error(["infer", str(run_dir), str(sortie), "--out", str(tmp_path / "new"),
+                   "--evaluate", "--no-progress"], capsys, "label")
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_failed_plan_leaves_the_earlier_plan_whole(walked: dict[str, Path], tmp_path: Path,
+                                                     capsys: pytest.CaptureFixture[str]
+                                                     ) -> None:
+    from anomalynav.data.artifacts import load_map
+
+    tmap = load_map(walked["map"])
+    rows, cols = np.nonzero(tmap.count > 0)
+    a, b = tmap.grid.centre_of(rows[:1], cols[:1])[0], tmap.grid.centre_of(rows[-1:],
+                                                                         cols[-1:])[0]
+    out = tmp_path / "plan"
+    argv = ["plan", str(walked["map"]), "--start", f"{a[0]},{a[1]}", "--goal",
+            f"{b[0]},{b[1]}", "--allow-unknown", "--out", str(out)]
+    assert main(argv) == 0
+    (out / "plan.png").unlink()
+    (out / "plan.png").mkdir()
+    before = _tree(out)
+    argv[argv.index("--goal") + 1] = f"{a[0]},{a[1]}"
+    _expect_error(argv, capsys, "plan.png", "folder")
+    assert _tree(out) == before
+
+
+def test_map_refuses_an_infer_folder_missing_a_score_map(walked: dict[str, Path],
+                                                         tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    inf = _copy(walked["infer"], tmp_path / "inf")
+    (inf / "scores" / "000001.npy").unlink()
+    _expect_error(["map", str(inf), "--out", str(tmp_path / "map"), "--no-progress"], capsys,
+                  "000001.npy", "missing")
+    assert not (tmp_path / "map").exists()
+
+
+def test_an_infer_folder_maps_from_any_working_folder(run_dir: Path, walked: dict[str, Path],
+                                                      tmp_path: Path,
+                                                      monkeypatch: pytest.MonkeyPatch) -> None:
+    """infer.json records the sortie so that map finds it from elsewhere (it was given as a
+    path relative to where infer ran)."""
+    _copy(walked["sortie"], tmp_path / "here" / "s")
+    monkeypatch.chdir(tmp_path / "here")
+    assert main(["infer", str(run_dir), "s", "--out", "inf", "--no-progress"]) == 0
+    monkeypatch.chdir(tmp_path)
+    assert main(["map", "here/inf", "--out", "map", "--resolution", "0.2",
+                 "--no-progress"]) == 0
+    assert (tmp_path / "map" / "map.json").is_file()
+
+
+@pytest.mark.parametrize("kind", ["grey", "rgba", "16-bit"])
+def test_a_colour_frame_that_is_not_8_bit_rgb_is_refused(kind: str, walked: dict[str, Path],
+                                                         run_dir: Path, tmp_path: Path,
+                                                         capsys: pytest.CaptureFixture[str]
+                                                         ) -> None:
+    import cv2
+
+    sortie = _copy(walked["sortie"], tmp_path / "s")
+    png = sortie / "frames" / "000001_rgb.png"
+    bgr = cv2.imread(str(png), cv2.IMREAD_UNCHANGED)
+    img = {"grey": cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY),
+           "rgba": cv2.cvtColor(bgr, cv2.COLOR_BGR2BGRA),
+           "16-bit": bgr.astype(np.uint16) * 257}[kind]
+    assert cv2.imwrite(str(png), img)
+    _expect_error(["infer", str(run_dir), str(sortie), "--out", str(tmp_path / "inf"),
+                   "--no-progress"], capsys, "000001_rgb.png", "(120, 160, 3)")
+    assert not (tmp_path / "inf").exists()
+
+
+def test_a_poses_file_with_a_byte_order_mark_reads_as_without(walked: dict[str, Path],
+                                                              tmp_path: Path) -> None:
+    """Spreadsheet programs save CSV with a UTF-8 byte order mark."""
+    from anomalynav.data.sortie import read_sortie
+
+    sortie = _copy(walked["sortie"], tmp_path / "s")
+    for name in ("poses.csv", "footholds.csv"):
+        path = sortie / name
+        path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())
+    got, want = read_sortie(sortie), read_sortie(walked["sortie"])
+    assert np.array_equal(got.poses, want.poses)
+    assert np.array_equal(got.footholds.xyz, want.footholds.xyz)

@@ -85,6 +85,10 @@ def _target(path: str | Path) -> Path:
     path = Path(os.path.abspath(path))
     if path.parent == path:
         raise InputError("cannot write the file system's root", path)
+    above = next((p for p in path.parents if p.exists()), None)
+    if above is not None and not above.is_dir():
+        raise InputError(f"is not a folder, so {path.name!r} cannot be written inside it",
+                         above)
     return path
 
 

@@ -19,6 +19,14 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
 
+def os_error_line(exc: OSError) -> str:
+    """One line for an operating-system error (a full disk, a read-only folder, a path
+    through a file): the file or files it names, then the system's reason."""
+    names = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+    reason = exc.strerror or f"could not read or write a file: {exc}"
+    return f"{' -> '.join(names)}: {reason}" if names else reason
+
+
 class Terminated(BaseException):
     """SIGTERM arrived (``anomalynav.apps.cli.main`` raises it). A BaseException, like
     KeyboardInterrupt, so that no ``except Exception`` swallows it while it unwinds every

@@ -18,7 +18,7 @@ import typer
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
 from anomalynav.atomic import check_apart
-from anomalynav.errors import InputError, Terminated, naming
+from anomalynav.errors import InputError, Terminated, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
@@ -445,11 +445,13 @@ def infer(
     _model_path(run_dir)
     _existing_dir(sortie, "sortie")
     from anomalynav.models.inputs import checked_cell_step
-    from anomalynav.pipeline.infer import infer_sortie
+    from anomalynav.pipeline.infer import check_labelled, infer_sortie
 
     checked_cell_step(cell_step, "--cell-step")
     det = _load_detector(run_dir, device)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
+        if evaluate:
+            check_labelled(sortie, every)
         summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
                                cell_step=cell_step, progress=progress)
         typer.echo(f"score maps and overlays in {out}")
@@ -809,6 +811,9 @@ def main(argv: list[str] | None = None) -> int:
         app(args=argv)
     except InputError as exc:
         print(f"anomalynav: error: {exc}", file=sys.stderr)
+        return 2
+    except OSError as exc:  # a full disk, a read-only folder: the output the user named
+        print(f"anomalynav: error: {os_error_line(exc)}", file=sys.stderr)
         return 2
     except Terminated:
         print("anomalynav: terminated (SIGTERM); no partial output was left",

@@ -254,7 +254,7 @@ class InferOutput:
 
     def frames(self, sortie: Sortie) -> list[InferFrame]:
         """The scored frames in frame order, each found in ``sortie``; InputError if one is
-        not there or there are none."""
+        not there, if one infer.json lists has no score map, or if there are none."""
         position = {int(k): i for i, k in enumerate(sortie.indices)}
         frames = []
         for npy in sorted((self.root / "scores").glob("*.npy")):
@@ -267,6 +267,13 @@ class InferOutput:
             frames.append(InferFrame(i, int(npy.stem), npy, png if png.is_file() else None))
         if not frames:
             raise InputError("no score maps (scores/*.npy)", self.root)
+        have = {f.frame for f in frames}
+        listed = self.info.get("frames")
+        for record in listed if isinstance(listed, list) else []:
+            n = record.get("frame") if isinstance(record, dict) else None
+            if type(n) is int and n not in have:
+                raise InputError("missing, although infer.json lists the frame",
+                                 self.root / "scores" / f"{n:06d}.npy")
         return frames
 
     def score_maps(self, sortie: Sortie) -> Iterator[tuple[int, np.ndarray]]:
@@ -301,6 +308,9 @@ def read_score_maps(folder: str | Path) -> ScoreMaps:
                          "anomalynav): map from the run and the sortie, or infer again", path)
     if out.sortie is None:
         raise InputError("the infer output records no sortie", path)
+    if not (Path(out.sortie) / "sortie.json").is_file():
+        raise InputError(f"the sortie it records, {out.sortie}, is not there (moved or "
+                         "renamed?)", path)
     sortie = read_sortie(out.sortie)
     return ScoreMaps(sortie=sortie, model=out.model, maps=out.score_maps(sortie))
 

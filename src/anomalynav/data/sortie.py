@@ -241,7 +241,9 @@ class Sortie:
         if not 0 <= i < len(self):
             raise IndexError(f"frame {i} out of range 0..{len(self) - 1}")
         shape = (self.height, self.width)
-        bgr = _read_png(self.frame_path(i, "rgb"), cv2.IMREAD_COLOR, (*shape, 3), np.uint8)
+        # UNCHANGED, not COLOR: a grey, RGBA or 16-bit image is refused, not converted
+        bgr = _read_png(self.frame_path(i, "rgb"), cv2.IMREAD_UNCHANGED, (*shape, 3),
+                        np.uint8)
         return Frame(index=int(self.indices[i]), stamp=float(self.stamps[i]),
                      rgb=cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB), depth=self.depth(i),
                      T_world_camera=self.poses[i].copy(), label=self.truth(i, "label"),
@@ -293,11 +295,12 @@ def _read_json(path: Path) -> dict[str, Any]:
 
 
 def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
-    """Rows of a CSV file whose header must be ``columns``."""
+    """Rows of a CSV file whose header must be ``columns`` (a UTF-8 byte order mark, as
+    spreadsheet programs write, is skipped)."""
     if not path.exists():
         raise InputError(f"missing {path.name}", path)
     try:
-        with path.open(newline="", encoding="utf-8") as f:
+        with path.open(newline="", encoding="utf-8-sig") as f:
             rows = list(csv.reader(f))
     except (OSError, UnicodeDecodeError, csv.Error) as exc:
         raise InputError(f"unreadable CSV ({exc})", path) from None

@@ -222,7 +222,7 @@ def _write(loop: Loop, state: LoopState, tmp: Path, out: Path, result: dict[str,
     walked, shortest = paths
     tmap = loop.fusion.to_map()
     errors = map_errors(tmap, loop.truth)
-    tmap = replace(tmap, meta={**tmap.meta, "sortie": str(out / "sortie"),
+    tmap = replace(tmap, meta={**tmap.meta, "sortie": str((out / "sortie").resolve()),
                                "start_xy": result["start_xy"], "errors": errors})
     result["map_errors"] = {k: errors[k] for k in ("observed_cells", "free_untraversable",
                                                    "hazard_traversable")}

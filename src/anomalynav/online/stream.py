@@ -136,7 +136,8 @@ def online_sortie(base: Detector | None, sortie_path: str | Path, out: str | Pat
         (writer.tmp / "updates.jsonl").write_text(
             "".join(json.dumps(u) + "\n" for u in updates), encoding="utf-8")
         summary = {
-            "model": model_record(final, out / "model").to_json(), "sortie": str(sortie_path),
+            "model": model_record(final, out / "model").to_json(),
+            "sortie": str(sortie_path.resolve()),
             "threshold": {"value": final.threshold_, "source": "online model, final"},
             "online": {"start": "from scratch" if base is None else "adapted",
                        "settings": learner.settings_json(), "updates": len(updates),

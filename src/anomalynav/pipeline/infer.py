@@ -48,8 +48,8 @@ from anomalynav.metrics import (
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel, checked_cell_step
 
-__all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
-           "model_record", "overlay", "score_maps"]
+__all__ = ["PixelEvaluation", "check_labelled", "evaluate_pixels", "infer_frames",
+           "infer_sortie", "model_record", "overlay", "score_maps"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -293,6 +293,19 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
     return ScoreMaps(sortie=sortie, model=model_record(det, run), maps=maps)
 
 
+def check_labelled(sortie_path: str | Path, every: int) -> None:
+    """InputError naming the first label image missing among the frames ``infer_sortie``
+    would score with ``every`` (``--evaluate`` needs them all), before anything is written."""
+    if not isinstance(every, int) or every < 1:
+        raise InputError(f"every must be a positive integer, got {every!r}")
+    sortie = read_sortie(sortie_path)
+    for i in range(0, len(sortie), every):
+        path = sortie.frame_path(i, "label")
+        if not path.is_file():
+            raise InputError("missing: --evaluate needs the ground-truth label image of "
+                             "every frame scored", path)
+
+
 def _threshold(det: ScoringModel, threshold: float | None) -> tuple[float, dict[str, Any]]:
     """The overlay threshold and where it came from: the model's, or the user's."""
     if threshold is None:
@@ -367,7 +380,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
                 has_labels = False
         run = run_dir if isinstance(run_dir, str | os.PathLike) else None
         summary = {
-            "model": model_record(det, run).to_json(), "sortie": str(sortie_path),
+            "model": model_record(det, run).to_json(), "sortie": str(sortie_path.resolve()),
             "threshold": {"value": thr, **source}, "geometry": _geometry(cell_step),
             "score": "higher = more anomalous", "frames": per_frame,
             "seconds": time.perf_counter() - t0,

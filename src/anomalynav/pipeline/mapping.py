@@ -845,7 +845,7 @@ def build_map(source: ScoreMaps | str | Path, settings: MapSettings = MapSetting
 
     meta: dict[str, Any] = {
         "model": {"method": model.method, "modalities": model.modalities, "run": model.run},
-        "sortie": str(sortie.root), "every": settings.every,
+        "sortie": str(sortie.root.resolve()), "every": settings.every,
         "max_range_source": range_source, "start_xy": list(start_xy(sortie))}
     walked, feet = _walk(sortie, settings, meta)
     tmap = fuse_observations(observations(), sortie.K, resolution=settings.resolution,

@@ -32,6 +32,7 @@ writes its files, ``anomalynav.data.artifacts.read_path_csv`` reads the path bac
 
 from __future__ import annotations
 
+import contextlib
 import itertools
 import math
 import numbers
@@ -350,8 +351,9 @@ def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *
     """Write ``path.csv`` (header ``x,y``: world metres), ``plan.json`` and ``plan.png``.
 
     Files are written atomically into ``out_dir`` (created if needed; other files there
-    are left alone, so a plan can sit beside its map), all three made before any is
-    written; plan files that are not an earlier plan's are refused. ``plan.png`` is
+    are left alone, so a plan can sit beside its map), all three written to temporaries
+    before any is renamed into place (a failure leaves the earlier plan whole); plan files
+    that are not an earlier plan's are refused. ``plan.png`` is
     ``map_figure`` of the map with the path (beside the ground-truth hazards if given).
     Read back with ``anomalynav.data.artifacts.read_path_csv``. Returns ``out_dir``.
     """
@@ -360,7 +362,7 @@ def save_plan(path: PlannedPath, tmap: TraversabilityMap, out_dir: str | Path, *
     contents = {"path.csv": path_csv(path).encode("utf-8"),
                 "plan.json": plan_description(path, tmap.frame_id).encode(),
                 "plan.png": map_figure(tmap, hazard_truth=hazard_truth, path=path)}
-    for name in PLAN_FILES:
-        with atomic_file(out / name) as tmp:
-            tmp.write_bytes(contents[name])
+    with contextlib.ExitStack() as stack:  # all three written before any is renamed
+        for name in PLAN_FILES:
+            stack.enter_context(atomic_file(out / name)).write_bytes(contents[name])
     return out
