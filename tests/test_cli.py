@@ -568,3 +568,20 @@ def test_a_poses_file_with_a_byte_order_mark_reads_as_without(walked: dict[str, 
     got, want = read_sortie(sortie), read_sortie(walked["sortie"])
     assert np.array_equal(got.poses, want.poses)
     assert np.array_equal(got.footholds.xyz, want.footholds.xyz)
+
+
+def test_simulate_does_not_replace_an_ingested_sortie(walked: dict[str, Path], tmp_path: Path,
+                                                      capsys: pytest.CaptureFixture[str]
+                                                      ) -> None:
+    """A robot's log turned into a sortie may be all its owner has; a simulated one can be
+    simulated again."""
+    sortie = _copy(walked["sortie"], tmp_path / "s")
+    meta = json.loads((sortie / "sortie.json").read_text())
+    (sortie / "sortie.json").write_text(json.dumps({**meta, "source": "rosbag"}))
+    before = _tree(sortie)
+    _expect_error(["simulate", "--frames", "1", "--resolution", "64x48", "--out", str(sortie),
+                   "--no-progress"], capsys, "'rosbag'", "refusing to replace")
+    assert _tree(sortie) == before
+    (sortie / "sortie.json").write_text(json.dumps(meta))
+    assert main(["simulate", "--frames", "1", "--resolution", "64x48", "--out", str(sortie),
+                 "--no-progress"]) == 0

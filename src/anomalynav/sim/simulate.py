@@ -14,6 +14,7 @@ from anomalynav.atomic import check_replaceable
 from anomalynav.data.sortie import FORMAT_NAME as SORTIE_FORMAT
 from anomalynav.data.sortie import Hazard, SortieWriter
 from anomalynav.errors import InputError
+from anomalynav.jsonfile import read_json_object
 from anomalynav.sim.conditions import CONDITIONS
 from anomalynav.sim.render import render
 from anomalynav.sim.robot import Robot, walk
@@ -23,6 +24,8 @@ from anomalynav.sim.world import build_world
 WORLDS: dict[str, CameraModel] = {"base": ZR300, "site": D435, "valsite": D435}
 #: Worlds walked in one fixed layout by default (world seed 0); the others vary with the seed.
 FIXED_SITES = ("site", "valsite")
+#: sortie.json's ``source`` of a simulated sortie (the only kind ``simulate`` replaces).
+SIMULATOR_SOURCE = "anomalynav simulator"
 #: Stream ids that keep each use of randomness independent of the others.
 _PITCH, _WALK, _FRAME = 1, 2, 3
 
@@ -137,6 +140,17 @@ def _spans(settings: SimSettings) -> list[dict[str, object]]:
     return spans
 
 
+def _check_simulated(out: Path) -> None:
+    """Refuse to replace a sortie that was not simulated: a robot's log ingested there
+    (``source`` other than the simulator's) may be all its owner has."""
+    marker = out / "sortie.json"
+    if marker.is_file():
+        source = read_json_object(marker, what="sortie.json").get("source")
+        if source != SIMULATOR_SOURCE:
+            raise InputError(f"holds a sortie from {source!r}, not a simulated one; "
+                             "refusing to replace it", out)
+
+
 def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) -> Path:
     """Simulate one sortie and write it to ``out`` (atomically; replaces an old sortie).
 
@@ -145,6 +159,7 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
     """
     out = Path(out)
     check_replaceable(out, "sortie.json", SORTIE_FORMAT, "a sortie")
+    _check_simulated(out)
     world, frames, seed = settings.world, settings.frames, settings.seed
     wseed = settings.world_seed_used
     w = build_world(world, wseed)
@@ -167,7 +182,7 @@ def simulate_sortie(out: Path, settings: SimSettings, *, progress: bool = True) 
                            f"({world} world {wseed})")
 
     spans = _spans(settings)
-    meta = {"source": "anomalynav simulator", "world": world, "world_seed": wseed,
+    meta = {"source": SIMULATOR_SOURCE, "world": world, "world_seed": wseed,
             "condition": ",".join(settings.schedule), "seed": int(seed),
             **({"conditions": spans} if len(spans) > 1 else {}),
             "robot": {**robot.as_dict(), "drift": settings.drift},
