@@ -94,7 +94,8 @@ class OnlineSettings:
             raise InputError(f"heldout_every must be an integer of at least 2 (1 would hold "
                              f"out every foothold), got {every!r}")
         if not (math.isfinite(self.prior_weight) and self.prior_weight >= 0):
-            raise InputError(f"prior_weight must be >= 0, got {self.prior_weight!r}")
+            raise InputError(f"prior_weight must be a finite number >= 0, got "
+                             f"{self.prior_weight!r}")
         if not 0.0 < self.threshold_quantile < 1.0:
             raise InputError(f"threshold_quantile must be in (0, 1), got "
                              f"{self.threshold_quantile!r}")
