@@ -196,8 +196,10 @@ def test_bad_pose_values(written: tuple[Path, list[dict[str, np.ndarray]], World
     cells = lines[1].split(",")
     cells[2] = "2.0"  # T00: no longer a rotation
     _corrupt(root, "poses.csv", "\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
-    with pytest.raises(InputError, match="orthonormal"):
+    with pytest.raises(InputError, match="orthonormal") as err:
         read_sortie(root)
+    # how far off, against what: a rotation rounded to a few decimals is told so
+    assert "more than 1e-05: write rotations with full float precision" in str(err.value)
 
 
 def test_unreadable_or_wrong_frame_png(

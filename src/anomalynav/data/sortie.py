@@ -60,6 +60,8 @@ MAX_FOCAL_PX = 1e6
 MAX_DEPTH_SCALE = 1.0
 #: Largest camera translation (m) read_sortie accepts: beyond any odometry frame on Earth.
 MAX_TRANSLATION_M = 1e7
+#: Largest element of |R R^T - I| a pose's rotation may have (float32 rounding is ~1e-7).
+ORTHONORMAL_TOL = 1e-5
 #: Largest |stamp| (s) read_sortie accepts: nanoseconds must fit an int64.
 MAX_STAMP_S = 9e9
 
@@ -461,9 +463,12 @@ def _check_poses(indices: np.ndarray, stamps: np.ndarray, poses: np.ndarray,
                  path: Path) -> None:
     """Proper rotations, bounded translations, stamps bounded and non-decreasing (time order)."""
     R = poses[:, :3, :3]
+    off = np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2))
+    skew = off > ORTHONORMAL_TOL
     checks = [
-        (np.abs(R @ R.transpose(0, 2, 1) - np.eye(3)).max(axis=(1, 2)) > 1e-5,
-         "the rotation is not orthonormal"),
+        (skew, f"the rotation is not orthonormal (R R^T is "
+               f"{float(off[np.argmax(skew)]) if skew.any() else 0.0:.2g} off the identity, "
+               f"more than {ORTHONORMAL_TOL:g}: write rotations with full float precision)"),
         (np.linalg.det(R) <= 0, "the rotation is a reflection (det R = -1), not a rotation"),
         (np.abs(poses[:, :3, 3]).max(axis=1) > MAX_TRANSLATION_M,
          f"the translation is beyond {MAX_TRANSLATION_M:g} m"),
