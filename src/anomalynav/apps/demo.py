@@ -307,7 +307,8 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     """Map ``sortie_dir`` with the model in ``run``, plan along ``ROUTE_SEGMENTS``, judge.
 
     The sortie is scored once (an ``anomalynav infer`` folder, ``infer_<site>`` beside
-    ``out``, without overlays) and the map fused from those score maps. The robot walked
+    ``out``, without overlays; every ``NavigateSettings.cell_step``-th cell, the rest
+    interpolated, as ``navigate`` scores) and the map fused from those score maps. The robot walked
     the route safely, so two of its poses are joined by a safe path; each plan (unknown and
     anomalous cells impassable, 0.1 m inflation) is compared with the shortest safe path on
     the ground-truth map: length ratio and hazard cells crossed. The map goes to ``out``
@@ -315,6 +316,7 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
     Returns per-segment results and ``figure`` (PNG bytes of map, truth and that plan).
     """
     from anomalynav.data.sortie import read_sortie
+    from anomalynav.navigation.closed_loop import NavigateSettings
     from anomalynav.pipeline.infer import infer_sortie
     from anomalynav.pipeline.mapping import build_map, save_map
     from anomalynav.pipeline.planning import (
@@ -328,7 +330,8 @@ def map_and_plan(run: Path, sortie_dir: Path, out: Path, progress: bool = True
 
     sortie = read_sortie(sortie_dir)
     scores = out.with_name("infer_" + out.name.removeprefix("map_"))
-    infer_sortie(run, sortie_dir, scores, overlays=False, progress=progress)
+    infer_sortie(run, sortie_dir, scores, overlays=False,
+                 cell_step=NavigateSettings().cell_step, progress=progress)
     tmap = build_map(scores, progress=progress)
     save_map(tmap, out)
     segments: list[dict[str, Any]] = []
