@@ -65,6 +65,12 @@ def _frame_mask(frame: Frame, stack_valid: np.ndarray, valid_from: str) -> np.nd
     raise InputError(f"valid_from must be 'depth' or 'modalities', got {valid_from!r}")
 
 
+def _check_every(every: object, path: Path | None = None) -> None:
+    """InputError unless ``every`` (take every n-th frame) is a positive integer."""
+    if not isinstance(every, int) or every < 1:
+        raise InputError(f"every must be a positive integer, got {every!r}", path)
+
+
 def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1, cell_step: int = 1,
                  frames: Sequence[int] | None = None, valid_from: str = "depth",
                  progress: bool = False) -> Iterator[tuple[int, Frame, np.ndarray]]:
@@ -87,8 +93,7 @@ def infer_frames(det: ScoringModel, sortie: Sortie, *, every: int = 1, cell_step
     """
     from tqdm import tqdm
 
-    if not isinstance(every, int) or every < 1:
-        raise InputError(f"every must be a positive integer, got {every!r}")
+    _check_every(every)
     checked_cell_step(cell_step)
     positions = list(range(0, len(sortie), every)) if frames is None else [int(i) for i in
                                                                            frames]
@@ -285,8 +290,7 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
     """
     det = _detector(model)
     sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
-    if not isinstance(every, int) or every < 1:
-        raise InputError(f"every must be a positive integer, got {every!r}", sortie.root)
+    _check_every(every, sortie.root)
     run = model if isinstance(model, str | os.PathLike) else None
     maps = ((frame.index, scores) for _, frame, scores
             in infer_frames(det, sortie, every=every, progress=progress))
@@ -296,8 +300,7 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
 def check_labelled(sortie_path: str | Path, every: int) -> None:
     """InputError naming the first label image missing among the frames ``infer_sortie``
     would score with ``every`` (``--evaluate`` needs them all), before anything is written."""
-    if not isinstance(every, int) or every < 1:
-        raise InputError(f"every must be a positive integer, got {every!r}")
+    _check_every(every)
     sortie = read_sortie(sortie_path)
     for i in range(0, len(sortie), every):
         path = sortie.frame_path(i, "label")
