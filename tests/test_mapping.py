@@ -17,6 +17,7 @@ from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
 from anomalynav.data.sortie import Hazard, WorldTruth
 from anomalynav.errors import InputError
+from anomalynav.pipeline.elevation import height_sums
 from anomalynav.pipeline.mapping import (
     FusionGrid,
     FusionParams,
@@ -833,6 +834,26 @@ def test_map_folder_records_calibration_and_errors(tmp_path: Path) -> None:
     assert load_map(out).meta["decision"] == info["decision"]
     # A map without truth or calibration still gets its (empty) figure.
     assert (save_map(example_map(), tmp_path / "plain") / "calibration.png").stat().st_size
+
+
+@pytest.mark.parametrize("far", [False, True])
+def test_height_sums_give_each_cells_median_height(far: bool) -> None:
+    """Per cell with at least 3 points, the median of its heights (ties, even counts and
+    cells too far apart for one bounding-box key included), cells ordered by column, row."""
+    rng = np.random.default_rng(4)
+    xy = rng.integers(-6, 6, (600, 2)) * 0.1 + 0.05
+    if far:
+        xy[:300] += 1e15  # two clusters 1e16 cells apart
+    z = np.round(rng.normal(0, 0.05, 600), 2)  # many ties
+    cells, median = height_sums(np.c_[xy, z], 0.1, 3)
+    keys = np.floor(xy / 0.1).astype(np.int64)
+    want = {}
+    for key in {tuple(k) for k in keys}:
+        hz = z[(keys == key).all(axis=1)]
+        if len(hz) >= 3:
+            want[key] = float(np.median(hz))
+    assert [tuple(c) for c in cells] == sorted(want)
+    assert median.tolist() == [want[tuple(c)] for c in cells]
 
 
 @pytest.mark.parametrize("rise, flagged", [(0.2, True), (0.08, False)])

@@ -15,25 +15,7 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-from anomalynav.camera import ray_axes
-
-__all__ = ["HeightGrid", "frame_points", "height_sums"]
-
-
-def frame_points(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
-                 depth_range: tuple[float, float], step: int = 1) -> np.ndarray:
-    """(N, 3) float64 world points (m) of the (H, W) z-depth frame's valid pixels with a
-    depth in ``depth_range`` (m), every ``step``-th pixel along each axis. Pass the depth
-    ``data.depthclean.despeckled``: a rain drop's false return would stand as a phantom step
-    in the blind zone just in front of the feet, where nothing else is measured."""
-    d = np.asarray(depth, dtype=np.float64)[::step, ::step]
-    lo, hi = depth_range
-    rows, cols = np.nonzero(np.isfinite(d) & (d >= lo) & (d <= hi))
-    x_ax, y_ax = ray_axes(K, *np.shape(depth))
-    z = d[rows, cols]
-    p_cam = np.stack([x_ax[cols * step] * z, y_ax[rows * step] * z, z], axis=1)
-    T = np.asarray(T_world_camera, dtype=np.float64)
-    return p_cam @ T[:3, :3].T + T[:3, 3]
+__all__ = ["HeightGrid", "height_sums"]
 
 
 def height_sums(points: np.ndarray, resolution: float, min_points: int
@@ -46,15 +28,28 @@ def height_sums(points: np.ndarray, resolution: float, min_points: int
     if len(points) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     cells = np.floor(points[:, :2] / resolution).astype(np.int64)
-    order = np.lexsort((points[:, 2], cells[:, 1], cells[:, 0]))
-    cells, z = cells[order], points[order, 2]
-    new = np.r_[True, (np.diff(cells, axis=0) != 0).any(axis=1)]
-    start = np.flatnonzero(new)
-    n = np.diff(np.r_[start, len(z)])
-    keep = n >= min_points
-    start, n = start[keep], n[keep]
-    median = 0.5 * (z[start + (n - 1) // 2] + z[start + n // 2])
-    return cells[start], median
+    key, z, n = _cell_keys(cells), points[:, 2], len(points)
+    rank = np.empty(n, np.int64)
+    rank[np.argsort(z)] = np.arange(n)
+    order = np.argsort(key * n + rank)  # by cell, then height: lexsort's order, ~2x faster
+    key, z = key[order], z[order]
+    start = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    count = np.diff(np.r_[start, n])
+    keep = count >= min_points
+    start, count = start[keep], count[keep]
+    median = 0.5 * (z[start + (count - 1) // 2] + z[start + count // 2])
+    return cells[order[start]], median
+
+
+def _cell_keys(cells: np.ndarray) -> np.ndarray:
+    """(N,) int64 key per (N, 2) cell (column, row), ordered by column, then row, below
+    2**62 / N: the cell's index in its bounding box, or, for cells too far apart for that,
+    its rank among the distinct cells."""
+    lo = cells.min(axis=0)
+    span = [int(c.max()) - int(c.min()) + 1 for c in cells.T]
+    if span[0] * span[1] <= 2**62 // len(cells):
+        return (cells[:, 0] - lo[0]) * span[1] + (cells[:, 1] - lo[1])
+    return np.unique(cells, axis=0, return_inverse=True)[1].reshape(-1)
 
 
 class HeightGrid:

@@ -45,7 +45,7 @@ from anomalynav.data.modalities import fals_normals
 from anomalynav.data.nav2 import OccupancyGrid, write_nav2_map
 from anomalynav.data.sortie import HAZARD_NAMES, Frame, Hazard, Sortie, WorldTruth
 from anomalynav.errors import InputError, naming
-from anomalynav.pipeline.elevation import HeightGrid, frame_points, height_sums
+from anomalynav.pipeline.elevation import HeightGrid, height_sums
 from anomalynav.pipeline.experience import Experience, experience_cells, start_xy
 from anomalynav.viz.calibration import calibration_figure
 from anomalynav.viz.maps import map_figure
@@ -361,43 +361,62 @@ def pixel_confidence(depth: np.ndarray, cos_incidence: np.ndarray, params: Fusio
     return np.maximum(c, 1e-3)
 
 
-def _project(depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
-             params: FusionParams) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """World (x, y) (N, 2) float64, log-odds (N,) and confidence (N,) of a frame's usable
-    pixels: finite, inside the finite-score region by ``border_px``, depth in range.
-    ``depth``: the frame's depth, ``despeckled`` if ``params.despeckle``."""
+def _frame_evidence(raw_depth: np.ndarray, logit: np.ndarray, T_world_camera: np.ndarray,
+                    K: np.ndarray, params: FusionParams
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """One frame's evidence, its depth back-projected once: world (x, y) (N, 2) float64,
+    log-odds (N,) and confidence (N,) of its usable pixels (finite score, more than
+    ``border_px`` inside the finite-score region, depth in range), and the (P, 3) world
+    points (m) of all its in-range pixels, for the step test (``_heights``). The depth's
+    speckles are dropped first (``params.despeckle``): a rain drop's false return would
+    stand as a phantom step in the blind zone just in front of the feet, where nothing
+    else is measured."""
+    depth = despeckled(raw_depth) if params.despeckle else raw_depth
     s = params.pixel_step
     d = np.asarray(depth, dtype=np.float64)[::s, ::s]
-    lg = np.asarray(logit)[::s, ::s]
-    ok = (usable_pixels(logit, params.border_px, params.hole_px)[::s, ::s] & np.isfinite(d)
-          & (d >= params.min_range_m) & (d <= params.max_range_m))
-    rows, cols = np.nonzero(ok)
+    rows, cols = np.nonzero(np.isfinite(d) & (d >= params.min_range_m)
+                            & (d <= params.max_range_m))
     x_ax, y_ax = ray_axes(K, *np.shape(depth))
-    x, y, z = x_ax[cols * s], y_ax[rows * s], d[rows, cols]
+    z = d[rows, cols]
     T = np.asarray(T_world_camera, dtype=np.float64)
-    p_cam = np.stack([x * z, y * z, z], axis=1)
-    xy = p_cam @ T[:2, :3].T + T[:2, 3]
-    cos = _cos_incidence(depth, K, T[:3, :3], rows * s, cols * s, p_cam / z[:, None], params)
-    lg = lg[rows, cols].astype(np.float64)
+    R = T[:3, :3]  # rays [x, y, 1] of the optical frame turned into the world frame
+    rays = np.outer(x_ax[cols * s], R[:, 0]) + np.outer(y_ax[rows * s], R[:, 1]) + R[:, 2]
+    world = rays * z[:, None] + T[:3, 3]
+    use = usable_pixels(logit, params.border_px, params.hole_px)[rows * s, cols * s]
+    rows, cols, z, rays = rows[use], cols[use], z[use], rays[use]
+    cos = _cos_incidence(depth, K, R, rows * s, cols * s, rays, params)
+    lg = np.asarray(logit)[rows * s, cols * s].astype(np.float64)
     if params.decisive_range_m is not None:  # far pixels may vouch for ground, not condemn
         lg = np.where(z > params.decisive_range_m, np.maximum(lg, 0.0), lg)
-    return xy, lg, pixel_confidence(z, cos, params)
+    return world[use, :2], lg, pixel_confidence(z, cos, params), world
+
+
+def _heights(world: np.ndarray, params: FusionParams, res: float
+             ) -> tuple[np.ndarray, np.ndarray]:
+    """A frame's (P, 3) world points per cell for the step test (``elevation.height_sums``:
+    (M, 2) cells, (M,) median height, m) once its score cells passed their checks; none
+    when ``max_step_m`` is None."""
+    if params.max_step_m is None:
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    if not np.isfinite(world).all():  # a pose with NaN: those points say nothing
+        world = world[np.isfinite(world).all(axis=1)]
+    return height_sums(world, res, params.min_pixels)
 
 
 def _cos_incidence(depth: np.ndarray, K: np.ndarray, R: np.ndarray, rows: np.ndarray,
                    cols: np.ndarray, rays: np.ndarray, params: FusionParams) -> np.ndarray:
-    """(N,) cosine between the reversed camera ray of pixels (rows, cols) ((N, 3) optical
-    rays, any length) and the surface normal there (FALS normals of the depth frame, in the
-    gravity-aligned world frame; ``R`` = rotation optical -> world), world up where the
-    normal is invalid (holes, depth jumps: the ground is roughly level)."""
+    """(N,) cosine between the reversed camera ray of pixels (rows, cols) ((N, 3) rays in
+    the world frame, any length) and the surface normal there (FALS normals of the depth
+    frame, in the gravity-aligned world frame; ``R`` = rotation optical -> world), world up
+    where the normal is invalid (holes, depth jumps: the ground is roughly level)."""
     if params.full_confidence_cos == 0 or len(rows) == 0:
         return np.ones(len(rows))
-    ray = rays @ R.T
-    ray /= np.linalg.norm(ray, axis=1, keepdims=True)
     normals, valid = fals_normals(np.asarray(depth, dtype=np.float32), K, R)
-    n = np.where(valid[rows, cols, None], normals[rows, cols].astype(np.float64),
-                 np.array([0.0, 0.0, 1.0]))
-    return -(ray * n).sum(axis=1)
+    flat = rows * normals.shape[1] + cols
+    n = np.take(normals.reshape(-1, 3), flat, axis=0).astype(np.float64)
+    dot = np.where(np.take(valid.reshape(-1), flat), np.einsum("ij,ij->i", rays, n),
+                   rays[:, 2])
+    return -dot / np.sqrt(np.einsum("ij,ij->i", rays, rays))
 
 
 def _check_cells(lo: np.ndarray, hi: np.ndarray, res: float, source: Path | None) -> None:
@@ -426,17 +445,6 @@ def _int_cells(f: np.ndarray, res: float, source: Path | None) -> np.ndarray:
         raise InputError(f"world points lie more than {2.0**52 * res:.3g} m from the origin "
                          "(a bad pose?)", source)
     return f.astype(np.int64)
-
-
-def _height_sums(depth: np.ndarray, T_world_camera: np.ndarray, K: np.ndarray,
-                 params: FusionParams, res: float) -> tuple[np.ndarray, np.ndarray]:
-    """A frame's in-range points per cell for the step test (``elevation.height_sums``) of
-    its depth (``despeckled`` by the caller); none when ``max_step_m`` is None."""
-    if params.max_step_m is None:
-        return np.zeros((0, 2), np.int64), np.zeros(0)
-    pts = frame_points(depth, T_world_camera, K, (params.min_range_m, params.max_range_m),
-                       params.pixel_step)
-    return height_sums(pts[np.isfinite(pts).all(axis=1)], res, params.min_pixels)
 
 
 def _frame_means(cell: np.ndarray, lg: np.ndarray, conf: np.ndarray, params: FusionParams
@@ -470,15 +478,14 @@ def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray
                  window: tuple[np.ndarray, np.ndarray] | None, src: Path | None
                  ) -> tuple[list[tuple[np.ndarray, ...]], np.ndarray, np.ndarray]:
     """Per frame, its cells and their mean log-odds (``_frame_means``) and its points'
-    heights per cell (``_height_sums``); score cells kept inside
+    heights per cell (``_heights``); score cells kept inside
     ``window`` (first, last cell) if given; and the first and last cell seen (float, inf
     if none)."""
     per_frame: list[tuple[np.ndarray, ...]] = []
     lo = np.array([np.inf, np.inf])
     hi = np.array([-np.inf, -np.inf])
     for raw, logit, T in observations:
-        depth = despeckled(raw) if params.despeckle else raw
-        xy, lg, conf = _project(depth, logit, T, K, params)
+        xy, lg, conf, world = _frame_evidence(raw, logit, T, K, params)
         f = _floor_cells(xy, res, src)
         if window is not None:
             inside = ((f >= window[0]) & (f <= window[1])).all(axis=1)
@@ -486,7 +493,7 @@ def _frame_cells(observations: Iterable[tuple[np.ndarray, np.ndarray, np.ndarray
         if len(f) == 0:
             continue
         cells, mean = _frame_means(_int_cells(f, res, src), lg, conf, params)
-        per_frame.append((cells, mean, *_height_sums(depth, T, K, params, res)))
+        per_frame.append((cells, mean, *_heights(world, params, res)))
         if len(cells):
             lo = np.minimum(lo, cells.min(axis=0))
             hi = np.maximum(hi, cells.max(axis=0))
@@ -583,17 +590,15 @@ class FusionGrid:
                   source: Path | None = None) -> None:
         """Fuse one frame: (H, W) z-depth (m), (H, W) log-odds (NaN unknown), (4, 4) pose;
         the depth's speckles are dropped (``FusionParams.despeckle``)."""
-        if self.params.despeckle:
-            depth = despeckled(depth)
-        xy, lg, conf = _project(depth, logit, T_world_camera, self.K, self.params)
+        xy, lg, conf, world = _frame_evidence(depth, logit, T_world_camera, self.K,
+                                              self.params)
         f = _floor_cells(xy, self.grid.resolution, source)
         last = self.first_cell + np.asarray(self.grid.shape[::-1]) - 1
         inside = ((f >= self.first_cell) & (f <= last)).all(axis=1)
         if inside.any():
             self.add_cell_means(*_frame_means(f[inside].astype(np.int64), lg[inside],
                                               conf[inside], self.params))
-        self.add_heights(*_height_sums(depth, T_world_camera, self.K, self.params,
-                                       self.grid.resolution))
+        self.add_heights(*_heights(world, self.params, self.grid.resolution))
 
     def add_heights(self, cells: np.ndarray, z: np.ndarray) -> None:
         """Add one frame's height per cell ((M, 2) int64 cells, column and row; (M,) height
