@@ -297,3 +297,20 @@ def test_despeckle_removes_single_cells_and_keeps_blobs_and_steps() -> None:
     assert np.isnan(out.prob[0]).all()
     same = despeckle(TraversabilityMap(prob=prob, count=count, grid=grid), 1, keep)
     np.testing.assert_array_equal(same.prob, prob)
+
+
+def test_despeckle_is_the_median_of_each_windows_observed_cells() -> None:
+    """On a random map with unobserved cells (windows of 1-9 observed cells, even counts
+    too): each observed cell not kept is np.nanmedian of its 3x3 window's observed cells."""
+    rng = np.random.default_rng(7)
+    grid = GridGeometry((0.0, 0.0), 0.1, (30, 40))
+    prob = rng.random(grid.shape).astype(np.float32)
+    count = (rng.random(grid.shape) < 0.6).astype(np.int32)
+    prob[count == 0] = np.nan
+    keep = rng.random(grid.shape) < 0.1
+    out = despeckle(TraversabilityMap(prob=prob, count=count, grid=grid), 3, keep).prob
+    padded = np.pad(prob, 1, constant_values=np.nan)
+    for r, c in zip(*np.nonzero(count > 0), strict=True):
+        want = prob[r, c] if keep[r, c] else np.nanmedian(padded[r:r + 3, c:c + 3])
+        assert out[r, c] == np.float32(want), (r, c)
+    assert np.isnan(out[count == 0]).all()

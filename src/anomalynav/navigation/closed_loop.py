@@ -16,7 +16,6 @@ hazard cells by class, time).
 from __future__ import annotations
 
 import math
-import warnings
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
@@ -268,12 +267,16 @@ def despeckle(tmap: TraversabilityMap, size: int, keep: np.ndarray) -> Traversab
     k = size // 2
     known = tmap.known & np.isfinite(tmap.prob)
     p = np.pad(np.where(known, tmap.prob, np.nan), k, constant_values=np.nan)
-    h, w = tmap.shape
-    stack = np.stack([p[dy:dy + h, dx:dx + w] for dy in range(size) for dx in range(size)])
-    with warnings.catch_warnings():  # windows with no observed cell: NaN, not used
-        warnings.simplefilter("ignore", RuntimeWarning)
-        med = np.nanmedian(stack, axis=0)
-    prob = np.where(known & ~keep, med, tmap.prob).astype(np.float32)
+    rows, cols = np.nonzero(known & ~keep)
+    # each such cell's window (size^2, M), NaN (unobserved) sorted last; its median is
+    # that of its n observed values (n >= 1: the cell itself), as np.nanmedian gives it
+    window = np.sort(np.stack([p[rows + dy, cols + dx] for dy in range(size)
+                               for dx in range(size)]), axis=0)
+    n = np.isfinite(window).sum(axis=0)
+    at = np.arange(len(rows))
+    med = (window[(n - 1) // 2, at] + window[n // 2, at]) / 2
+    prob = np.asarray(tmap.prob, dtype=np.float32).copy()
+    prob[rows, cols] = med
     return replace(tmap, prob=prob)
 
 
