@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
 
 import numpy as np
 import pytest
+from frames import random_model, wrap, write_sortie
 from synthetic import make_patches
 
 from anomalynav.apps.cli import main
@@ -462,6 +464,57 @@ def test_a_write_error_is_one_line_exit_2(monkeypatch: pytest.MonkeyPatch,
     assert main(["map"]) == 2
     err = capsys.readouterr().err.strip()
     assert err == "anomalynav: error: /robot/logs/map: No space left on device"
+
+
+def test_a_write_error_names_the_output_not_its_temporary(
+        monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]) -> None:
+    """A read-only folder while writing --out names --out and the file in it, not the
+    hidden temporaries atomic_file and atomic_dir write first."""
+    import anomalynav.apps.cli as cli
+
+    def denied(args: list[str]) -> None:
+        raise PermissionError(13, "Permission denied",
+                              "/robot/ro/.o.17991.mxjoy9x0.tmp/scores/000001.npy",
+                              None, "/robot/ro/.m.onnx.55.abcdefgh.tmp.onnx")
+
+    monkeypatch.setattr(cli, "app", denied)
+    assert main(["infer"]) == 2
+    assert capsys.readouterr().err.strip() == ("anomalynav: error: /robot/ro/o/scores/"
+                                               "000001.npy -> /robot/ro/m.onnx: "
+                                               "Permission denied")
+
+
+def test_a_saved_model_is_readable_by_others_as_the_umask_says(tmp_path: Path) -> None:
+    """safetensors writes its file anew (0600): atomic_file gives it the umask's mode last."""
+    old = os.umask(0o022)
+    try:
+        folder = wrap(random_model("gauss"), "gauss").save(tmp_path / "run")
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in folder.iterdir() if p.is_file()}
+    assert modes == {"model.json": 0o644, "model.safetensors": 0o644}
+
+
+@pytest.mark.parametrize("command", ["infer", "map", "navigate"])
+def test_an_output_folder_holding_the_model_is_refused(command: str, tmp_path: Path,
+                                                       capsys: pytest.CaptureFixture[str]
+                                                       ) -> None:
+    """Replacing --out would delete the model that scores (an .onnx or a run inside it)."""
+    out = tmp_path / "out"
+    run = wrap(random_model("gauss"), "gauss").save(out / "model")
+    sortie = tmp_path / "sortie"
+    sortie.mkdir()
+    argv = {"infer": ["infer", str(run), str(sortie)], "map": ["map", str(run), str(sortie)],
+            "navigate": ["navigate", str(run)]}[command]
+    if command == "navigate":  # an earlier run of navigate --online: its adapted model/
+        from anomalynav.navigation.navigate import NAVIGATE_FORMAT
+
+        (out / "navigate.json").write_text(json.dumps({"format": NAVIGATE_FORMAT}))
+    else:  # a sortie to score: read past the model check
+        write_sortie(sortie, n_frames=1)
+    _expect_error([*argv, "--out", str(out), "--no-progress"], capsys,
+                  str(out), "must not be the model or hold it")
+    assert (run / "model.safetensors").is_file()
 
 
 def test_an_output_inside_a_file_is_one_line(tmp_path: Path,

@@ -299,6 +299,10 @@ def _set(path: str, value: object):
     ("preprocessing.depth_scale_m", 5.0, "depth_scale_m"),
     ("preprocessing.modalities", "RGB", "differ"),
     ("preprocessing", None, "preprocessing"),
+    ("training_data", [], "training_data"),
+    ("training_data.centre_depth_m", {"q99": "abc"}, "q99 must be a finite number"),
+    ("training_data.centre_depth_m", {"q99": -5.0}, "q99 must be a positive depth"),
+    ("training_data.centre_depth_m", 3.0, "centre_depth_m must be a JSON object"),
 ])
 def test_model_json_is_validated_at_load(path: str, value: object, needle: str | None,
                                          saved: tuple, tmp_path: Path) -> None:

@@ -142,6 +142,57 @@ def test_bad_onnx_files_are_one_line_errors(tmp_path: Path) -> None:
             OnnxDetector.load(plain)
 
 
+def _with_metadata(path: Path, out: Path, model: dict[str, object]) -> Path:
+    """A copy of the exported graph ``path`` whose metadata's ``model`` has these keys."""
+    proto = onnx.load(str(path))
+    meta = json.loads(proto.metadata_props[0].value)
+    proto.metadata_props[0].value = json.dumps({**meta, "model": {**meta["model"], **model}})
+    onnx.save(proto, str(out))
+    return out
+
+
+def test_damaged_graphs_and_metadata_are_refused_at_load(tmp_path: Path) -> None:
+    """As Detector.load refuses the same edits of model.json: a training depth that is not a
+    positive number (the map's range), pre-processing of other modalities, NaN or infinite
+    weights; and a graph that fails at run time is one line naming the file."""
+    path = export_onnx(fitted("gauss"), tmp_path / "g.onnx")
+    meta = json.loads(onnx.load(str(path)).metadata_props[0].value)["model"]
+    depth = {"q50": 1.8, "q99": 3.1}  # a fitted run's record
+    ok = _with_metadata(path, tmp_path / "ok.onnx", {"training_data": {
+        **meta["training_data"], "centre_depth_m": depth}})
+    assert OnnxDetector.load(ok).train_summary_["centre_depth_m"] == depth
+    for q99, needle in (("abc", "q99 must be a finite number"),
+                        (-5.0, "q99 must be a positive depth"),
+                        (float("nan"), "q99 must be a finite number")):
+        bad = _with_metadata(path, tmp_path / "q.onnx", {"training_data": {
+            **meta["training_data"], "centre_depth_m": {**depth, "q99": q99}}})
+        with pytest.raises(InputError, match=needle) as err:
+            OnnxDetector.load(bad)
+        assert err.value.path == bad
+    bad = _with_metadata(path, tmp_path / "d.onnx", {"preprocessing": {
+        **meta["preprocessing"], "modalities": "D"}})
+    with pytest.raises(InputError, match=r"preprocessing\.modalities D differ"):
+        OnnxDetector.load(bad)
+    for name, value in (("mean", np.nan), ("precision", np.inf)):
+        proto = onnx.load(str(path))
+        init = next(t for t in proto.graph.initializer if t.name.endswith(name))
+        arr = onnx.numpy_helper.to_array(init).copy()
+        arr.flat[0] = value
+        init.CopyFrom(onnx.numpy_helper.from_array(arr, init.name))
+        onnx.save(proto, str(tmp_path / "w.onnx"))
+        with pytest.raises(InputError, match="scores a blank patch as NaN or infinity"):
+            OnnxDetector.load(tmp_path / "w.onnx")
+    proto = onnx.load(str(path))  # a Reshape that only fails when the graph runs
+    reshape = next(n for n in proto.graph.node if n.op_type == "Reshape")
+    proto.graph.initializer.append(onnx.numpy_helper.from_array(
+        np.array([5, -1], np.int64), "bad_shape"))
+    reshape.input[1] = "bad_shape"
+    onnx.save(proto, str(tmp_path / "r.onnx"))
+    with pytest.raises(InputError, match="ONNX Runtime could not score") as err:
+        OnnxDetector.load(tmp_path / "r.onnx")
+    assert err.value.path == tmp_path / "r.onnx" and "\n" not in str(err.value)
+
+
 def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
                                                    capsys: pytest.CaptureFixture[str]) -> None:
     run = fitted("svdd-soft").save(tmp_path / "run")
@@ -153,6 +204,7 @@ def test_cli_exports_a_run_and_refuses_bad_targets(tmp_path: Path,
     assert OnnxDetector.load(tmp_path / "s2.onnx").cell_step_ == 2
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")], "temp left"
     for argv, needle in (([str(run), "--to", str(tmp_path / "m.txt")], "must end in .onnx"),
+                         ([str(run), "--to", str(tmp_path / ".onnx")], "needs a name before"),
                          ([str(run), "--to", str(tmp_path / "x.onnx"), "--cell-step", "9"],
                           "--cell-step must be an integer from 1 to 8"),
                          ([str(tmp_path / "nope"), "--to", str(tmp_path / "x.onnx")],

@@ -267,6 +267,10 @@ def test_navigate_online_refuses_what_it_cannot_adapt(tmp_path, capsys) -> None:
     (["--truth-labels", "--start", "21.5,12"], "is on a hazard"),
     (["--truth-labels", "--goal", "x,y"], "not X,Y"),
     (["--truth-labels", "--condition", "snow"], "unknown condition"),
+    (["--truth-labels", "--seed", "-1"], "--seed must be a non-negative integer"),
+    (["--truth-labels", "--world-seed", "-1"], "--world-seed must be a non-negative integer"),
+    (["--truth-labels", "--frame-interval", "0"], "--frame-interval must be in (0, 10]"),
+    (["--truth-labels", "--footprint", "5"], "--footprint must be in [0, 2] m"),
 ])
 def test_cli_navigate_bad_input_is_one_line_and_exit_2(tmp_path, capsys, args, message
                                                        ) -> None:

@@ -197,13 +197,30 @@ def test_online_cli_refuses_bad_starts(changing_sortie: Path, tmp_path: Path,
                                        capsys: pytest.CaptureFixture[str]) -> None:
     out = str(tmp_path / "o")
     assert "--from-scratch" in _error(["online", str(changing_sortie), "--out", out], capsys)
-    assert "buffer_frames" in _error(["online", str(changing_sortie), "--out", out,
-                                      "--from-scratch", "--buffer-frames", "0"], capsys)
+    assert "--buffer-frames must be" in _error(["online", str(changing_sortie), "--out", out,
+                                               "--from-scratch", "--buffer-frames", "0"],
+                                              capsys)
+    assert "--prior-weight must be" in _error(["online", str(changing_sortie), "--out", out,
+                                               "--from-scratch", "--prior-weight", "nan"],
+                                              capsys)
+    for modalities in ("XYZ", ""):  # an option, not the sortie; "" is not the default
+        err = _error(["online", str(changing_sortie), "--out", out, "--from-scratch",
+                      "--modalities", modalities], capsys)
+        assert err.startswith("anomalynav: error: --modalities: unknown modality"), err
+    err = _error(["online", str(changing_sortie), "--out", out, "--from-scratch",
+                  "--min-rows", "100000", "--no-progress", "--no-overlays"], capsys)
+    assert "fewer than the --min-rows 100000 it fits on" in err, err
     assert "does not exist" in _error(["online", str(tmp_path / "nope"), "--out", out,
                                        "--from-scratch"], capsys)
     nvp = wrap(random_model("nvp"), "nvp-fixed").save(tmp_path / "nvp")
     err = _error(["online", str(changing_sortie), "--out", out, "--model", str(nvp)], capsys)
     assert "gauss" in err and str(nvp) in err  # it names the run, not the sortie
+    run = wrap(random_model("gauss"), "gauss", threshold=30.0).save(tmp_path / "o2" / "model")
+    digest = (run / "model.safetensors").read_bytes()
+    assert "must not be the model or hold it" in _error(
+        ["online", str(changing_sortie), "--out", str(tmp_path / "o2"), "--model", str(run)],
+        capsys)
+    assert (run / "model.safetensors").read_bytes() == digest  # the input run survives
     assert "--modalities" in _error(["online", str(changing_sortie), "--out", out, "--model",
                                      str(nvp), "--modalities", "RGB"], capsys)
     bare = tmp_path / "bare"

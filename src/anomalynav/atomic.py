@@ -28,6 +28,17 @@ def _prefix(path: Path) -> str:
     return f".{path.name}.{os.getpid()}."
 
 
+#: A path component that is one of ``atomic_file``'s or ``atomic_dir``'s temporaries:
+#: ``.<name>.<pid>.<8 characters>.tmp``, then ``atomic_file``'s copy of the suffix.
+_TEMPORARY = re.compile(r"\.([^/]+?)\.\d+\.[a-z0-9_]{8}\.tmp(?:\.[^/.]*)?(?=/|$)")
+
+
+def public_path(path: str) -> str:
+    """``path`` as the user named it: each temporary component (``_TEMPORARY``) replaced
+    by the name it becomes, so an error while writing names ``--out``, not a hidden file."""
+    return _TEMPORARY.sub(lambda m: m.group(1), path)
+
+
 def pid_alive(pid: int) -> bool:
     """Whether process ``pid`` exists on this host and is not a zombie."""
     try:
@@ -104,9 +115,11 @@ def atomic_file(path: str | Path) -> Iterator[Path]:
                                dir=path.parent)
     os.close(fd)
     tmp_path = Path(tmp)
-    tmp_path.chmod(0o666 & ~_umask())  # mkstemp makes 0600; give the usual file mode
     try:
         yield tmp_path
+        # mkstemp makes 0600, and a writer may have made the file anew (safetensors does):
+        # give the usual file mode last
+        tmp_path.chmod(0o666 & ~_umask())
         os.replace(tmp_path, path)
     finally:
         tmp_path.unlink(missing_ok=True)

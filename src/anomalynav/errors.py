@@ -3,7 +3,8 @@
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Iterator
+import re
+from collections.abc import Callable, Iterator, Mapping
 from pathlib import Path
 
 
@@ -19,10 +20,11 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
 
-def os_error_line(exc: OSError) -> str:
+def os_error_line(exc: OSError, shown: Callable[[str], str] = str) -> str:
     """One line for an operating-system error (a full disk, a read-only folder, a path
-    through a file): the file or files it names, then the system's reason."""
-    names = [str(f) for f in (exc.filename, exc.filename2) if f is not None]
+    through a file): the file or files it names (each through ``shown``), then the
+    system's reason."""
+    names = [shown(str(f)) for f in (exc.filename, exc.filename2) if f is not None]
     reason = exc.strerror or f"could not read or write a file: {exc}"
     return f"{' -> '.join(names)}: {reason}" if names else reason
 
@@ -34,12 +36,19 @@ class Terminated(BaseException):
 
 
 @contextlib.contextmanager
-def naming(path: str | Path) -> Iterator[None]:
+def naming(path: str | Path | None, flags: Mapping[str, str] | None = None
+           ) -> Iterator[None]:
     """Give an InputError raised without a path (an option's value, say) the input it is
-    about, so the one-line message always names a file or folder."""
+    about, so the one-line message always names a file or folder; ``flags`` (settings
+    field -> command-line option) makes a settings record's message speak of the option
+    the user typed (``frame_interval_s`` -> ``--frame-interval``)."""
     try:
         yield
     except InputError as exc:
         if exc.path is not None:
             raise
-        raise InputError(exc.problem, path) from None
+        problem = exc.problem
+        if flags:  # one pass: a flag put in is never matched again
+            names = "|".join(re.escape(name) for name in flags)
+            problem = re.sub(rf"\b({names})\b", lambda m: flags[m.group(1)], problem)
+        raise InputError(problem, path) from None

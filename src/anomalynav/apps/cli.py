@@ -17,7 +17,7 @@ import typer
 
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
-from anomalynav.atomic import check_apart
+from anomalynav.atomic import check_apart, public_path
 from anomalynav.errors import InputError, Terminated, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
@@ -56,6 +56,15 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
     if value not in allowed:
         raise InputError(f"unknown {what} {value!r}; choose from {', '.join(allowed)}")
     return value
+
+
+#: Settings fields of ``navigate`` and ``online`` -> their options, for the messages.
+NAVIGATE_FLAGS = {"world_seed": "--world-seed", "seed": "--seed",
+                  "frame_interval_s": "--frame-interval", "footprint_m": "--footprint",
+                  "unknown_cost": "--unknown-cost", "decisive_range_m": "--decisive-range"}
+ONLINE_FLAGS = {"buffer_frames": "--buffer-frames", "recent_rows": "--recent-rows",
+                "replay_rows": "--replay-rows", "prior_weight": "--prior-weight",
+                "min_rows": "--min-rows", "seed": "--seed"}
 
 
 def _load_detector(run_dir: Path, device: str | None) -> ScoringModel:
@@ -272,7 +281,8 @@ def export_model(
 
     _existing_dir(run_dir, "run")
     if to.suffix != ONNX_SUFFIX:
-        raise InputError("the ONNX file's name must end in .onnx", to)
+        raise InputError("the ONNX file's name must end in .onnx" if to.name != ONNX_SUFFIX
+                         else "the ONNX file needs a name before .onnx", to)
     if to.is_dir():
         raise InputError("is a folder; give the name of the file to write", to)
     from anomalynav.deploy.export import export_onnx
@@ -444,6 +454,7 @@ def infer(
     use_threads(threads, load_torch=_is_torch_run(run_dir))
     _model_path(run_dir)
     _existing_dir(sortie, "sortie")
+    check_apart(out, run_dir, "model", inside_ok=True)
     from anomalynav.models.inputs import checked_cell_step
     from anomalynav.pipeline.infer import check_labelled, infer_sortie
 
@@ -503,26 +514,35 @@ def online(
         raise InputError("give either --model RUN (a gauss run) or --from-scratch")
     if model is not None and modalities is not None:
         raise InputError("--modalities is for --from-scratch; a run brings its own")
+    if modalities is not None:
+        from anomalynav.data.modalities import ModalitySet
+
+        try:
+            ModalitySet.parse(modalities)
+        except InputError as exc:
+            raise InputError(f"--modalities: {exc.problem}") from None
     _existing_dir(sortie, "sortie")
     import statistics
 
     from anomalynav.online import OnlineSettings, check_online_model, online_sortie
 
-    settings = OnlineSettings(buffer_frames=buffer_frames, recent_rows=recent_rows,
-                              replay_rows=replay_rows, prior_weight=prior_weight,
-                              min_rows=min_rows, seed=seed)
+    with naming(None, ONLINE_FLAGS):
+        settings = OnlineSettings(buffer_frames=buffer_frames, recent_rows=recent_rows,
+                                  replay_rows=replay_rows, prior_weight=prior_weight,
+                                  min_rows=min_rows, seed=seed)
     base = None
     if model is not None:
         if not _is_torch_run(model):
             raise InputError("online learning needs a run folder, not an exported model",
                              model)
+        check_apart(out, model, "model", inside_ok=True)
         base = _load_detector(_model_path(model), "cpu")
         with naming(model):
             check_online_model(base)
-    with naming(sortie):
+    with naming(sortie, ONLINE_FLAGS):
         summary = online_sortie(base, sortie, out, settings=settings,
-                                modalities=modalities or "RGB+G+N", overlays=overlays,
-                                progress=progress)
+                                modalities="RGB+G+N" if modalities is None else modalities,
+                                overlays=overlays, progress=progress)
     seconds = [f["seconds"] for f in summary["frames"]]
     typer.echo(f"{len(seconds)} frames, {summary['online']['refits']} refits, median "
                f"{1000 * statistics.median(seconds):.0f} ms per frame; written to {out}")
@@ -587,6 +607,7 @@ def map_(
         run_dir, sortie = inputs
         _model_path(run_dir)
         _existing_dir(sortie, "sortie")
+        check_apart(out, run_dir, "model", inside_ok=True)
     else:
         raise InputError("give an infer output folder, or a run folder and a sortie folder",
                          inputs[0])
@@ -699,8 +720,8 @@ def navigate(
     frame_interval: Annotated[float, typer.Option(
         help="Seconds between frames; the robot walks 0.6 m/s.")] = 1.0,
     time_limit: Annotated[float | None, typer.Option(
-        help="Give up after this many simulated seconds (default: 60 + 3 x the straight "
-             "distance at walking speed).")] = None,
+        help="Give up after this many simulated seconds, checked at each frame (default: "
+             "60 + 3 x the straight distance at walking speed).")] = None,
     footprint: Annotated[float, typer.Option(
         help="Radius (m) around the body where its feet may land: the planner treats each "
              "cell as the worst cell within it.")] = 0.5,
@@ -727,7 +748,7 @@ def navigate(
     from anomalynav.online.learner import OnlineSettings
     from anomalynav.pipeline.planning import CostModel
 
-    with naming(out):
+    with naming(out, NAVIGATE_FLAGS):
         if (run_dir is None) != truth_labels:
             raise InputError("give a run folder, or --truth-labels, not both")
         settings = NavigateSettings(
@@ -813,7 +834,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"anomalynav: error: {exc}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk, a read-only folder: the output the user named
-        print(f"anomalynav: error: {os_error_line(exc)}", file=sys.stderr)
+        print(f"anomalynav: error: {os_error_line(exc, public_path)}", file=sys.stderr)
         return 2
     except Terminated:
         print("anomalynav: terminated (SIGTERM); no partial output was left",

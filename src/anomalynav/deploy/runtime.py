@@ -17,11 +17,15 @@ from typing import Any
 import numpy as np
 
 from anomalynav.cores import current_threads
-from anomalynav.data.modalities import ModalitySet, Preprocessing
+from anomalynav.data.modalities import ModalitySet
 from anomalynav.data.patchset import PatchSet
 from anomalynav.errors import InputError
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
-from anomalynav.models.description import checked_threshold
+from anomalynav.models.description import (
+    checked_preprocessing,
+    checked_threshold,
+    checked_training_data,
+)
 from anomalynav.models.inputs import (
     ScoringModel,
     checked_cell_step,
@@ -78,9 +82,10 @@ class OnnxDetector:
         self.modalities_: ModalitySet = ModalitySet.parse(model["modalities"])
         #: The names, as ``Detector``'s hyperparameters of the same name.
         self.method, self.modalities = self.method_.name, str(self.modalities_)
-        self.preprocessing_ = Preprocessing.from_dict(model["preprocessing"])
+        self.preprocessing_ = checked_preprocessing(model["preprocessing"], self.modalities_)
         self.threshold_, self.threshold_info_ = checked_threshold(model["threshold"])
-        self.train_summary_: dict[str, Any] = dict(model.get("training_data") or {})
+        self.train_summary_: dict[str, Any] = checked_training_data(
+            model.get("training_data", {}))
         self.description_: dict[str, Any] = model
         self._input, self._output = meta["input"]["name"], meta["output"]["name"]
         geometry = {"patch": PATCH, "stride": STRIDE, "centre_offset": CENTRE_OFFSET}
@@ -117,7 +122,7 @@ class OnnxDetector:
             threads = current_threads()
         options = ort.SessionOptions()
         options.intra_op_num_threads = threads
-        options.log_severity_level = 3
+        options.log_severity_level = 4  # errors become our one line, not its log
         try:
             session = ort.InferenceSession(str(path), options,
                                            providers=["CPUExecutionProvider"])
@@ -126,12 +131,18 @@ class OnnxDetector:
                              path) from None
         meta = _read_metadata(session, path)
         try:
-            return cls(session, meta, path, threads)
+            det = cls(session, meta, path, threads)
         except InputError as exc:
             raise InputError(f"bad anomalynav metadata ({exc.problem})", path) from None
         except (KeyError, TypeError, ValueError) as exc:
             raise InputError(f"bad anomalynav metadata ({type(exc).__name__}: {exc})",
                              path) from None
+        probe = det.score_cells(np.zeros((1, det.modalities_.n_channels, PATCH, PATCH),
+                                         np.float32))
+        if np.isnan(probe).any() or np.isposinf(probe).any():
+            raise InputError("the graph scores a blank patch as NaN or infinity (damaged "
+                             "weights?)", path)
+        return det
 
     def __repr__(self) -> str:
         return f"OnnxDetector({self.method_.name}, {self.modalities_}, {self.path_})"
@@ -139,7 +150,12 @@ class OnnxDetector:
     def score_cells(self, x: np.ndarray) -> np.ndarray:
         """The graph itself: (1, C, H, W) float32 stack -> (h, w) float32 cell scores
         (unchecked; ``score_image`` checks and places them on pixels)."""
-        return self.session_.run([self._output], {self._input: x})[0][0]
+        try:
+            return self.session_.run([self._output], {self._input: x})[0][0]
+        except Exception as exc:  # onnxruntime raises its own untyped errors
+            reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+            raise InputError(f"ONNX Runtime could not score a {x.shape} input "
+                             f"({reason[:160]})", self.path_) from None
 
     def score(self, x: PatchSet | np.ndarray) -> np.ndarray:
         """Anomaly scores, higher = more anomalous: (N, C, 32, 32) or PatchSet -> (N,) float64."""

@@ -41,7 +41,11 @@ from anomalynav.metrics import evaluate_scores
 from anomalynav.models.anomaly import AnomalyModel, Architecture, per_sample
 from anomalynav.models.augment import Photometric
 from anomalynav.models.autoencoder import AutoEncoder, Decoder
-from anomalynav.models.description import checked_threshold
+from anomalynav.models.description import (
+    checked_preprocessing,
+    checked_threshold,
+    checked_training_data,
+)
 from anomalynav.models.gauss import patch_statistics
 from anomalynav.models.inputs import checked_patches, checked_stack, finite_scores, frame_scores
 from anomalynav.models.methods import (
@@ -537,7 +541,8 @@ class Detector:
             model = _checked_model(desc, spec, preprocessing.modalities)
             threshold_value, threshold = checked_threshold(desc["threshold"])
             extras = {key: _checked_type(desc, key, kind) for key, kind in
-                      (("training", dict), ("history", list), ("training_data", dict))}
+                      (("training", dict), ("history", list))}
+            extras["training_data"] = checked_training_data(desc.get("training_data", {}))
         except InputError as exc:
             raise InputError(f"not a valid detector description ({exc.problem})",
                              jpath) from None
@@ -600,11 +605,7 @@ def _checked_identity(desc: dict[str, Any]) -> tuple[dict[str, Any], Method, Pre
             finite_number(params[key], f"params.{key}")
     if desc["format_version"] < 3:
         return params, spec, Preprocessing(modalities, fill_speckles=False)
-    preprocessing = Preprocessing.from_dict(desc.get("preprocessing"))
-    if preprocessing.modalities != modalities:
-        raise InputError(f"preprocessing.modalities {preprocessing.modalities} differ from "
-                         f"modalities {modalities}")
-    return params, spec, preprocessing
+    return params, spec, checked_preprocessing(desc.get("preprocessing"), modalities)
 
 
 #: Largest architecture sizes a model file may ask for: far above the paper's (7 channels,

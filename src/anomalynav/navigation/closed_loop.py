@@ -111,9 +111,9 @@ class NavigateSettings:
         if self.condition not in CONDITIONS:
             raise InputError(f"unknown condition {self.condition!r}; choose one of "
                              f"{', '.join(CONDITIONS)}")
-        if not isinstance(self.world_seed, int) or self.world_seed < 0:
-            raise InputError(f"world seed must be a non-negative integer, got "
-                             f"{self.world_seed!r}")
+        for what, v in (("world_seed", self.world_seed), ("seed", self.seed)):
+            if isinstance(v, bool) or not isinstance(v, int) or v < 0:
+                raise InputError(f"{what} must be a non-negative integer, got {v!r}")
         for name in ("frame_interval_s", "goal_tolerance_m", "resolution"):
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and 0 < v <= 10):

@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 
 from anomalynav import __version__
-from anomalynav.atomic import atomic_dir, check_replaceable
+from anomalynav.atomic import atomic_dir, check_apart, check_replaceable
 from anomalynav.data.artifacts import MAX_CELLS, path_csv
 from anomalynav.data.grid import PlannedPath
 from anomalynav.data.sortie import SortieWriter
@@ -184,6 +184,8 @@ def navigate(run: str | Path | None, out: str | Path,
 
     out = Path(out)
     check_replaceable(out, "navigate.json", NAVIGATE_FORMAT, "a navigate folder")
+    if run is not None:
+        check_apart(out, run, "model", inside_ok=True)
     det = None if run is None else (load_model(run, device=device), str(run))
     if settings.online is not None:
         if det is None:

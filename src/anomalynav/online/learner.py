@@ -132,8 +132,7 @@ def check_online_model(base: object) -> None:
     if base.method_.name not in ONLINE_METHODS:
         raise InputError(f"online learning adapts {', '.join(ONLINE_METHODS)} models (a "
                          f"Gaussian refits exactly from a stream); this run is "
-                         f"{base.method_.name}: train one with --method gauss, or start "
-                         f"--from-scratch")
+                         f"{base.method_.name}: train one with --method gauss")
 
 
 def _base_head(base: Detector) -> tuple[GaussHead, Preprocessing]:
@@ -292,8 +291,10 @@ class OnlineLearner:
     def detector(self, device: str = "cpu") -> Detector:
         """The current model as a fitted gauss ``Detector`` (to save, export or infer)."""
         if not self.ready or self.threshold is None:
-            raise InputError("the online model has not learnt anything yet (no foothold "
-                             "was seen by an earlier frame)")
+            raise InputError(f"the online model has not learnt anything yet: it holds "
+                             f"{len(self.pool.training)} training rows, fewer than the "
+                             f"min_rows {self.settings.min_rows} it fits on (rows come from "
+                             f"footholds an earlier frame saw)")
         model = AnomalyModel(Architecture(int(self.head.mean.numel() // 2), "gauss"))
         model.gauss.load_state_dict(self.head.state_dict())
         held = self.pool.sizes()["heldout"] >= 10

@@ -20,6 +20,7 @@ from typing import Any
 
 import numpy as np
 
+from anomalynav.atomic import check_apart
 from anomalynav.data.artifacts import (
     INFER_FORMAT,
     INFER_VERSION,
@@ -366,6 +367,8 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
     sortie_path, out = Path(sortie_path), Path(out)
     sortie = read_sortie(sortie_path)
     check_infer_out(out, sortie_path)
+    if isinstance(run_dir, str | os.PathLike):
+        check_apart(out, run_dir, "model", inside_ok=True)
     thr, source = _threshold(det, threshold)
     ev = PixelEvaluation(threshold=float(det.threshold_))  # the model's, as it acts on a map
     per_frame = []
