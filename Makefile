@@ -16,7 +16,7 @@ test: $(STAMP)
 	$(PY) -m pytest -q
 
 # The main job: simulate sorties, extract foothold patches, train three models, evaluate them
-# on five conditions, navigate the sunny site and write demo-output/report.html (about 31
+# on five conditions, navigate the sunny site and write demo-output/report.html (about 22
 # minutes on 2 cores, idle; docs/benchmarks.md).
 demo: $(STAMP)
 	$(VENV)/bin/anomalynav demo --out demo-output
