@@ -481,7 +481,7 @@ def test_build_map_names_the_sortie(tmp_path: Path, depth_run: Path) -> None:
     (["--every", "-3"], "sortie", "every must be a positive integer"),
     (["--out", "{sortie}"], "sortie", "must not be the sortie"),
     (["--out", "{sortie}/map"], "sortie/map", "must not be the sortie, inside it"),
-    (["--out", "{run}"], "run", "is not a map folder; refusing"),
+    (["--out", "{run}"], "run", "must not be the model or hold it"),
 ])
 def test_map_command_refuses_bad_options(tmp_path: Path, depth_run: Path,
                                          capsys: pytest.CaptureFixture[str],
