@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml constraints.txt
 
 test: $(STAMP)
 	$(VENV)/bin/ruff check src tests benchmarks
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -n 2 --dist loadscope
 
 # The main job: simulate sorties, extract foothold patches, train three models, evaluate them
 # on five conditions, navigate the sunny site and write demo-output/report.html (about 22
