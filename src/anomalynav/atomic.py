@@ -28,9 +28,11 @@ def _prefix(path: Path) -> str:
     return f".{path.name}.{os.getpid()}."
 
 
-#: A path component that is one of ``atomic_file``'s or ``atomic_dir``'s temporaries:
-#: ``.<name>.<pid>.<8 characters>.tmp``, then ``atomic_file``'s copy of the suffix.
-_TEMPORARY = re.compile(r"\.([^/]+?)\.\d+\.[a-z0-9_]{8}\.tmp(?:\.[^/.]*)?(?=/|$)")
+#: What follows ``.<name>`` in a temporary's name: ``_prefix``'s pid (captured), the 8
+#: characters of [a-z0-9_] mkstemp/mkdtemp add, ``.tmp`` and ``atomic_file``'s suffix.
+_TEMPORARY_TAIL = r"\.(\d+)\.[a-z0-9_]{8}\.tmp(?:\.[^/.]*)?"
+#: A path component that is one of ``atomic_file``'s or ``atomic_dir``'s temporaries.
+_TEMPORARY = re.compile(rf"\.([^/]+?){_TEMPORARY_TAIL}(?=/|$)")
 
 
 def public_path(path: str) -> str:
@@ -63,9 +65,7 @@ def remove_stale(path: str | Path) -> list[Path]:
     no ``path``: that output is renamed back, not removed.
     """
     path = Path(path)
-    # mkstemp/mkdtemp names: 8 characters of [a-z0-9_]; atomic_file adds the suffix.
-    pattern = re.compile(rf"\.{re.escape(path.name)}\.(?:(\d+)\.[a-z0-9_]{{8}}\.tmp"
-                         rf"(?:\.[^.]*)?|old-(\d+))")
+    pattern = re.compile(rf"\.{re.escape(path.name)}(?:{_TEMPORARY_TAIL}|\.old-(\d+))")
     removed = []
     try:
         entries = sorted(os.scandir(path.parent), key=lambda e: e.name)
