@@ -263,10 +263,18 @@ def _stats(frames: list[Rendered]) -> dict[str, float]:
     }
 
 
-def test_twilight_is_dark_cast_and_noisy(rendered: dict[str, list[Rendered]],
-                                         poses: dict[str, list[np.ndarray]]) -> None:
+def test_every_condition_is_auto_exposed(rendered: dict[str, list[Rendered]]) -> None:
+    # the camera's auto-exposure brings every light to the sun's mean brightness (with
+    # fixed exposures twilight frames were a fifth as bright: conditions.py's docstring)
+    sun = _stats(rendered["sun"])["brightness"]
+    for name in CONDITIONS:
+        assert abs(_stats(rendered[name])["brightness"] / sun - 1) < 0.1, name
+
+
+def test_twilight_is_cast_and_noisy(rendered: dict[str, list[Rendered]],
+                                    poses: dict[str, list[np.ndarray]]) -> None:
     sun, tw = _stats(rendered["sun"]), _stats(rendered["twilight"])
-    assert tw["brightness"] < 0.5 * sun["brightness"]
+    assert tw["ground"] < 0.95 * sun["ground"]  # the sky is the brightest part of a dusk frame
     sun_rgb, tw_rgb = (np.stack([f.rgb for f in rendered[c]]).reshape(-1, 3).mean(axis=0)
                        for c in ("sun", "twilight"))
     assert tw_rgb[2] / tw_rgb[1] > 1.1 * sun_rgb[2] / sun_rgb[1]  # a blue colour cast
@@ -282,9 +290,8 @@ def test_twilight_is_dark_cast_and_noisy(rendered: dict[str, list[Rendered]],
     assert relative_noise("twilight") > 3 * relative_noise("sun")
 
 
-def test_rain_darkens_and_breaks_depth(rendered: dict[str, list[Rendered]]) -> None:
+def test_rain_breaks_depth(rendered: dict[str, list[Rendered]]) -> None:
     sun, rain = _stats(rendered["sun"]), _stats(rendered["rain"])
-    assert rain["brightness"] < 0.8 * sun["brightness"]
     assert rain["holes"] > sun["holes"] + 0.03
     assert rain["near_false"] > max(5 * sun["near_false"], 1e-3)
 
@@ -306,7 +313,8 @@ def test_rain_streaks(poses: dict[str, list[np.ndarray]]) -> None:
 
 def test_wet_ground_is_dark_glossy_with_puddles(rendered: dict[str, list[Rendered]]) -> None:
     sun, wet = _stats(rendered["sun"]), _stats(rendered["wet"])
-    assert wet["ground"] < 0.9 * sun["ground"]
+    # wet ground is darker than the rest of the frame (auto-exposure evens out the frame)
+    assert wet["ground"] / wet["brightness"] < 0.97 * sun["ground"] / sun["brightness"]
     assert wet["water"] > sun["water"]
     assert wet["holes"] > sun["holes"]
 
