@@ -1,11 +1,17 @@
 """Photometric augmentation of training patches: exposure, colour cast and sensor noise.
 
 A robot learns its terrain on the days it walked, usually in one light; the same ground at
-twilight or in rain is darker, tinted and noisier. Trained on sun-lit patches alone, a
-density over encoder features calls dark ground anomalous (on the hard validation set the
-fast nvp-fixed fell to AUROC 0.23 in twilight). Training on patches whose RGB channels are
-randomly re-exposed teaches the models that light is not terrain. Geometric channels
-(D, G, N, A) are never touched: they do not change with the light.
+twilight or in rain is tinted and noisier, and its camera's auto-exposure and white balance
+miss their targets by a few tens of per cent from frame to frame. Training on patches whose
+RGB channels are randomly re-exposed (gain 0.7-1.4), tinted and noised teaches the models
+that light is not terrain. Geometric channels (D, G, N, A) are never touched: they do not
+change with the light.
+
+The gain range was 0.15-1.3 while the simulator's twilight had no auto-exposure (frames a
+fifth as bright as the sun's). On the validation set rebuilt with auto-exposure
+(docs/quality.md) that range taught the autoencoder that ground at a fifth of its brightness
+is normal, dark mud and ash included: ae, seed 0, mean AUROC 0.908 with it, 0.934 with
+0.7-1.4.
 """
 
 from __future__ import annotations
@@ -29,7 +35,7 @@ class Photometric:
             trained on cached features (nvp-fixed's flow).
     """
 
-    gain: tuple[float, float] = (0.15, 1.3)
+    gain: tuple[float, float] = (0.7, 1.4)
     cast: float = 0.15
     noise: float = 0.03
     copies: int = 4
