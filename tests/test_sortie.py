@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import threading
 from pathlib import Path
 
 import cv2
@@ -188,6 +190,30 @@ def test_malformed_sortie_names_the_file(
     assert needle in str(err.value)
     assert err.value.path is not None and err.value.path.name == Path(name).name
     assert "\n" not in str(err.value)
+
+
+@pytest.mark.parametrize("name", ["poses.csv", "frames/000000_rgb.png"])
+def test_fifo_in_place_of_a_file_is_refused(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth], name: str) -> None:
+    # opening a FIFO for reading blocks until a writer comes: the command would hang
+    root = written[0]
+    (root / name).unlink()
+    os.mkfifo(root / name)
+    outcome: list[BaseException | None] = []
+
+    def read() -> None:
+        try:
+            read_sortie(root).frame(0)
+            outcome.append(None)
+        except BaseException as exc:  # handed to the test
+            outcome.append(exc)
+
+    worker = threading.Thread(target=read, daemon=True)
+    worker.start()
+    worker.join(20)
+    assert not worker.is_alive(), f"reading a FIFO named {name} blocked"
+    assert isinstance(outcome[0], InputError)
+    assert "not a regular file" in str(outcome[0]) and outcome[0].path.name == Path(name).name
 
 
 def test_bad_pose_values(written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:

@@ -20,6 +20,15 @@ class InputError(Exception):
         super().__init__(f"{self.path}: {problem}" if self.path is not None else problem)
 
 
+def check_regular(path: str | Path, what: str) -> None:
+    """InputError unless ``path`` is missing or a regular file: reading a FIFO or a device
+    named like an input would block the command, a folder fails with a bare OS error.
+    (A missing file is left to the reader's own message.)"""
+    p = Path(path)
+    if p.exists() and not p.is_file():
+        raise InputError(f"{what} is not a regular file", p)
+
+
 def os_error_line(exc: OSError, shown: Callable[[str], str] = str) -> str:
     """One line for an operating-system error (a full disk, a read-only folder, a path
     through a file): the file or files it names (each through ``shown``), then the

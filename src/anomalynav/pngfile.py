@@ -13,7 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 
 __all__ = ["damaged_png", "read_png"]
 
@@ -48,6 +48,7 @@ def read_png(path: str | Path, flags: int = cv2.IMREAD_UNCHANGED, *, what: str =
 
     ``what`` names the file's role in the messages ("frame file", "patch file").
     """
+    check_regular(path, what)
     try:
         data = Path(path).read_bytes()
     except FileNotFoundError:

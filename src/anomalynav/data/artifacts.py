@@ -54,7 +54,7 @@ import numpy as np
 from anomalynav.atomic import atomic_dir, check_replaceable
 from anomalynav.data.grid import GridGeometry, PlannedPath, TraversabilityMap
 from anomalynav.data.sortie import Sortie, read_sortie
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 from anomalynav.jsonfile import finite_number, read_json_object
 
 __all__ = ["INFER_FORMAT", "MAP_FORMAT", "MAX_CELLS", "PLAN_FILES", "PLAN_FORMAT", "InferFrame",
@@ -465,6 +465,7 @@ def plan_description(path: PlannedPath, frame_id: str) -> str:
 def read_path_csv(csv_path: str | Path) -> np.ndarray:
     """(N, 2) float64 world waypoints of a ``path.csv``."""
     p = Path(csv_path)
+    check_regular(p, "path CSV")
     try:
         rows = list(csv.reader(p.read_text(encoding="utf-8").splitlines()))
         if not rows or rows[0] != ["x", "y"]:

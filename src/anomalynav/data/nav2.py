@@ -39,7 +39,7 @@ import yaml
 
 from anomalynav.atomic import atomic_file
 from anomalynav.data.grid import GridGeometry
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 
 __all__ = ["FREE", "OCCUPIED", "UNKNOWN", "OccupancyGrid", "read_nav2_map", "write_nav2_map"]
 
@@ -105,6 +105,7 @@ def read_nav2_map(yaml_path: str | Path) -> OccupancyGrid:
     Raises InputError naming the file for a missing / malformed YAML key or image.
     """
     path = Path(yaml_path)
+    check_regular(path, "map YAML")
     try:
         doc = yaml.safe_load(path.read_text(encoding="utf-8"))
     except (OSError, UnicodeDecodeError, yaml.YAMLError) as exc:

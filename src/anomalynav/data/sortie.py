@@ -40,7 +40,7 @@ import cv2
 import numpy as np
 
 from anomalynav.atomic import atomic_dir
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 from anomalynav.jsonfile import finite_number, read_json_object
 from anomalynav.pngfile import read_png
 
@@ -301,6 +301,7 @@ def _read_csv(path: Path, columns: list[str]) -> list[list[str]]:
     spreadsheet programs write, is skipped)."""
     if not path.exists():
         raise InputError(f"missing {path.name}", path)
+    check_regular(path, path.name)
     try:
         with path.open(newline="", encoding="utf-8-sig") as f:
             rows = list(csv.reader(f))

@@ -50,7 +50,7 @@ from anomalynav.data.sortie import (
     Sortie,
     read_sortie,
 )
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 from anomalynav.pipeline.depthmatch import (
     band_edges,
     band_index,
@@ -770,6 +770,7 @@ def read_sample_hazards(out: str | Path, cls: str = "neg") -> np.ndarray:
     hazard image. Raises InputError naming the file when it is missing or not an extract's.
     """
     path = Path(out) / "patches.csv"
+    check_regular(path, "patches.csv")
     try:
         with path.open(newline="", encoding="utf-8") as f:
             reader = csv.DictReader(f)
