@@ -143,8 +143,11 @@ def test_schedule_changes_the_condition_mid_walk(changing_sortie: Path) -> None:
     assert meta["condition"] == "sun,rain"
     assert meta["conditions"] == [{"condition": "sun", "first_frame": 0, "last_frame": 5},
                                   {"condition": "rain", "first_frame": 6, "last_frame": 11}]
-    rgb = [cv2.imread(str(p)) for p in sorted((changing_sortie / "frames").glob("*_rgb.png"))]
-    assert np.mean(rgb[0]) > 1.3 * np.mean(rgb[-1])  # the rain frames are darker
+    depth = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED)
+             for p in sorted((changing_sortie / "frames").glob("*_depth.png"))]
+    holes = [float((d == 0).mean()) for d in depth]
+    # rain loses more depth (auto-exposure keeps the frames as bright as the sun's)
+    assert np.mean(holes[6:]) > np.mean(holes[:6]) + 0.05
     with pytest.raises(InputError, match="snow"):
         SimSettings(condition="sun,snow")
     with pytest.raises(InputError, match="at least"):
