@@ -16,8 +16,8 @@ test: $(STAMP)
 	$(PY) -m pytest -q -n 2 --dist loadscope
 
 # The main job: simulate sorties, extract foothold patches, train three models, evaluate them
-# on five conditions, navigate the sunny site and write demo-output/report.html (about 22
-# minutes on 2 cores, idle; docs/benchmarks.md).
+# on five conditions, navigate the sunny site and write demo-output/report.html (13-22
+# minutes on 2 cores, idle, as fast as the host is that day; docs/benchmarks.md).
 demo: $(STAMP)
 	$(VENV)/bin/anomalynav demo --out demo-output
 
