@@ -73,7 +73,7 @@ MARKER_TEXT = "someone else's file: must survive\n"
 NO_PROGRESS = "--no-progress"
 TEMP_NAME = re.compile(r"^\..*(tmp|\.old-)")
 FAMILIES = ("simulate", "show", "extract", "ingest", "train", "evaluate", "infer", "map",
-            "plan", "export", "study", "demo")
+            "plan", "export", "study", "demo", "export-model", "online")
 
 
 # ============================================================================ the world
@@ -668,6 +668,13 @@ def _base(family: str, rng: random.Random, world: World, target: str | None = No
                 ("study", "patches"), ("study",), "study")
     if family == "demo":
         return ["demo", "--out", _p("out"), NO_PROGRESS], (), ("out",), "demo"
+    if family == "export-model":
+        step = rng.choice(["1", "2"])
+        return (["export-model", _p("run"), "--to", _p("out.onnx"), "--cell-step", step],
+                ("run",), ("out.onnx",), "onnx")
+    if family == "online":
+        return (["online", _p("sortie"), "--from-scratch", "--min-rows", "10", "--out",
+                 _p("out"), NO_PROGRESS], ("sortie",), ("out",), "infer")
     raise ValueError(family)
 
 
@@ -702,6 +709,8 @@ TARGETS: dict[str, tuple[tuple[str, str], ...]] = {
     "train": PATCH_TARGETS,
     "evaluate": (*RUN_TARGETS, *PATCH_TARGETS),
     "infer": (*RUN_TARGETS, *SORTIE_TARGETS),
+    "export-model": RUN_TARGETS,
+    "online": SORTIE_TARGETS,
     "map": (*RUN_TARGETS, *SORTIE_TARGETS),
     "plan": MAP_TARGETS,
     "export": (*INFER_TARGETS, *MAP_TARGETS, ("sortie", "sortie/sortie.json"),
@@ -771,11 +780,16 @@ OPTIONS: dict[str, list[tuple[str, Any]]] = {
               ("--backend", ["ray2"]), ("--format", ["pdf"]), ("--repeats", ["0", "-1"]),
               ("--test", ["bad", "sun=", "sun=a,b,c"])],
     "demo": [("--seed", [])],
+    "export-model": [("--cell-step", ["0", "-1", str(10**30)])],
+    "online": [("--min-rows", "int"), ("--buffer-frames", "int"), ("--recent-rows", "int"),
+               ("--replay-rows", ["-1", str(10**30)]),
+               ("--prior-weight", "float"), ("--seed", ["-1"]),
+               ("--modalities", ["", "XYZ", "RGB+RGB"]), ("--model", [_p("nope"), _p("sortie")])],
 }
 #: Output-location cases: (name, how the output path is replaced).
 OUT_CASES = ("marker", "dot", "input", "inside_input", "file")
 FOLDER_OUT = {"simulate", "extract", "ingest", "train", "infer", "map", "demo", "plan",
-              "study"}
+              "study", "online"}
 
 
 def _study_argv(option: str, world: World) -> tuple[list[str], tuple[str, ...],
@@ -828,7 +842,8 @@ def option_cases(family: str, world: World) -> list[Case]:
             cases.append(Case(id=f"{family}:opt:{len(cases)}", family=family, argv=argv,
                               inputs=inputs, owned=owned, check=check, option=option,
                               value=value, usage_ok=usage_ok))
-    out_option = {"evaluate": "--json", "export": "--to", "study": "--out"}.get(family,
+    out_option = {"evaluate": "--json", "export": "--to", "study": "--out",
+                  "export-model": "--to"}.get(family,
                                                                                "--out")
     for how in OUT_CASES:
         argv, inputs, owned, check = _base(family, random.Random(rng.random()), world)
@@ -1284,6 +1299,13 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
             con.close()
         if ok != "ok":
             problems.append(f"results.sqlite: {ok}")
+    elif check == "onnx":
+        from anomalynav.deploy.runtime import OnnxDetector
+
+        det = OnnxDetector.load(out)
+        probe = load_anna(world_root / "patches", ["pos"], modalities=det.modalities,
+                          progress=False)
+        problems += _finite("scores of valid patches", det.score(probe))
     elif check == "demo" and not (out / "report.html").is_file():
         problems.append("no report.html")
     return problems

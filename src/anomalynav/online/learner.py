@@ -49,6 +49,12 @@ __all__ = ["ONLINE_METHODS", "OnlineLearner", "OnlineSettings", "Update", "check
 ONLINE_METHODS = ("gauss",)
 
 
+#: Largest row counts and frame buffer accepted: far beyond any walk, they refuse typos such
+#: as 10**30 before a deque or the replay reservoir (allocated up front) is sized by them.
+MAX_ROWS = 10_000_000
+MAX_FRAMES = 1_000_000
+
+
 @dataclass(frozen=True)
 class OnlineSettings:
     """How the online learner remembers and updates (checked once; InputError if bad).
@@ -87,6 +93,10 @@ class OnlineSettings:
             value = getattr(self, name)
             if isinstance(value, bool) or not isinstance(value, int) or value < 0:
                 raise InputError(f"{name} must be a non-negative integer, got {value!r}")
+        for name, limit in (("buffer_frames", MAX_FRAMES), ("recent_rows", MAX_ROWS),
+                            ("replay_rows", MAX_ROWS), ("heldout_rows", MAX_ROWS)):
+            if getattr(self, name) > limit:
+                raise InputError(f"{name} must be at most {limit:,}, got {getattr(self, name)}")
         if self.min_rows < 2:
             raise InputError(f"min_rows must be at least 2, got {self.min_rows}")
         every = self.heldout_every
