@@ -4,6 +4,7 @@ torch does, its metadata makes it a complete model, and the runtime path never i
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 import textwrap
@@ -276,3 +277,22 @@ def test_demo_export_check_gives_torchs_pixel_auroc(tmp_path: Path) -> None:
     assert (tmp_path / "onnx" / "m.onnx").is_file()
     assert 0.0 < result["pixel_auroc"]["torch"] < 1.0
     assert result["difference"] <= 1e-4
+
+
+def test_onnx_runtime_telemetry_is_off_unless_asked_for(tmp_path: Path) -> None:
+    # ONNX Runtime >= 1.29 uploads usage events from Linux by default and leaves a device id
+    # in $TMPDIR/.ses at import; loading a model through anomalynav must do neither
+    code = ("import os\nfrom anomalynav.deploy.runtime import OnnxDetector\n"
+            "try:\n    OnnxDetector.load('missing.onnx')\nexcept Exception:\n    pass\n"
+            "print(os.environ['ORT_DISABLE_TELEMETRY'])\n")
+    env = {k: v for k, v in os.environ.items() if k != "ORT_DISABLE_TELEMETRY"}
+    for user in (None, "0"):
+        tmp = tmp_path / f"tmp{user}"
+        tmp.mkdir()
+        extra = {} if user is None else {"ORT_DISABLE_TELEMETRY": user}
+        run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                             env={**env, **extra, "TMPDIR": str(tmp)}, check=True, timeout=120)
+        # a user who set the variable is obeyed; otherwise it is off and nothing is left
+        assert run.stdout.strip() == (user or "1")
+        if user is None:
+            assert sorted(p.name for p in tmp.iterdir()) == []

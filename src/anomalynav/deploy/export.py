@@ -44,7 +44,12 @@ import torch.nn.functional as F
 from torch import nn
 
 from anomalynav.atomic import atomic_file
-from anomalynav.deploy.runtime import ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY
+from anomalynav.deploy.runtime import (
+    ONNX_FORMAT,
+    ONNX_FORMAT_VERSION,
+    ONNX_META_KEY,
+    onnx_runtime,
+)
 from anomalynav.errors import InputError
 from anomalynav.models.anomaly import AnomalyModel, refine_cells
 from anomalynav.models.autoencoder import subpixel
@@ -222,9 +227,7 @@ def _check_parity(graph: DenseScores, written: Path, to: Path, channels: int) ->
     """Largest difference of ONNX Runtime's cell scores (graph file ``written``) from
     torch's, relative to the spread of torch's scores; InputError naming ``to`` above
     ``PARITY_RTOL``."""
-    import onnxruntime as ort
-
-    session = ort.InferenceSession(str(written), providers=["CPUExecutionProvider"])
+    session = onnx_runtime().InferenceSession(str(written), providers=["CPUExecutionProvider"])
     pairs = []
     for x in _parity_inputs(channels):
         expected = graph.model.score_cells(torch.from_numpy(x), graph.step).numpy()

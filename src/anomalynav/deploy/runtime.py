@@ -11,7 +11,9 @@ cells placed on pixels by the same functions as the torch backend (``models.inpu
 from __future__ import annotations
 
 import json
+import os
 from pathlib import Path
+from types import ModuleType
 from typing import Any
 
 import numpy as np
@@ -37,12 +39,23 @@ from anomalynav.models.inputs import (
 from anomalynav.models.methods import Method, method_spec
 
 __all__ = ["ONNX_FORMAT", "ONNX_FORMAT_VERSION", "ONNX_META_KEY", "ONNX_SUFFIX",
-           "OnnxDetector", "load_model"]
+           "OnnxDetector", "load_model", "onnx_runtime"]
 
 #: File suffix that selects this backend wherever a model is given.
 ONNX_SUFFIX = ".onnx"
 #: ``format`` and version of the JSON an exported graph carries, and its metadata key.
 ONNX_FORMAT, ONNX_FORMAT_VERSION, ONNX_META_KEY = "anomalynav.onnx", 1, "anomalynav"
+
+
+def onnx_runtime() -> ModuleType:
+    """The ``onnxruntime`` module, its telemetry off unless the user set
+    ``ORT_DISABLE_TELEMETRY`` themselves: since 1.29 ONNX Runtime on Linux uploads usage events
+    to Microsoft by default and writes a device-id file (``$TMPDIR/.ses``) at import, which a
+    robot scoring frames has no business doing."""
+    os.environ.setdefault("ORT_DISABLE_TELEMETRY", "1")
+    import onnxruntime
+
+    return onnxruntime
 
 
 def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
@@ -113,8 +126,7 @@ class OnnxDetector:
         """Open ``path`` on ONNX Runtime's CPU provider with ``threads`` intra-op threads
         (default: ``cores.current_threads()``, what ``--threads`` set, else one per usable
         core); InputError naming it if unusable."""
-        import onnxruntime as ort
-
+        ort = onnx_runtime()
         path = Path(path)
         if not path.is_file():
             raise InputError("missing ONNX model file", path)
