@@ -13,7 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 
 __all__ = ["MAX_JSON_BYTES", "finite_number", "read_json", "read_json_object"]
 
@@ -41,8 +41,7 @@ def read_json(path: str | Path, *, what: str = "JSON file", max_bytes: int = MAX
         raise InputError(f"{what} not found", path) from None
     except OSError as exc:
         raise InputError(f"cannot read {what}: {exc.strerror}", path) from None
-    if not path.is_file():
-        raise InputError(f"{what} is not a file", path)
+    check_regular(path, what)
     if size > max_bytes:
         raise InputError(f"{what} is {size / 2**20:.0f} MiB, more than the "
                          f"{max_bytes / 2**20:.0f} MiB this reader accepts", path)

@@ -18,7 +18,7 @@ import typer
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
 from anomalynav.atomic import check_apart, public_path
-from anomalynav.errors import InputError, Terminated, naming, os_error_line
+from anomalynav.errors import InputError, Terminated, check_regular, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
@@ -87,9 +87,9 @@ def _model_path(path: Path) -> Path:
     from anomalynav.deploy.runtime import ONNX_SUFFIX
 
     if path.suffix == ONNX_SUFFIX:
-        if not path.is_file():
-            raise InputError("ONNX model file does not exist" if not path.exists()
-                             else "ONNX model is not a file", path)
+        if not path.exists():
+            raise InputError("ONNX model file does not exist", path)
+        check_regular(path, "ONNX model")
         return path
     return _existing_dir(path, "run")
 
