@@ -94,6 +94,64 @@ def test_fals_normals_of_planes_within_one_degree(name):
     assert err.max() < 0.01  # noise-free: only float32 depth rounding remains (~1e-4 deg)
 
 
+def _direct_fals(d: np.ndarray, R: np.ndarray, i: int, j: int, window: int = 15):
+    """The FALS normal of pixel (i, j) by a direct least-squares fit over its window, or
+    None where fals_normals must call it invalid: the oracle for the running sums."""
+    r = window // 2
+    apart = lambda a, b: (a > 0) & (b > 0) & ((a > 1.25 * b) | (b > 1.25 * a))  # noqa: E731
+    jump = np.zeros(d.shape, bool)
+    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
+                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
+        pair = apart(d[a], d[b])
+        jump[a] |= pair
+        jump[b] |= pair
+    rows, cols = slice(max(i - r, 0), i + r + 1), slice(max(j - r, 0), j + r + 1)
+    vv, uu = np.nonzero(d[rows, cols] > 0)
+    vv, uu = vv + rows.start, uu + cols.start
+    if d[i, j] <= 0 or jump[rows, cols].any() or len(vv) < 0.5 * window**2:
+        return None
+    A = np.stack([np.ones(len(vv)), uu - j, vv - i], axis=1).astype(np.float64)
+    cov = np.cov(A[:, 1:].T, bias=True)
+    if np.linalg.det(cov) <= 0.05 * ((window**2 - 1) / 12.0) ** 2:
+        return None
+    (w0, gu, gv), *_ = np.linalg.lstsq(A, 1.0 / d[vv, uu].astype(np.float64), rcond=None)
+    n = np.array([K[0, 0] * gu, K[1, 1] * gv, w0 - gu * (j - K[0, 2]) - gv * (i - K[1, 2])])
+    return -(R @ n) / np.linalg.norm(n)
+
+
+def test_fals_running_sums_match_a_direct_fit_at_band_edges_and_any_thread_count():
+    """Holes, depth jumps and noise; pixels on the bands' first and last rows and at the
+    image border agree with a per-pixel least-squares fit, and the normals are the same
+    bytes with 1 and 2 threads (the bands are fixed, not one per thread)."""
+    from anomalynav.cores import thread_limit
+
+    rng = np.random.default_rng(5)
+    R, n, dist = PLANES["oblique"]
+    depth = plane_depth(R, n, dist)
+    depth = depth * (1 + 0.05 * np.sin(np.arange(W) / 40.0))[None, :]
+    depth = (depth + rng.normal(size=depth.shape) * 0.002 * depth**2).astype(np.float32)
+    depth[rng.random(depth.shape) < 0.08] = 0  # holes
+    depth[100:140, 300:360] *= 0.6  # a box in front: depth jumps around it, across a band edge
+    with thread_limit(1):
+        one, valid = fals_normals(depth, K, R)
+    with thread_limit(2):
+        two, valid2 = fals_normals(depth, K, R)
+    assert np.array_equal(one, two) and np.array_equal(valid, valid2)
+    edges = [0, 3, mod.BAND_ROWS - 1, mod.BAND_ROWS, 2 * mod.BAND_ROWS + 1, H - 1]
+    pixels = [(i, j) for i in edges for j in (0, 5, 290, 330, 423, W - 1)]
+    # windows whose last row or column just reaches one side of the box's edge
+    pixels += [(120, 292), (120, 293), (120, 367), (92, 330), (93, 330), (147, 330)]
+    pixels += [tuple(p) for p in rng.integers((0, 0), (H, W), (150, 2))]
+    checked = 0
+    for i, j in pixels:
+        expected = _direct_fals(depth, R, i, j)
+        assert valid[i, j] == (expected is not None), (i, j)
+        if expected is not None:
+            assert angle_deg(one[i, j], expected) < 1e-3, (i, j)
+            checked += 1
+    assert checked > 60  # most of the sample is a fitted normal, not only invalid pixels
+
+
 @pytest.mark.parametrize("window", [5, 11, 21, 31])
 def test_window_is_configurable_and_well_conditioned(window):
     R, n, dist = PLANES["oblique"]

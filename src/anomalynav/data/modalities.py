@@ -10,14 +10,15 @@ raw frame into the network input exactly as the model's training patches were ma
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import asdict, dataclass, fields
 from typing import Any
 
-import cv2
 import numba
 import numpy as np
 
 from anomalynav.camera import ray_axes
+from anomalynav.cores import current_threads
 from anomalynav.data.depthclean import speckles_filled
 from anomalynav.errors import InputError
 from anomalynav.jsonfile import finite_number
@@ -241,12 +242,6 @@ def gravity_points(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray) -> np.nda
     return out
 
 
-def _box(a: np.ndarray, window: int, out: np.ndarray | None = None) -> np.ndarray:
-    """Un-normalised window sum, zeros outside the image (same dtype in and out)."""
-    return cv2.boxFilter(a, -1, (window, window), dst=out, normalize=False,
-                         borderType=cv2.BORDER_CONSTANT)
-
-
 def fals_normals(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
                  window: int = DEFAULT_WINDOW, min_valid_fraction: float = 0.5,
                  max_jump: float = DEFAULT_MAX_JUMP) -> tuple[np.ndarray, np.ndarray]:
@@ -261,12 +256,15 @@ def fals_normals(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
     is ~(N^2-1)/12 I, condition ~1, instead of FALS's M (~1e4 at 15 px, ~1e5 at 5 px). The
     residual is in inverse depth, which for stereo has depth-independent noise (sigma_z ~ z^2),
     so the unweighted fit is the right one (FALS weights by 1/|q|^2, nearly constant in a
-    window). Holes: nine masked window sums (count, u, v, uu, uv, vv, w, uw, vw), each one
-    ``cv2.boxFilter`` (zero padding), so the cost does not depend on the window; the per-pixel
-    terms and the 2x2 solves are single numba passes. The sums are float64 because the
-    centred moments are small differences of large sums (~1e-5 relative): float32 sums give
-    up to 0.2 deg error on noise-free planes at 15 px (measured), float64 ~1e-4 deg.
-    ~25 ms at 848x480 on one core.
+    window). Holes: nine masked window sums (count, u, v, uu, uv, vv, w, uw, vw; zero outside
+    the image), kept as running sums: each row's sums along the row from a prefix sum, the
+    window's as a running column sum over the last ``window`` rows, so the cost does not
+    depend on the window and no (9, H, W) array is made; one numba pass per band of
+    ``BAND_ROWS`` rows, the bands on ``cores.current_threads()`` threads (fixed bands: the
+    result does not depend on the thread count). The sums are float64 because the centred
+    moments are small differences of large sums (~1e-5 relative): float32 sums give up to
+    0.2 deg error on noise-free planes at 15 px (measured), float64 ~1e-4 deg.
+    ~14 ms at 848x480 on one core.
 
     A normal is invalid (zero) where: the pixel's depth is invalid; fewer than
     ``min_valid_fraction`` of the window's pixels have depth (outside the image counts as
@@ -302,93 +300,115 @@ def fals_normals(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
     H, W = d.shape
     fx, fy, cx, cy = float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2])
 
-    # One pass for the per-pixel terms (count, u, v, uu, uv, vv, w, uw, vw; pixel coordinates
-    # centred on the image) and the depth-jump flags, then 10 box filters, then one pass
-    # solving the 2x2 systems. float64 throughout the sums (see above).
-    terms = np.empty((9, H, W), dtype=np.float64)
-    jump = np.zeros((H, W), dtype=np.float32)
-    _fals_terms(d, 1.0 + float(max_jump), terms, jump)
-    sums = np.empty_like(terms)
-    for k in range(9):
-        _box(terms[k], window, out=sums[k])
-    jumps_in_window = _box(jump, window)
-    full_var = (window * window - 1) / 12.0
+    ratio, full_var = 1.0 + float(max_jump), (window * window - 1) / 12.0
     out = np.empty((H, W, 3), dtype=np.float32)
     ok = np.empty((H, W), dtype=np.bool_)
-    _fals_solve(sums, jumps_in_window, d, min_valid_fraction * window * window - 1e-6,
-                _MIN_DET_SHARE * full_var * full_var, fx, fy, cx, cy, R, out, ok)
+
+    def band(r0: int) -> None:
+        _fals_band(d, ratio, window, min_valid_fraction * window * window - 1e-6,
+                   _MIN_DET_SHARE * full_var * full_var, (fx, fy, cx, cy), R,
+                   (r0, min(r0 + BAND_ROWS, H)), out, ok)
+
+    starts = range(0, H, BAND_ROWS)
+    threads = min(current_threads(), len(starts))
+    if threads > 1:
+        with ThreadPoolExecutor(threads, thread_name_prefix="fals") as pool:
+            list(pool.map(band, starts))
+    else:
+        for r0 in starts:
+            band(r0)
     return out, ok
 
 
-@numba.njit(cache=True, nogil=True)
-def _fals_terms(d: np.ndarray, ratio: float, terms: np.ndarray, jump: np.ndarray) -> None:
-    """Fill ``terms`` (9, H, W) with the masked FALS terms and flag depth jumps in ``jump``."""
-    H, W = d.shape
-    uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
-    for i in range(H):
-        dv = i - vc
-        for j in range(W):
-            z = d[i, j]
-            if z > 0.0:
-                du = j - uc
-                w = 1.0 / z
-                terms[0, i, j] = 1.0
-                terms[1, i, j] = du
-                terms[2, i, j] = dv
-                terms[3, i, j] = du * du
-                terms[4, i, j] = du * dv
-                terms[5, i, j] = dv * dv
-                terms[6, i, j] = w
-                terms[7, i, j] = w * du
-                terms[8, i, j] = w * dv
-                if j + 1 < W:
-                    z2 = d[i, j + 1]
-                    if z2 > 0.0 and (z > ratio * z2 or z2 > ratio * z):
-                        jump[i, j] = 1.0
-                        jump[i, j + 1] = 1.0
-                if i + 1 < H:
-                    z2 = d[i + 1, j]
-                    if z2 > 0.0 and (z > ratio * z2 or z2 > ratio * z):
-                        jump[i, j] = 1.0
-                        jump[i + 1, j] = 1.0
-            else:
-                for k in range(9):
-                    terms[k, i, j] = 0.0
+#: Rows of one FALS band: the unit of its parallel work (each band starts its running
+#: window sums afresh, ``window - 1`` rows of extra work).
+BAND_ROWS = 120
 
 
 @numba.njit(cache=True, nogil=True)
-def _fals_solve(sums: np.ndarray, jumps: np.ndarray, d: np.ndarray, min_count: float,
-                min_det: float, fx: float, fy: float, cx: float, cy: float, R: np.ndarray,
-                out: np.ndarray, ok: np.ndarray) -> None:
-    """Per pixel: centred moments, 2x2 solve for the inverse-depth gradient, unit normal."""
+def _apart(z1: float, z2: float, ratio: float) -> bool:
+    """Two depths (0 = none) on different surfaces: both valid, one beyond ratio x the other."""
+    return (z1 > 0.0) & (z2 > 0.0) & ((z1 > ratio * z2) | (z2 > ratio * z1))
+
+
+@numba.njit(cache=True, nogil=True)
+def _row_sums(d: np.ndarray, ratio: float, y: int, r: int, prefix: np.ndarray,
+              out: np.ndarray) -> None:
+    """out[j] = the (count, u, v, uu, uv, vv, w, uw, vw, jump) terms of row y summed over
+    columns j-r..j+r (zero outside the image); u, v pixel coordinates centred on the image,
+    w = 1/z, jump = 1 where the pixel and one of its 4-neighbours lie apart. ``prefix``:
+    (W + 1, 10) scratch."""
     H, W = d.shape
     uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
-    for i in range(H):
+    dv = y - vc
+    up, down = max(y - 1, 0), min(y + 1, H - 1)  # the row itself is never apart from itself
+    prefix[0, :] = 0.0
+    for x in range(W):
+        z = d[y, x]
+        if z > 0.0:
+            left = d[y, x - 1] if x > 0 else 0.0
+            right = d[y, x + 1] if x + 1 < W else 0.0
+            jump = 1.0 if (_apart(z, left, ratio) | _apart(z, right, ratio)
+                           | _apart(z, d[up, x], ratio) | _apart(z, d[down, x], ratio)) else 0.0
+            du, w = x - uc, 1.0 / z
+            t = (1.0, du, dv, du * du, du * dv, dv * dv, w, w * du, w * dv, jump)
+            for k in range(10):
+                prefix[x + 1, k] = prefix[x, k] + t[k]
+        else:
+            prefix[x + 1, :] = prefix[x, :]
+    for j in range(W):
+        lo, hi = max(j - r, 0), min(j + r + 1, W)
+        for k in range(10):
+            out[j, k] = prefix[hi, k] - prefix[lo, k]
+
+
+@numba.njit(cache=True, nogil=True)
+def _fals_band(d: np.ndarray, ratio: float, window: int, min_count: float, min_det: float,
+               camera: tuple[float, float, float, float], R: np.ndarray,
+               rows: tuple[int, int], out: np.ndarray, ok: np.ndarray) -> None:
+    """Normals of rows [rows[0], rows[1]): running window sums, then per pixel the centred
+    moments, the 2x2 solve for the inverse-depth gradient and the unit normal."""
+    H, W = d.shape
+    fx, fy, cx, cy = camera
+    r0, r1 = rows
+    r = window // 2
+    uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
+    ring = np.zeros((window, W, 10))  # row sums of the window's rows, slot y % window
+    prefix = np.empty((W + 1, 10))
+    col = np.zeros((W, 10))
+    for y in range(max(r0 - r, 0), min(r0 + r, H)):
+        _row_sums(d, ratio, y, r, prefix, ring[y % window])
+        col += ring[y % window]
+    for i in range(r0, r1):
+        if i + r < H:
+            slot = ring[(i + r) % window]
+            _row_sums(d, ratio, i + r, r, prefix, slot)
+            col += slot
         dv = i - vc
         for j in range(W):
             out[i, j, 0] = 0.0
             out[i, j, 1] = 0.0
             out[i, j, 2] = 0.0
             ok[i, j] = False
-            s = sums[0, i, j]
-            if d[i, j] <= 0.0 or jumps[i, j] > 0.5 or s < min_count:
+            s = col[j, 0]
+            if d[i, j] <= 0.0 or col[j, 9] > 0.5 or s < min_count:
                 continue
             inv = 1.0 / s
-            mu = sums[1, i, j] * inv
-            mv = sums[2, i, j] * inv
-            mw = sums[6, i, j] * inv
-            cuu = sums[3, i, j] * inv - mu * mu
-            cuv = sums[4, i, j] * inv - mu * mv
-            cvv = sums[5, i, j] * inv - mv * mv
-            cuw = sums[7, i, j] * inv - mu * mw
-            cvw = sums[8, i, j] * inv - mv * mw
+            mu = col[j, 1] * inv
+            mv = col[j, 2] * inv
+            mw = col[j, 6] * inv
+            cuu = col[j, 3] * inv - mu * mu
+            cuv = col[j, 4] * inv - mu * mv
+            cvv = col[j, 5] * inv - mv * mv
+            cuw = col[j, 7] * inv - mu * mw
+            cvw = col[j, 8] * inv - mv * mw
             det = cuu * cvv - cuv * cuv
             if det <= min_det:
                 continue  # valid pixels (nearly) collinear: no plane
-            gu = (cvv * cuw - cuv * cvw) / det
-            gv = (cuu * cvw - cuv * cuw) / det
-            du = j - uc
-            w0 = mw + gu * (du - mu) + gv * (dv - mv)  # fitted 1/z at this pixel
+            inv_det = 1.0 / det
+            gu = (cvv * cuw - cuv * cvw) * inv_det
+            gv = (cuu * cvw - cuv * cuw) * inv_det
+            w0 = mw + gu * (j - uc - mu) + gv * (dv - mv)  # fitted 1/z at this pixel
             if w0 <= 0.0:
                 continue  # fitted plane not in front of the camera
             # n~ = [fx gu, fy gv, c] with n~ . q = 1/z on the plane; it points away from the
@@ -399,10 +419,13 @@ def _fals_solve(sums: np.ndarray, jumps: np.ndarray, d: np.ndarray, min_count: f
             norm = np.sqrt(nx * nx + ny * ny + nz * nz)
             if not norm > 0.0:
                 continue
-            nx, ny, nz = -nx / norm, -ny / norm, -nz / norm
+            scale = -1.0 / norm
+            nx, ny, nz = nx * scale, ny * scale, nz * scale
             for k in range(3):
                 out[i, j, k] = R[k, 0] * nx + R[k, 1] * ny + R[k, 2] * nz
             ok[i, j] = True
+        if i - r >= 0:
+            col -= ring[(i - r) % window]
 
 
 @dataclass(frozen=True, eq=False)
