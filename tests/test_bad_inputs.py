@@ -73,7 +73,7 @@ MARKER_TEXT = "someone else's file: must survive\n"
 NO_PROGRESS = "--no-progress"
 TEMP_NAME = re.compile(r"^\..*(tmp|\.old-)")
 FAMILIES = ("simulate", "show", "extract", "ingest", "train", "evaluate", "infer", "map",
-            "plan", "export", "study", "demo", "export-model", "online")
+            "plan", "export", "study", "demo", "export-model", "online", "navigate")
 
 
 # ============================================================================ the world
@@ -675,6 +675,9 @@ def _base(family: str, rng: random.Random, world: World, target: str | None = No
     if family == "online":
         return (["online", _p("sortie"), "--from-scratch", "--min-rows", "10", "--out",
                  _p("out"), NO_PROGRESS], ("sortie",), ("out",), "infer")
+    if family == "navigate":  # two simulated seconds: three frames, scored, fused, walked
+        return (["navigate", _p("run"), "--out", _p("out"), "--time-limit", "2",
+                 NO_PROGRESS], ("run",), ("out",), "navigate")
     raise ValueError(family)
 
 
@@ -711,6 +714,7 @@ TARGETS: dict[str, tuple[tuple[str, str], ...]] = {
     "infer": (*RUN_TARGETS, *SORTIE_TARGETS),
     "export-model": RUN_TARGETS,
     "online": SORTIE_TARGETS,
+    "navigate": RUN_TARGETS,
     "map": (*RUN_TARGETS, *SORTIE_TARGETS),
     "plan": MAP_TARGETS,
     "export": (*INFER_TARGETS, *MAP_TARGETS, ("sortie", "sortie/sortie.json"),
@@ -785,11 +789,18 @@ OPTIONS: dict[str, list[tuple[str, Any]]] = {
                ("--replay-rows", ["-1", str(10**30)]),
                ("--prior-weight", "float"), ("--seed", ["-1"]),
                ("--modalities", ["", "XYZ", "RGB+RGB"]), ("--model", [_p("nope"), _p("sortie")])],
+    "navigate": [("--time-limit", "float"), ("--frame-interval", "float"),
+                 ("--footprint", "float"), ("--unknown-cost", "float"),
+                 ("--decisive-range", ["nan", "inf", "-1", "1e308"]),
+                 ("--world-seed", ["-1", str(10**30)]), ("--seed", ["-1", str(10**30)]),
+                 ("--condition", ["snow", ""]),
+                 ("--start", ["nan,nan", "1e308,0", "1,2,3", "x,y", "-5,-5"]),
+                 ("--goal", ["inf,0", "1e30,1e30", "0.5,0.5"]), ("--device", ["tpu"])],
 }
 #: Output-location cases: (name, how the output path is replaced).
 OUT_CASES = ("marker", "dot", "input", "inside_input", "file")
 FOLDER_OUT = {"simulate", "extract", "ingest", "train", "infer", "map", "demo", "plan",
-              "study", "online"}
+              "study", "online", "navigate"}
 
 
 def _study_argv(option: str, world: World) -> tuple[list[str], tuple[str, ...],
@@ -1306,6 +1317,16 @@ def _check_output(check: str, out: Path, outcome: Outcome, world_root: Path) -> 
         probe = load_anna(world_root / "patches", ["pos"], modalities=det.modalities,
                           progress=False)
         problems += _finite("scores of valid patches", det.score(probe))
+    elif check == "navigate":
+        from anomalynav.data.artifacts import read_path_csv
+
+        record = _strict_json(out / "navigate.json")
+        if record.get("outcome") not in ("reached", "stuck", "time limit"):
+            problems.append(f"navigate.json outcome {record.get('outcome')!r}")
+        problems += _finite("walked path", read_path_csv(out / "path.csv"))
+        problems += _check_output("map", out / "map", outcome, world_root)
+        if len(read_sortie(out / "sortie")) == 0:
+            problems.append("a walked sortie without frames")
     elif check == "demo" and not (out / "report.html").is_file():
         problems.append("no report.html")
     return problems

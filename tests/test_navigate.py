@@ -264,7 +264,11 @@ def test_navigate_online_refuses_what_it_cannot_adapt(tmp_path, capsys) -> None:
 @pytest.mark.parametrize("args, message", [
     (["--truth-labels", "RUN"], "not both"),
     ([], "not both"),
-    (["--truth-labels", "--start", "21.5,12"], "is on a hazard"),
+    (["--truth-labels", "--start", "21.5,12"], "--start (21.5, 12) is on a hazard"),
+    (["--truth-labels", "--goal", "-5,-5"], "--goal (-5, -5) is not inside the world"),
+    (["--truth-labels", "--start", "nan,nan"], "--start (nan, nan) is not inside the world"),
+    (["--truth-labels", "--time-limit", "1e308"], "--time-limit must be in (0, 3600] s"),
+    (["--truth-labels", "--time-limit", "0"], "--time-limit must be in (0, 3600] s"),
     (["--truth-labels", "--goal", "x,y"], "not X,Y"),
     (["--truth-labels", "--condition", "snow"], "unknown condition"),
     (["--truth-labels", "--seed", "-1"], "--seed must be a non-negative integer"),

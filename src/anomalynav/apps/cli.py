@@ -61,7 +61,10 @@ def _choice(value: str, allowed: tuple[str, ...], what: str) -> str:
 #: Settings fields of ``navigate`` and ``online`` -> their options, for the messages.
 NAVIGATE_FLAGS = {"world_seed": "--world-seed", "seed": "--seed",
                   "frame_interval_s": "--frame-interval", "footprint_m": "--footprint",
-                  "unknown_cost": "--unknown-cost", "decisive_range_m": "--decisive-range"}
+                  "unknown_cost": "--unknown-cost", "decisive_range_m": "--decisive-range",
+                  "time_limit_s": "--time-limit"}
+#: navigate's start and goal are checked on the world, once it is built.
+ENDS_FLAGS = {"start_xy": "--start", "goal_xy": "--goal"}
 ONLINE_FLAGS = {"buffer_frames": "--buffer-frames", "recent_rows": "--recent-rows",
                 "replay_rows": "--replay-rows", "prior_weight": "--prior-weight",
                 "min_rows": "--min-rows", "seed": "--seed"}
@@ -720,8 +723,8 @@ def navigate(
     frame_interval: Annotated[float, typer.Option(
         help="Seconds between frames; the robot walks 0.6 m/s.")] = 1.0,
     time_limit: Annotated[float | None, typer.Option(
-        help="Give up after this many simulated seconds, checked at each frame (default: "
-             "60 + 3 x the straight distance at walking speed).")] = None,
+        help="Give up after this many simulated seconds (at most 3600), checked at each "
+             "frame (default: 60 + 3 x the straight distance at walking speed).")] = None,
     footprint: Annotated[float, typer.Option(
         help="Radius (m) around the body where its feet may land: the planner treats each "
              "cell as the worst cell within it.")] = 0.5,
@@ -761,9 +764,10 @@ def navigate(
             decisive_range_m=decisive_range)
     if run_dir is not None:
         _model_path(run_dir)
-    result = run_navigation(run_dir, out, settings,
-                            device=None if device is None else str(parse_device(device)),
-                            progress=progress)
+    with naming(None, ENDS_FLAGS):
+        result = run_navigation(run_dir, out, settings,
+                                device=None if device is None else str(parse_device(device)),
+                                progress=progress)
     typer.echo(f"{result['outcome']} ({result['detail'] or 'goal'}): walked "
                f"{result['path_length_m']:.1f} m in {result['sim_time_s']:.0f} s, "
                f"{result['hazard_footholds']} of {result['footholds']} footholds on hazards; "

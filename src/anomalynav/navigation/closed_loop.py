@@ -53,6 +53,12 @@ __all__ = ["Loop", "LoopState", "NavigateSettings", "Observer", "OnlineObserver"
 _PHASE, _FRAME = 2, 3
 
 
+#: Longest time limit (simulated s): an hour's walk is 2 km in a 40 m world, and its sortie
+#: (a frame a second, ~1.1 MB each) about 4 GB; without a bound a robot that never gets
+#: stuck and never arrives would walk on until the disk is full.
+MAX_TIME_LIMIT_S = 3600.0
+
+
 @dataclass(frozen=True)
 class NavigateSettings:
     """One closed-loop run, checked once on construction (``InputError`` names the value).
@@ -63,7 +69,7 @@ class NavigateSettings:
         seed: gait phase and sensor noise.
         frame_interval_s: seconds between frames (the robot walks speed x this per frame).
         time_limit_s: stop after this much simulated time; default 60 s + 3 x the straight
-            distance at walking speed.
+            distance at walking speed; at most ``MAX_TIME_LIMIT_S``.
         goal_tolerance_m: the goal is reached within this distance of the body.
         footprint_m: radius the feet can land in around the body (its hips are 0.40 m
             out): the planner sees each cell as the worst cell within this radius.
@@ -122,9 +128,10 @@ class NavigateSettings:
             v = getattr(self, name)
             if not (isinstance(v, int | float) and math.isfinite(v) and 0 <= v <= 2):
                 raise InputError(f"{name} must be in [0, 2] m, got {v!r}")
-        if self.time_limit_s is not None and not (math.isfinite(self.time_limit_s)
-                                                  and self.time_limit_s > 0):
-            raise InputError(f"time limit must be > 0 s, got {self.time_limit_s!r}")
+        t = self.time_limit_s
+        if t is not None and not (isinstance(t, int | float) and math.isfinite(t)
+                                  and 0 < t <= MAX_TIME_LIMIT_S):
+            raise InputError(f"time_limit_s must be in (0, {MAX_TIME_LIMIT_S:g}] s, got {t!r}")
         checked_cell_step(self.cell_step)
         if not (isinstance(self.despeckle_cells, int) and self.despeckle_cells in (1, 3, 5)):
             raise InputError(f"despeckle_cells must be 1 (off), 3 or 5, got "

@@ -66,17 +66,18 @@ def _ends(world: Any, settings: NavigateSettings) -> tuple[np.ndarray, np.ndarra
     must lie on ground-truth traversable ground inside the world."""
     truth = world.truth
     ends = []
-    for what, xy, default in (("start", settings.start_xy, world.route[0]),
-                              ("goal", settings.goal_xy, world.route[-1])):
+    for end, xy, default in (("start", settings.start_xy, world.route[0]),
+                             ("goal", settings.goal_xy, world.route[-1])):
+        what = f"the route's {end}" if xy is None else f"{end}_xy"  # the field given
         p = np.asarray(default if xy is None else xy, dtype=np.float64)
         x0, x1, y0, y1 = map_grid(truth, settings.resolution).extent
         if not (x0 + 1 <= p[0] <= x1 - 1 and y0 + 1 <= p[1] <= y1 - 1):
-            raise InputError(f"the {what} ({p[0]:g}, {p[1]:g}) is not inside the world "
+            raise InputError(f"{what} ({p[0]:g}, {p[1]:g}) is not inside the world "
                              f"(x {x0 + 1:g}..{x1 - 1:g}, y {y0 + 1:g}..{y1 - 1:g} m)")
         if truth.hazard_at(p[None])[0] != 0:
-            raise InputError(f"the {what} ({p[0]:g}, {p[1]:g}) is on a hazard")
-        if what == "start" and not start_is_clear(truth, p, settings.start_clear_m):
-            raise InputError(f"the start ({p[0]:g}, {p[1]:g}) has a hazard within "
+            raise InputError(f"{what} ({p[0]:g}, {p[1]:g}) is on a hazard")
+        if end == "start" and not start_is_clear(truth, p, settings.start_clear_m):
+            raise InputError(f"{what} ({p[0]:g}, {p[1]:g}) has a hazard within "
                              f"{settings.start_clear_m:g} m: the robot must start on clear "
                              "ground (its camera cannot see the ground under and just "
                              "around it)")
