@@ -234,7 +234,7 @@ def test_unreadable_or_wrong_frame_png(
     _corrupt(root, "frames/000000_rgb.png", b"not a png at all")
     cv2.imwrite(str(root / "frames" / "000001_depth.png"), np.zeros((H, W), np.uint8))
     s = read_sortie(root)
-    with pytest.raises(InputError, match="unreadable PNG") as err:
+    with pytest.raises(InputError, match="unreadable frame file: cannot decode it") as err:
         s.frame(0)
     assert err.value.path.name == "000000_rgb.png"
     with pytest.raises(InputError, match="uint16") as err:

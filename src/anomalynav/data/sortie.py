@@ -280,9 +280,7 @@ class Sortie:
 
 def _read_png(path: Path, flags: int, shape: tuple[int, ...], dtype: type) -> np.ndarray:
     """Read a PNG with OpenCV and check its shape and dtype; InputError naming the file."""
-    if not path.exists():
-        raise InputError("missing frame file", path)
-    img = read_png(path, flags)
+    img = read_png(path, flags, what="frame file")
     if img.shape != shape or img.dtype != dtype:
         raise InputError(f"expected {np.dtype(dtype).name} image of shape {shape}, found "
                          f"{img.dtype.name} {img.shape}", path)

@@ -49,8 +49,8 @@ from anomalynav.metrics import (
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel, checked_cell_step
 
-__all__ = ["PixelEvaluation", "check_labelled", "evaluate_pixels", "infer_frames",
-           "infer_sortie", "model_record", "overlay", "score_maps"]
+__all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
+           "model_record", "overlay", "score_maps"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -298,11 +298,10 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
     return ScoreMaps(sortie=sortie, model=model_record(det, run), maps=maps)
 
 
-def check_labelled(sortie_path: str | Path, every: int) -> None:
+def _check_labelled(sortie: Sortie, every: int) -> None:
     """InputError naming the first label image missing among the frames ``infer_sortie``
     would score with ``every`` (``--evaluate`` needs them all), before anything is written."""
     _check_every(every)
-    sortie = read_sortie(sortie_path)
     for i in range(0, len(sortie), every):
         path = sortie.frame_path(i, "label")
         if not path.is_file():
@@ -339,7 +338,8 @@ def _geometry(cell_step: int) -> dict[str, Any]:
 
 def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, out: str | Path, *,
                  threshold: float | None = None, every: int = 1, cell_step: int = 1,
-                 overlays: bool = True, progress: bool = True) -> dict[str, Any]:
+                 overlays: bool = True, require_labels: bool = False,
+                 progress: bool = True) -> dict[str, Any]:
     """Score every frame of a sortie densely and write an infer folder (``infer``).
 
     The folder (``anomalynav.data.artifacts``: score maps, overlays, infer.json) is written
@@ -358,6 +358,8 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
         cell_step: score every n-th cell and interpolate (``infer_frames``; recorded in
             infer.json's ``geometry``). Pixels without depth are unknown (NaN).
         overlays: also write the overlay PNGs.
+        require_labels: refuse, before anything is written, a sortie whose frames to score
+            lack a ground-truth label image (``--evaluate``).
         progress: tqdm bar.
     Returns:
         The summary written to ``infer.json``.
@@ -366,6 +368,8 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
     det = _detector(run_dir)
     sortie_path, out = Path(sortie_path), Path(out)
     sortie = read_sortie(sortie_path)
+    if require_labels:
+        _check_labelled(sortie, every)
     check_infer_out(out, sortie_path)
     if isinstance(run_dir, str | os.PathLike):
         check_apart(out, run_dir, "model", inside_ok=True)
