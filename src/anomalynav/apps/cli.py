@@ -458,15 +458,18 @@ def infer(
     _model_path(run_dir)
     _existing_dir(sortie, "sortie")
     check_apart(out, run_dir, "model", inside_ok=True)
+    from anomalynav.data.sortie import read_sortie
     from anomalynav.models.inputs import checked_cell_step
-    from anomalynav.pipeline.infer import infer_sortie
+    from anomalynav.pipeline.infer import check_labelled, infer_sortie
 
     checked_cell_step(cell_step, "--cell-step")
     det = _load_detector(run_dir, device)
     with naming(sortie):  # --threshold, --every: about what they make of this sortie
-        summary = infer_sortie(det, sortie, out, threshold=threshold, every=every,
-                               cell_step=cell_step, require_labels=evaluate,
-                               progress=progress)
+        frames = read_sortie(sortie)
+        if evaluate:
+            check_labelled(frames, every)
+        summary = infer_sortie(det, frames, out, threshold=threshold, every=every,
+                               cell_step=cell_step, progress=progress)
         typer.echo(f"score maps and overlays in {out}")
         if evaluate:  # from the score maps just computed, not scored again
             if summary["pixel_metrics"] is None:

@@ -49,8 +49,8 @@ from anomalynav.metrics import (
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.inputs import ScoringModel, checked_cell_step
 
-__all__ = ["PixelEvaluation", "evaluate_pixels", "infer_frames", "infer_sortie",
-           "model_record", "overlay", "score_maps"]
+__all__ = ["PixelEvaluation", "check_labelled", "evaluate_pixels", "infer_frames",
+           "infer_sortie", "model_record", "overlay", "score_maps"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -251,7 +251,7 @@ def evaluate_pixels(det: ScoringModel | str | os.PathLike[str], sortie_path: str
     (``infer_sortie`` computes the same metrics while it writes, without scoring again.)
     """
     det = _detector(det)
-    sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
+    sortie = _sortie(sortie_path)
     ev = PixelEvaluation(stride, float(det.threshold_))
     for _, frame, scores in infer_frames(det, sortie, every=every, valid_from=valid_from,
                                          progress=progress):
@@ -290,7 +290,7 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
     when the result's ``maps`` is iterated (once).
     """
     det = _detector(model)
-    sortie = sortie_path if isinstance(sortie_path, Sortie) else read_sortie(sortie_path)
+    sortie = _sortie(sortie_path)
     _check_every(every, sortie.root)
     run = model if isinstance(model, str | os.PathLike) else None
     maps = ((frame.index, scores) for _, frame, scores
@@ -298,7 +298,12 @@ def score_maps(model: ScoringModel | str | os.PathLike[str], sortie_path: str | 
     return ScoreMaps(sortie=sortie, model=model_record(det, run), maps=maps)
 
 
-def _check_labelled(sortie: Sortie, every: int) -> None:
+def _sortie(sortie: str | Path | Sortie) -> Sortie:
+    """The sortie given, or read from the folder given (the callers take either)."""
+    return sortie if isinstance(sortie, Sortie) else read_sortie(sortie)
+
+
+def check_labelled(sortie: Sortie, every: int) -> None:
     """InputError naming the first label image missing among the frames ``infer_sortie``
     would score with ``every`` (``--evaluate`` needs them all), before anything is written."""
     _check_every(every)
@@ -336,10 +341,10 @@ def _geometry(cell_step: int) -> dict[str, Any]:
             "unknown": "NaN: no full 32x32 patch, or no depth"}
 
 
-def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, out: str | Path, *,
+def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path | Sortie,
+                 out: str | Path, *,
                  threshold: float | None = None, every: int = 1, cell_step: int = 1,
-                 overlays: bool = True, require_labels: bool = False,
-                 progress: bool = True) -> dict[str, Any]:
+                 overlays: bool = True, progress: bool = True) -> dict[str, Any]:
     """Score every frame of a sortie densely and write an infer folder (``infer``).
 
     The folder (``anomalynav.data.artifacts``: score maps, overlays, infer.json) is written
@@ -350,7 +355,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
     Args:
         run_dir: a model folder (``Detector.save``), an exported .onnx file or a fitted
             model (``ScoringModel``).
-        sortie_path: the sortie folder.
+        sortie_path: the sortie folder, or the sortie read from it (``read_sortie``).
         out: output folder.
         threshold: anomaly threshold for the overlays; default the model's ``threshold_``
             (a quantile of held-out positive scores, recorded in model.json).
@@ -358,19 +363,15 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
         cell_step: score every n-th cell and interpolate (``infer_frames``; recorded in
             infer.json's ``geometry``). Pixels without depth are unknown (NaN).
         overlays: also write the overlay PNGs.
-        require_labels: refuse, before anything is written, a sortie whose frames to score
-            lack a ground-truth label image (``--evaluate``).
         progress: tqdm bar.
     Returns:
         The summary written to ``infer.json``.
     """
     checked_cell_step(cell_step)
     det = _detector(run_dir)
-    sortie_path, out = Path(sortie_path), Path(out)
-    sortie = read_sortie(sortie_path)
-    if require_labels:
-        _check_labelled(sortie, every)
-    check_infer_out(out, sortie_path)
+    out = Path(out)
+    sortie = _sortie(sortie_path)
+    check_infer_out(out, sortie.root)
     if isinstance(run_dir, str | os.PathLike):
         check_apart(out, run_dir, "model", inside_ok=True)
     thr, source = _threshold(det, threshold)
@@ -390,7 +391,7 @@ def infer_sortie(run_dir: str | Path | ScoringModel, sortie_path: str | Path, ou
                 has_labels = False
         run = run_dir if isinstance(run_dir, str | os.PathLike) else None
         summary = {
-            "model": model_record(det, run).to_json(), "sortie": str(sortie_path.resolve()),
+            "model": model_record(det, run).to_json(), "sortie": str(sortie.root.resolve()),
             "threshold": {"value": thr, **source}, "geometry": _geometry(cell_step),
             "score": "higher = more anomalous", "frames": per_frame,
             "seconds": time.perf_counter() - t0,
