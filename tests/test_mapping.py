@@ -881,3 +881,26 @@ def test_a_step_in_height_is_untraversable_whatever_the_scores(rise: float,
     xy = tmap.grid.centre_of(*np.nonzero(low))
     assert len(xy) >= 16 and (np.abs(xy) < 0.5).all()  # the box and its edge cells
     assert (np.abs(xy).max(axis=1) > 0.15).all()
+
+
+def test_frame_cells_by_counting_and_by_sorting_agree(monkeypatch: pytest.MonkeyPatch) -> None:
+    """A frame's per-cell means come from counting when its cells are few (the usual frame)
+    and from sorting the distinct cells otherwise; both give the same map, to the bit."""
+    from anomalynav.pipeline import mapping
+
+    rng = np.random.default_rng(3)
+    T = pitched(0.0, 0.6, 35.0)
+    depth, _ = ground_frame(T, 0.0)
+    logit = np.where(depth > 0, rng.normal(0.0, 3.0, depth.shape), np.nan).astype(np.float32)
+    params = FusionParams(max_range_m=10.0, border_px=0, min_pixels=3, decisive_range_m=None)
+
+    def fused() -> tuple[np.ndarray, np.ndarray]:
+        fusion = FusionGrid(GridGeometry((-5.0, -5.0), 0.1, (100, 100)), K, params)
+        fusion.add_frame(depth, logit, T)
+        return fusion.L.copy(), fusion.count.copy()
+
+    counted = fused()
+    monkeypatch.setattr(mapping, "DENSE_CELLS", 0)
+    sorted_ = fused()
+    assert (counted[1] > 0).sum() > 200  # a real footprint, with cells below min_pixels too
+    assert np.array_equal(counted[0], sorted_[0]) and np.array_equal(counted[1], sorted_[1])

@@ -56,6 +56,9 @@ __all__ = ["FusionGrid", "FusionParams", "MapSettings", "ScoreRamp", "build_map"
 
 #: ln(19): the logit of 0.95.
 _LOGIT_95 = math.log(19.0)
+#: A frame whose cells span at most this many cells of their bounding box is averaged per
+#: cell by counting (``np.bincount``; a frame at 0.1 m spans ~10,000); beyond, by sorting.
+DENSE_CELLS = 4_000_000
 
 
 # --------------------------------------------------------------------------------------------
@@ -454,11 +457,17 @@ def _frame_means(cell: np.ndarray, lg: np.ndarray, conf: np.ndarray, params: Fus
     c0 = cell.min(axis=0)
     span = cell.max(axis=0) - c0 + 1
     key = (cell[:, 1] - c0[1]) * span[0] + (cell[:, 0] - c0[0])
-    uniq, inv, n = np.unique(key, return_inverse=True, return_counts=True)
     clipped = np.clip(lg, -params.max_obs_logit, params.max_obs_logit)
-    total = np.bincount(inv, weights=conf * clipped)
-    keep = n >= params.min_pixels
-    uniq, mean = uniq[keep], total[keep] / n[keep]
+    if span[0] * span[1] <= DENSE_CELLS:  # the usual frame: count per cell, no sort
+        n = np.bincount(key, minlength=int(span[0] * span[1]))
+        total = np.bincount(key, weights=conf * clipped, minlength=len(n))
+        uniq = np.flatnonzero(n >= params.min_pixels)
+        mean = total[uniq] / n[uniq]
+    else:  # cells far apart (a pose far off the others): by the distinct keys
+        uniq, inv, n = np.unique(key, return_inverse=True, return_counts=True)
+        total = np.bincount(inv, weights=conf * clipped)
+        keep = n >= params.min_pixels
+        uniq, mean = uniq[keep], total[keep] / n[keep]
     return np.stack([uniq % span[0] + c0[0], uniq // span[0] + c0[1]], axis=1), mean
 
 
