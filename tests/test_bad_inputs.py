@@ -140,7 +140,8 @@ def _tree_hashes(root: Path, skip: Path | None = None) -> dict[str, str]:
 
 
 def build_world(root: Path) -> World:
-    """Simulate, extract, train, infer, map, plan, write bags and a study (about 20 s)."""
+    """Simulate, extract, train (nvp-fixed and gauss), infer, map, plan, write bags and a
+    study (about 20 s)."""
     from bags import Spec, write_bag, write_config
 
     from anomalynav.data.sortie import read_sortie
@@ -152,6 +153,8 @@ def build_world(root: Path) -> World:
     _cli("extract", s, "--out", p, "--negatives", "gt", "--limit", "24", NO_PROGRESS)
     _cli("train", p, "--train", "pos", "--out", root / "run", "--method", "nvp-fixed",
          "--epochs", "1", "--ae-epochs", "1", "--device", "cpu", NO_PROGRESS)
+    _cli("train", p, "--train", "pos", "--out", root / "gauss", "--method", "gauss",
+         "--device", "cpu", NO_PROGRESS)  # for navigate --online
     _cli("infer", root / "run", s, "--out", root / "infer", NO_PROGRESS)
     _cli("map", root / "run", s, "--out", root / "map", "--resolution", "0.2", NO_PROGRESS)
     start, goal = _plan_endpoints(root / "map")
@@ -676,8 +679,10 @@ def _base(family: str, rng: random.Random, world: World, target: str | None = No
         return (["online", _p("sortie"), "--from-scratch", "--min-rows", "10", "--out",
                  _p("out"), NO_PROGRESS], ("sortie",), ("out",), "infer")
     if family == "navigate":  # two simulated seconds: three frames, scored, fused, walked
-        return (["navigate", _p("run"), "--out", _p("out"), "--time-limit", "2",
-                 NO_PROGRESS], ("run",), ("out",), "navigate")
+        online = target is None and rng.random() < 0.3  # learning while it walks (gauss)
+        run = "gauss" if online else "run"
+        return (["navigate", _p(run), *(["--online"] if online else []), "--out", _p("out"),
+                 "--time-limit", "2", NO_PROGRESS], (run,), ("out",), "navigate")
     raise ValueError(family)
 
 
