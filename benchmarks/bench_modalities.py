@@ -8,10 +8,10 @@ from __future__ import annotations
 import argparse
 import time
 
-import cv2
 import numpy as np
 
 from anomalynav.camera import R_LINK_OPTICAL, intrinsics, pixel_rays
+from anomalynav.cores import thread_limit
 from anomalynav.data.modalities import frame_stack
 
 
@@ -38,20 +38,21 @@ def synthetic_frame(width: int = 848, height: int = 480, seed: int = 0
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--repeats", type=int, default=10)
-    ap.add_argument("--threads", type=int, default=1, help="OpenCV threads")
+    ap.add_argument("--threads", type=int, default=1,
+                    help="threads for everything (OpenCV, numba, the FALS bands)")
     args = ap.parse_args()
-    cv2.setNumThreads(args.threads)
     rgb, depth, K, R_oc = synthetic_frame()
     print(f"modality stack, 848x480, {args.threads} thread(s), median of {args.repeats}")
     print(f"{'modalities':<10} {'ms/frame':>9}")
-    for spec in ("RGB", "D", "RGB+G", "RGB+G+N", "RGB+D+A", "RGB+G+N+A"):
-        frame_stack(spec, rgb, depth, K, R_oc)  # warm-up
-        times = []
-        for _ in range(args.repeats):
-            t0 = time.perf_counter()
-            frame_stack(spec, rgb, depth, K, R_oc)
-            times.append(time.perf_counter() - t0)
-        print(f"{spec:<10} {1e3 * float(np.median(times)):>9.1f}")
+    with thread_limit(args.threads):
+        for spec in ("RGB", "D", "RGB+G", "RGB+G+N", "RGB+D+A", "RGB+G+N+A"):
+            frame_stack(spec, rgb, depth, K, R_oc)  # warm-up
+            times = []
+            for _ in range(args.repeats):
+                t0 = time.perf_counter()
+                frame_stack(spec, rgb, depth, K, R_oc)
+                times.append(time.perf_counter() - t0)
+            print(f"{spec:<10} {1e3 * float(np.median(times)):>9.1f}")
 
 
 if __name__ == "__main__":
