@@ -205,7 +205,8 @@ def navigate(run: str | Path | None, out: str | Path,
             limit = settings.time_limit_s or (
                 60.0 + 3.0 * float(np.hypot(*(loop.goal - start))) / loop.robot.speed)
             state = _start(loop, start)
-            with tqdm(desc="navigate", unit="frame", disable=not progress) as bar:
+            most = math.ceil(limit / settings.frame_interval_s - 1e-9)  # steps the limit allows
+            with tqdm(desc="navigate", unit="frame", total=most, disable=not progress) as bar:
                 run_loop(loop, state, limit, bar)
             tds = state.touchdowns
             writer.set_footholds([td[0] for td in tds], [td[1] for td in tds],
