@@ -18,7 +18,7 @@ import typer
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
 from anomalynav.atomic import check_apart, public_path
-from anomalynav.errors import InputError, Terminated, check_regular, naming, os_error_line
+from anomalynav.errors import InputError, Terminated, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
     DEFAULT_PRESET,
@@ -87,13 +87,10 @@ def _is_torch_run(path: Path) -> bool:
 
 def _model_path(path: Path) -> Path:
     """A run folder written by 'train' or an .onnx file written by 'export-model'."""
-    from anomalynav.deploy.runtime import ONNX_SUFFIX
+    from anomalynav.deploy.runtime import ONNX_SUFFIX, check_onnx_file
 
     if path.suffix == ONNX_SUFFIX:
-        if not path.exists():
-            raise InputError("ONNX model file does not exist", path)
-        check_regular(path, "ONNX model")
-        return path
+        return check_onnx_file(path)
     return _existing_dir(path, "run")
 
 

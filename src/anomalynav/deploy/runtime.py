@@ -21,7 +21,7 @@ import numpy as np
 from anomalynav.cores import current_threads
 from anomalynav.data.modalities import ModalitySet
 from anomalynav.data.patchset import PatchSet
-from anomalynav.errors import InputError
+from anomalynav.errors import InputError, check_regular
 from anomalynav.models.cells import CENTRE_OFFSET, PATCH, STRIDE
 from anomalynav.models.description import (
     checked_preprocessing,
@@ -39,7 +39,7 @@ from anomalynav.models.inputs import (
 from anomalynav.models.methods import Method, method_spec
 
 __all__ = ["ONNX_FORMAT", "ONNX_FORMAT_VERSION", "ONNX_META_KEY", "ONNX_SUFFIX",
-           "OnnxDetector", "load_model", "onnx_runtime"]
+           "OnnxDetector", "check_onnx_file", "load_model", "onnx_runtime"]
 
 #: File suffix that selects this backend wherever a model is given.
 ONNX_SUFFIX = ".onnx"
@@ -56,6 +56,16 @@ def onnx_runtime() -> ModuleType:
     import onnxruntime
 
     return onnxruntime
+
+
+def check_onnx_file(path: str | Path) -> Path:
+    """``path`` as a Path if it names an existing regular file; InputError naming it
+    otherwise (the one check of an ``.onnx`` argument, before anything is loaded)."""
+    path = Path(path)
+    if not path.exists():
+        raise InputError("missing ONNX model file", path)
+    check_regular(path, "ONNX model")
+    return path
 
 
 def _read_metadata(session: Any, path: Path) -> dict[str, Any]:
@@ -127,9 +137,7 @@ class OnnxDetector:
         (default: ``cores.current_threads()``, what ``--threads`` set, else one per usable
         core); InputError naming it if unusable."""
         ort = onnx_runtime()
-        path = Path(path)
-        if not path.is_file():
-            raise InputError("missing ONNX model file", path)
+        path = check_onnx_file(path)
         if threads is None:
             threads = current_threads()
         options = ort.SessionOptions()
