@@ -205,7 +205,8 @@ def navigate(run: str | Path | None, out: str | Path,
             limit = settings.time_limit_s or (
                 60.0 + 3.0 * float(np.hypot(*(loop.goal - start))) / loop.robot.speed)
             state = _start(loop, start)
-            most = math.ceil(limit / settings.frame_interval_s - 1e-9)  # steps the limit allows
+            steps = limit / settings.frame_interval_s  # what the limit allows; a tiny
+            most = math.ceil(steps - 1e-9) if steps <= 1e9 else None  # interval: no total
             with tqdm(desc="navigate", unit="frame", total=most, disable=not progress) as bar:
                 run_loop(loop, state, limit, bar)
             tds = state.touchdowns
