@@ -11,9 +11,9 @@ is one cell, so the same graph scores patches (call it once per patch, or on a f
 | ``gauss`` | window mean and std by separable average pools, Mahalanobis distance |
 | ``svdd``, ``nvp`` | the encoder's map, then ``||y - c||^2 (- R^2)`` per cell, or ``-log p(y)``
   with the cells' vectors as columns (``FlowColumns``) |
-| ``ae`` (+ gauss) | the encoder's map, then an ONNX ``Loop`` over the rows of cells: each cell's
+| ``ae`` (+ gauss) | the encoder's map, then ``AE_CHUNKS`` chunks of rows of cells: each cell's
   embedding decoded to its own 32x32 patch and compared with the frame's window there, so
-  memory stays that of one row (the fused score adds ``log(d / d50)`` of the gauss head) |
+  memory stays that of one chunk (the fused score adds ``log(d / d50)`` of the gauss head) |
 
 Exported with ``cell_step`` N > 1, the graph scores only every N-th cell along each axis (the
 encoder's third convolution at stride N, the head on those cells) and interpolates the
@@ -68,27 +68,49 @@ _NOT_CARRIED = ("history",)
 PARITY_RTOL = 1e-4
 
 
-def _row_errors_eager(x: torch.Tensor, y: torch.Tensor, w1: torch.Tensor, w2: torch.Tensor,
-                s3: torch.Tensor, s4: torch.Tensor, slope: float, step: int) -> torch.Tensor:
-    """(1, h, w) per-cell reconstruction errors, one row of cells per loop step (an ONNX
-    ``Loop``): the GEMMs and sub-pixel convolutions of ``Decoder.cell_errors``, compared in
-    pixel-unshuffled space with windows cut by strided slices (no gather). ``y`` holds every
-    ``step``-th cell, ``4 step`` px apart."""
+#: Chunks of rows of cells in the autoencoder's per-cell decoding, unrolled in the graph
+#: (``_cell_errors``): an 848x480 frame peaks at ~400 MB at cell step 1 (~190 MB at step 2;
+#: the former row ``Loop`` ~285 MB), and the graph loads in ~0.5 s (64 chunks: ~270 MB,
+#: 1.2 s).
+AE_CHUNKS = 32
+
+
+def _cell_errors(x: torch.Tensor, y: torch.Tensor, plan: tuple[torch.Tensor, ...],
+                 slope: float, step: int) -> torch.Tensor:
+    """(1, h, w) per-cell reconstruction errors of ``Decoder.cell_errors``, traced into the
+    graph as ``AE_CHUNKS`` chunks of rows of cells, unrolled (empty when the grid has fewer
+    rows). An ONNX ``Loop`` would bound memory the same way, but ONNX Runtime leaves the
+    convolutions inside a loop body in plain NCHW (its blocked-layout rewrite does not
+    reach them): they ran ~3x slower. The GEMMs and sub-pixel convolutions are those of
+    ``Decoder.cell_errors``, compared in pixel-unshuffled space with windows cut by
+    strided slices (no gather). ``y`` holds every ``step``-th cell, ``4 step`` px apart.
+    """
+    w1, w2, s3, s4 = plan
     h, w = y.shape[2], y.shape[3]
     xu = F.pixel_unshuffle(x[:, :, :4 * step * (h - 1) + 32, :4 * step * (w - 1) + 32], 2)
-    cu = xu.shape[1]
-    span = step * (w - 1) + 1
-    rows: list[torch.Tensor] = []
-    for i in range(h):
-        band = xu[0, :, 2 * step * i:2 * step * i + 16, :].reshape(cu, 16, span + 7, 2)
-        win = torch.stack([band[:, :, k:k + span:step, :] for k in range(8)], dim=2)
-        win = win.permute(3, 0, 1, 2, 4).reshape(w, cu, 16, 16)
-        v = F.leaky_relu(y[0, :, i, :].t() @ w1, slope)
-        v = F.leaky_relu(v @ w2, slope).reshape(w, 64, 5, 5)
+    cu, cols = xu.shape[1], step * (w - 1) + 8
+    rows = (h + AE_CHUNKS - 1) // AE_CHUNKS
+    errors: list[torch.Tensor] = []
+    for i in range(AE_CHUNKS):
+        cells = y[0, :, i * rows:(i + 1) * rows, :]                       # (D, n, w)
+        n = cells.shape[1]
+        top = 2 * step * i * rows
+        # xu rows 2m + p, columns 2m' + q; the window of cell (t, j) is m = step t + 0..7,
+        # m' = step j + 0..7: eight strided slices per axis (ends never negative, so an
+        # empty chunk stays empty).
+        band = xu[0, :, top:top + 2 * step * n + 16, :].reshape(cu, -1, 2, xu.shape[3])
+        win = torch.stack([band[:, k:k + step * n:step] for k in range(8)], dim=2)
+        win = win.reshape(cu, n, 16, cols, 2)                           # (cu, t, 16, m', q)
+        win = torch.stack([win[:, :, :, k:k + step * w:step] for k in range(8)], dim=4)
+        v = F.leaky_relu(cells.reshape(cells.shape[0], -1).t() @ w1, slope)
+        v = F.leaky_relu(v @ w2, slope).reshape(-1, 64, 5, 5)
         v = F.leaky_relu(F.pixel_shuffle(F.conv2d(v, s3, padding=2), 2), slope)
-        v = torch.tanh(F.conv2d(v, s4, padding=2))
-        rows.append((v - win).square().mean(dim=(1, 2, 3)))
-    return torch.stack(rows).unsqueeze(0)
+        v = torch.tanh(F.conv2d(v, s4, padding=2)).reshape(n, w, cu, 16, 16)
+        d = v.permute(2, 0, 3, 1, 4) - win.reshape(cu, n, 16, w, 16)
+        # short sums axis by axis: one ReduceMean over the scattered axes adds up the
+        # 7,168 squares of a cell in a long serial chain (~1e-4 off torch's)
+        errors.append(d.square().sum(dim=4).sum(dim=2).sum(dim=0) / (cu * 256))
+    return torch.cat(errors).unsqueeze(0)
 
 
 def _refined_eager(coarse: torch.Tensor, x: torch.Tensor, step: int) -> torch.Tensor:
@@ -99,8 +121,7 @@ def _refined_eager(coarse: torch.Tensor, x: torch.Tensor, step: int) -> torch.Te
 
 
 with warnings.catch_warnings():  # torch 2.13 marks TorchScript deprecated; its exporter
-    warnings.simplefilter("ignore", DeprecationWarning)  # still needs it for the Loop
-    _row_errors = torch.jit.script(_row_errors_eager)
+    warnings.simplefilter("ignore", DeprecationWarning)  # still needs it for the grid size
     _refined = torch.jit.script(_refined_eager)
 
 
@@ -177,8 +198,8 @@ class DenseScores(nn.Module):
         elif m.decoder is None:
             cells = m.head_score(y)
         else:
-            cells = _row_errors(x, y, self.w1, self.w2, self.s3, self.s4, self.slope,
-                                self.step)
+            cells = _cell_errors(x, y, (self.w1, self.w2, self.s3, self.s4), self.slope,
+                                 self.step)
         if self.step > 1:
             cells = _refined(cells, x, self.step)
         return m.fuse(cells, m.gauss.score_map(x)) if m.fused else cells
@@ -204,11 +225,12 @@ def metadata(det: Detector, cell_step: int = 1) -> dict[str, Any]:
 
 
 def _export_graph(graph: DenseScores, channels: int, path: Path) -> None:
-    """torch.onnx (TorchScript exporter: it turns the scripted row loop into an ONNX Loop)."""
+    """torch.onnx (TorchScript exporter: it compiles the scripted grid-size arithmetic of
+    ``refine_cells``)."""
     example = torch.zeros(1, channels, 2 * PATCH, 2 * PATCH)
     with warnings.catch_warnings():
-        # torch 2.13 marks this exporter deprecated in favour of the dynamo one, which
-        # cannot export the row loop and is ~3x slower to run here.
+        # torch 2.13 marks this exporter deprecated in favour of the dynamo one; the
+        # scripted refine_cells (a TorchScript function) needs this one.
         warnings.simplefilter("ignore", (DeprecationWarning, FutureWarning, UserWarning))
         torch.onnx.export(graph, (example,), str(path), dynamo=False, opset_version=OPSET,
                           input_names=[INPUT], output_names=[OUTPUT],
