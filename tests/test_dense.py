@@ -95,6 +95,22 @@ def test_dense_map_equals_patch_scores_at_cell_centres(head: str, method: str) -
         torch.testing.assert_close(model.score_cells(x), ref, rtol=2e-4, atol=1e-3)
 
 
+def test_ae_cells_decoded_in_groups_of_rows_equal_each_patch_alone() -> None:
+    """The per-cell decoder cuts the windows of a group of whole rows at a time (one row,
+    groups of 4 with a short last one, the whole grid), for each frame of a batch."""
+    model = random_model("ae")
+    rng = np.random.default_rng(6)
+    x = torch.from_numpy(rng.uniform(0, 1, (2, 7, 53, 69)).astype(np.float32))
+    with torch.inference_mode():
+        y = model.encoder.dense(x)  # 6 x 10 cells
+        got = [model.decoder.cell_errors(x, y, block=block) for block in (1, 40, 10_000)]
+        patches = torch.stack([x[i, :, 4 * r:4 * r + 32, 4 * c:4 * c + 32] for i in range(2)
+                               for r in range(y.shape[2]) for c in range(y.shape[3])])
+        expected = model.score(patches).reshape(2, y.shape[2], y.shape[3])
+    for errors in got:
+        torch.testing.assert_close(errors, expected, rtol=2e-4, atol=1e-6)
+
+
 @pytest.mark.parametrize("head", ["nvp", "svdd", "ae"])
 def test_cell_step_scores_every_nth_cell_exactly_and_interpolates_between(head: str) -> None:
     model = random_model(head)

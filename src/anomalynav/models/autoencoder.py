@@ -24,7 +24,7 @@ from torch import nn
 from anomalynav.models.cells import PATCH, STRIDE
 from anomalynav.models.encoder import FEATURE_DIM, NEGATIVE_SLOPE, Encoder, feature_rows
 
-#: Cells decoded per block by ``Decoder.cell_errors``.
+#: Cells decoded per block by ``Decoder.cell_errors`` (whole rows of cells, at least one).
 AE_BLOCK = 256
 
 
@@ -108,30 +108,34 @@ class Decoder(nn.Module):
             x: (B, C, H, W) float32 input; y: its (B, 128, h, w) encoder map, or every
                 ``step``-th cell of it along each axis (``y[:, :, ::step, ::step]``).
             step: the cell step of ``y``: its cells lie ``4 step`` px apart in ``x``.
+            block: cells decoded at once, as whole rows of cells (at least one row).
         """
         w1, w2, w3, w4, slope = self.cell_plan()
         b, _, hh, ww = y.shape
-        vec = feature_rows(y)
+        vec = feature_rows(y).reshape(b, hh, ww, -1)
         # The last layer's output stays in pixel_unshuffle order (4C, 16, 16); the targets
         # are cut from the pixel-unshuffled frame, whose 16x16 windows at stride 2 step are
-        # exactly the unshuffled 32x32 patches at stride 4 step.
+        # exactly the unshuffled 32x32 patches at stride 4 step. The windows stay a view
+        # until a group of rows is compared: all of a frame's would be ~660 MB (848x480).
         stride = STRIDE * step
         xu = F.pixel_unshuffle(x[:, :, :stride * (hh - 1) + PATCH, :stride * (ww - 1) + PATCH],
                                2)
         half = PATCH // 2
         windows = xu.unfold(2, half, stride // 2).unfold(3, half, stride // 2)  # (B,4C,h,w,16,16)
-        windows = windows.permute(0, 2, 3, 1, 4, 5).reshape(b * hh * ww, xu.shape[1], half,
-                                                            half)
-        out = torch.empty(vec.shape[0], dtype=x.dtype, device=x.device)
+        out = torch.empty(b, hh, ww, dtype=x.dtype, device=x.device)
+        group = max(1, block // ww)
         c64 = w3.shape[0]
-        for lo in range(0, vec.shape[0], block):
-            v = F.leaky_relu_(vec[lo:lo + block] @ w1, slope)
-            v = F.leaky_relu_(v @ w2, slope).reshape(-1, c64, 5, 5)
-            v = v.contiguous(memory_format=torch.channels_last)
-            v = F.leaky_relu_(F.conv_transpose2d(v, w3, stride=2), slope)
-            v = torch.tanh_(F.conv2d(v, w4, padding=2))
-            out[lo:lo + block] = (v - windows[lo:lo + block]).square_().mean(dim=(1, 2, 3))
-        return out.reshape(b, hh, ww)
+        for i in range(b):
+            for r0 in range(0, hh, group):
+                r1 = min(r0 + group, hh)
+                v = F.leaky_relu_(vec[i, r0:r1].reshape(-1, vec.shape[3]) @ w1, slope)
+                v = F.leaky_relu_(v @ w2, slope).reshape(-1, c64, 5, 5)
+                v = v.contiguous(memory_format=torch.channels_last)
+                v = F.leaky_relu_(F.conv_transpose2d(v, w3, stride=2), slope)
+                v = torch.tanh_(F.conv2d(v, w4, padding=2))
+                target = windows[i, :, r0:r1].permute(1, 2, 0, 3, 4).reshape(v.shape)
+                out[i, r0:r1] = (v - target).square_().mean(dim=(1, 2, 3)).reshape(r1 - r0, ww)
+        return out
 
 
 def reconstruction_error(x: torch.Tensor, x_hat: torch.Tensor) -> torch.Tensor:
