@@ -51,6 +51,13 @@ def subpixel(weight: torch.Tensor) -> torch.Tensor:
     return g.permute(1, 3, 5, 0, 2, 4).reshape(4 * cout, cin, 3, 3)
 
 
+def tanh_by_sigmoid_(v: torch.Tensor) -> torch.Tensor:
+    """``tanh`` in place, as ``2 sigmoid(2 v) - 1`` (equal to 1.2e-7): torch's CPU tanh (a
+    1-ulp vector kernel) is ~2.5x slower, and the per-cell decoding of an 848x480 frame
+    spent ~0.3 s of its ~2.4 s in it."""
+    return torch.sigmoid_(v.mul_(2.0)).mul_(2.0).sub_(1.0)
+
+
 class Decoder(nn.Module):
     """(B, 128, h, w) -> (B, C, 4h + 28, 4w + 28) reconstruction in [-1, 1]."""
 
@@ -132,7 +139,7 @@ class Decoder(nn.Module):
                 v = F.leaky_relu_(v @ w2, slope).reshape(-1, c64, 5, 5)
                 v = v.contiguous(memory_format=torch.channels_last)
                 v = F.leaky_relu_(F.conv_transpose2d(v, w3, stride=2), slope)
-                v = torch.tanh_(F.conv2d(v, w4, padding=2))
+                v = tanh_by_sigmoid_(F.conv2d(v, w4, padding=2))
                 target = windows[i, :, r0:r1].permute(1, 2, 0, 3, 4).reshape(v.shape)
                 out[i, r0:r1] = (v - target).square_().mean(dim=(1, 2, 3)).reshape(r1 - r0, ww)
         return out
