@@ -81,9 +81,11 @@ def _cell_errors(x: torch.Tensor, y: torch.Tensor, plan: tuple[torch.Tensor, ...
     graph as ``AE_CHUNKS`` chunks of rows of cells, unrolled (empty when the grid has fewer
     rows). An ONNX ``Loop`` would bound memory the same way, but ONNX Runtime leaves the
     convolutions inside a loop body in plain NCHW (its blocked-layout rewrite does not
-    reach them): they ran ~3x slower. The GEMMs and sub-pixel convolutions are those of
-    ``Decoder.cell_errors``, compared in pixel-unshuffled space with windows cut by
-    strided slices (no gather). ``y`` holds every ``step``-th cell, ``4 step`` px apart.
+    reach them): they ran ~3x slower. The computation is ``Decoder.cell_errors``'s, with
+    both up-sampling convolutions in their sub-pixel form (torch runs the first one
+    transposed) and ONNX's own ``Tanh``, compared in pixel-unshuffled space with windows
+    cut by strided slices (no gather). ``y`` holds every ``step``-th cell, ``4 step`` px
+    apart.
     """
     w1, w2, s3, s4 = plan
     h, w = y.shape[2], y.shape[3]

@@ -108,8 +108,9 @@ class Decoder(nn.Module):
         """Per-cell patch reconstruction error (B, h, w), the dense form of the ``ae`` score.
 
         Every cell's embedding is decoded on its own to a 32x32 patch and compared with the
-        32x32 input window of that cell: exactly the score of the patch cut there. Call
-        without autograd.
+        32x32 input window of that cell: the score of the patch cut there, to float rounding
+        (the last layer's tanh here is ``tanh_by_sigmoid_``, within 1.2e-7). Call without
+        autograd.
 
         Args:
             x: (B, C, H, W) float32 input; y: its (B, 128, h, w) encoder map, or every
