@@ -17,7 +17,7 @@ from anomalynav.data.grid import GridGeometry, TraversabilityMap
 from anomalynav.data.nav2 import OccupancyGrid, read_nav2_map, write_nav2_map
 from anomalynav.data.sortie import Hazard, WorldTruth
 from anomalynav.errors import InputError
-from anomalynav.pipeline.elevation import height_sums
+from anomalynav.pipeline.elevation import HeightGrid, height_sums
 from anomalynav.pipeline.mapping import (
     FusionGrid,
     FusionParams,
@@ -881,6 +881,26 @@ def test_a_step_in_height_is_untraversable_whatever_the_scores(rise: float,
     xy = tmap.grid.centre_of(*np.nonzero(low))
     assert len(xy) >= 16 and (np.abs(xy) < 0.5).all()  # the box and its edge cells
     assert (np.abs(xy).max(axis=1) > 0.15).all()
+
+
+@pytest.mark.parametrize("resolution", [0.05, 0.1, 0.25, 0.5])
+def test_the_step_test_reaches_the_same_distance_at_every_resolution(
+        resolution: float) -> None:
+    """A 20 degree slope is walkable and a 40 degree flank or a 0.3 m box is a step, at any
+    cell size: the test looks 0.2 m around a cell, not a fixed number of cells."""
+    rng = np.random.default_rng(0)
+    xy = rng.uniform(0.0, 6.0, (200_000, 2))
+
+    def step_share(z: np.ndarray) -> float:
+        cells, median = height_sums(np.c_[xy, z], resolution, 3)
+        grid = HeightGrid(tuple(int(v) for v in cells.max(axis=0)[::-1] + 1))
+        grid.add(cells[:, 1], cells[:, 0], median)
+        return float(grid.steps(0.12, resolution).mean())
+
+    assert step_share(xy[:, 0] * np.tan(np.radians(20))) == 0.0
+    assert step_share(xy[:, 0] * np.tan(np.radians(40))) > 0.9
+    box = (np.abs(xy - 3.0) < 1.0).all(axis=1)
+    assert step_share(np.where(box, 0.3, 0.0)) > 0.0
 
 
 def test_frame_cells_by_counting_and_by_sorting_agree(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -5,9 +5,9 @@ changes, its scores drift (in rain the sun-trained model marked boxes, rubble an
 traversable). Height does not depend on the light. Like the step filter of an elevation
 map (Fankhauser et al. 2018), every in-range depth pixel adds its world height to its
 cell (each frame contributes the median of its points there); a cell standing more than
-``max_step_m`` above the lowest cell within 0.2 m is a step the robot cannot take: walls,
-boxes, curbs, rubble, poles, the flanks of steep mounds. Flat hazards (water, mud, fire)
-stay the detector's job.
+``max_step_m`` above the lowest cell within 0.2 m (``STEP_WINDOW_M``, at any resolution)
+is a step the robot cannot take: walls, boxes, curbs, rubble, poles, the flanks of steep
+mounds. Flat hazards (water, mud, fire) stay the detector's job.
 """
 
 from __future__ import annotations
@@ -15,7 +15,15 @@ from __future__ import annotations
 import numpy as np
 from scipy import ndimage
 
-__all__ = ["HeightGrid", "height_sums"]
+__all__ = ["STEP_WINDOW_M", "WALKABLE_SLOPE_DEG", "HeightGrid", "height_sums"]
+
+#: Horizontal reach of the step test (m): a cell is compared with the lowest cell this
+#: close, at any resolution.
+STEP_WINDOW_M = 0.2
+#: The steepest ground the robot walks (degrees). Cells coarser than ``STEP_WINDOW_M`` are
+#: compared with their neighbours, farther away; the rise such a slope makes over that
+#: distance is allowed there, so a walkable slope is never a step.
+WALKABLE_SLOPE_DEG = 25.0
 
 
 def height_sums(points: np.ndarray, resolution: float, min_points: int
@@ -72,14 +80,19 @@ class HeightGrid:
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(self.n >= min_frames, self.z_sum / self.n, np.nan)
 
-    def steps(self, max_step_m: float, min_frames: int = 1) -> np.ndarray:
+    def steps(self, max_step_m: float, resolution: float, min_frames: int = 1) -> np.ndarray:
         """(H, W) bool: cells standing more than ``max_step_m`` above the lowest measured
-        cell within two cells (0.2 m at 0.1 m cells): the top of a wall, box, curb or
-        rubble heap, or the upper cells of a flank steeper than atan(max_step_m / 2 cells).
-        Only the high side counts, so the free ground at a wall's foot stays free."""
+        cell within ``STEP_WINDOW_M`` (cells of ``resolution`` m: a disc of
+        round(0.2 / resolution) cells, at least 1; when that radius is longer than 0.2 m
+        the rise allowed is at least what a ``WALKABLE_SLOPE_DEG`` slope makes over it):
+        the top of a wall, box, curb or rubble heap, or the upper cells of a flank steeper
+        than atan(max_step_m / 0.2 m). Only the high side counts, so the free ground at a
+        wall's foot stays free."""
         h = self.heights(min_frames)
         known = np.isfinite(h)
-        yy, xx = np.mgrid[-2:3, -2:3]
+        r = max(1, round(STEP_WINDOW_M / resolution))
+        yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
         low = ndimage.minimum_filter(np.where(known, h, np.inf),
-                                     footprint=xx * xx + yy * yy <= 4, mode="nearest")
-        return known & (h - low > max_step_m)
+                                     footprint=xx * xx + yy * yy <= r * r, mode="nearest")
+        allowed = max(max_step_m, r * resolution * np.tan(np.radians(WALKABLE_SLOPE_DEG)))
+        return known & (h - low > allowed)

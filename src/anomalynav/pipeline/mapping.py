@@ -624,7 +624,8 @@ class FusionGrid:
         if self._steps is None:
             self._steps = (np.zeros(self.grid.shape, dtype=bool)
                            if self.params.max_step_m is None
-                           else self.height.steps(self.params.max_step_m))
+                           else self.height.steps(self.params.max_step_m,
+                                                  self.grid.resolution))
         return self._steps
 
     def add_cell_means(self, cells: np.ndarray, mean: np.ndarray) -> None:
