@@ -47,6 +47,9 @@ class Spec:
     foot_radius: float = 0.0
     epoch_ns: int = 0  # added to every stamp: epoch-scale stamps must survive exactly
     standing: bool = False  # contacts: each foot is down at the first contact sample
+    #: CameraInfo of a distorting lens: "rectified" (the raw K and D, P = the sortie's K:
+    #: the images are image_rect), "no_projection" (the same with P all zero) or None.
+    lens: str | None = None
 
 
 def stamp_ns(s: float) -> int:
@@ -107,6 +110,16 @@ def _depth_msg(ts: object, spec: Spec, stamp: int, mm: np.ndarray) -> object:
                                              format="16UC1; compressedDepth png", data=data)
 
 
+def _camera_info(ts: object, spec: Spec, stamp: int, sortie: Sortie) -> object:
+    if spec.lens is None:
+        return messages.camera_info_msg(ts, stamp, CAM, sortie.K, sortie.width, sortie.height)
+    raw = sortie.K + np.array([[30.0, 0, 6.0], [0, 28.0, -4.0], [0, 0, 0]])
+    P = (np.hstack([sortie.K, np.zeros((3, 1))]) if spec.lens == "rectified"
+         else np.zeros((3, 4)))
+    return messages.camera_info_msg(ts, stamp, CAM, raw, sortie.width, sortie.height,
+                                    D=np.array([-0.3, 0.1, 0.001, -0.002, 0.0]), P=P)
+
+
 def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
     """A bag of the sortie: images, depth, CameraInfo, TF (or odometry) and footholds."""
     with BagWriter(path, spec.fmt) as bag:
@@ -119,8 +132,7 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
             f = sortie.frame(i)
             stamp = stamp_ns(f.stamp) + spec.epoch_ns
             mm = np.rint(f.depth.astype(np.float64) * 1000).astype(np.uint16)
-            bag.write("/camera/color/camera_info", stamp, messages.camera_info_msg(
-                ts, stamp, CAM, sortie.K, sortie.width, sortie.height))
+            bag.write("/camera/color/camera_info", stamp, _camera_info(ts, spec, stamp, sortie))
             bag.write("/camera/color/image_raw", stamp, _colour_msg(ts, spec, stamp, f.rgb))
             ds = stamp + spec.depth_offset_ns
             bag.write("/camera/depth/image_raw", ds, _depth_msg(ts, spec, ds, mm))

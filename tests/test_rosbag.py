@@ -405,6 +405,28 @@ def test_camera_info_that_no_sortie_holds_is_refused(entry: tuple[int, int], val
     assert not (tmp_path / "out").exists()
 
 
+def test_a_distorting_lens_gives_the_sortie_the_rectified_intrinsics(source: Sortie,
+                                                                     tmp_path: Path) -> None:
+    """CameraInfo's K is the raw image's; with distortion the rectified images (image_rect)
+    are described by P, which the sortie takes. Without a P the ingest refuses the bag."""
+    spec = Spec(fmt="ros1", lens="rectified")
+    bag = write_bag(tmp_path / "log.bag", source, spec)
+    summary = ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "out",
+                         progress=False)
+    kept = [i for i in range(len(source)) if i != GAP_FRAME]
+    s = _check_sortie(tmp_path / "out", source, kept)  # K equal to the images' own
+    assert s.meta["camera"]["distortion"] == {"model": "none", "coeffs": []}
+    assert s.meta["camera"]["raw_distortion"]["coeffs"][0] == -0.3
+    assert any("from its P" in w for w in summary["warnings"])
+    spec = Spec(fmt="ros2", lens="no_projection")
+    bag = write_bag(tmp_path / "log2", source, spec)
+    with pytest.raises(InputError, match="no rectified projection P") as info:
+        ingest_bag(bag, write_config(tmp_path / "t2.yaml", spec), tmp_path / "out2",
+                   progress=False)
+    assert str(info.value).startswith(str(bag))
+    assert not (tmp_path / "out2").exists()
+
+
 # --------------------------------------------------------------------------- export
 
 

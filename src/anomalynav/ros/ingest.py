@@ -892,9 +892,10 @@ def _warnings(cfg: IngestConfig, info: messages.CameraInfo, pairs: Pairing,
                  if fc.source == "contacts" else {}):
         if foot not in feet.names:
             warnings.append(f"no footholds for foot {foot!r}")
-    if info.D.size and np.abs(info.D).max() > 0:
-        warnings.append("camera_info has non-zero distortion; anomalynav assumes "
-                        "rectified images (record the image_rect topics)")
+    if info.from_projection:
+        warnings.append("camera_info has non-zero distortion: the sortie takes the rectified "
+                        "intrinsics from its P, so the images must be the rectified ones "
+                        "(the image_rect topics)")
     return warnings
 
 
@@ -1027,9 +1028,10 @@ def _write_sortie(reader: BagReader, cfg: IngestConfig, bag: Path, out: Path,
                   plan: IngestPlan, meta: dict[str, Any], progress: bool) -> None:
     """Second pass: decode the planned frames in stamp order and write the sortie."""
     info, n = plan.info, len(plan.stamps)
-    distortion = ({"model": "none", "coeffs": []} if not (info.D.size and np.abs(info.D).max())
-                  else {"model": info.distortion_model, "coeffs": info.D.tolist()})
-    cam = {"frame_id": plan.camera_frame, "distortion": distortion}
+    cam: dict[str, Any] = {"frame_id": plan.camera_frame}
+    if info.from_projection:  # rectified images: no distortion left, K from P
+        cam["intrinsics"] = "CameraInfo P (rectified)"
+        cam["raw_distortion"] = {"model": info.distortion_model, "coeffs": info.D.tolist()}
     bar = tqdm(total=n, disable=not progress, unit="frame", desc="ingest", dynamic_ncols=True)
     try:
         with SortieWriter(out, K=info.K, width=info.width, height=info.height, camera=cam,

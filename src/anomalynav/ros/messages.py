@@ -286,13 +286,17 @@ def depth_to_metres(msg: Any, msgtype: str, scale: float = 0.001) -> np.ndarray:
 
 @dataclass(frozen=True)
 class CameraInfo:
-    """Intrinsics from sensor_msgs/CameraInfo.
+    """Intrinsics from sensor_msgs/CameraInfo, for rectified images.
 
     Attributes:
-        K: (3, 3) float64 camera matrix (pixels).
-        D: (N,) float64 distortion coefficients of ``distortion_model``.
+        K: (3, 3) float64 camera matrix (pixels) of the rectified image: the message's K
+            when it has no distortion, else the left 3x3 of its projection P (by the
+            message's definition K describes the raw, distorted image and P the rectified
+            one; they differ whenever D is non-zero).
+        D: (N,) float64 distortion coefficients of ``distortion_model`` (the raw image's).
         width, height: image size in pixels.
         frame_id: the optical frame the message names.
+        from_projection: True when ``K`` was taken from P.
     """
 
     K: np.ndarray
@@ -301,25 +305,41 @@ class CameraInfo:
     width: int
     height: int
     frame_id: str
+    from_projection: bool = False
+
+
+def _field(msg: Any, name: str, default: Any = None) -> Any:
+    """A CameraInfo field by its ROS2 (lower-case) or ROS1 (upper-case) name."""
+    value = getattr(msg, name.lower(), None)
+    return getattr(msg, name.upper(), default) if value is None else value
+
+
+def _calibrated(K: np.ndarray) -> bool:
+    return bool(np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1)
 
 
 def camera_info(msg: Any) -> CameraInfo:
-    """sensor_msgs/CameraInfo (ROS1 ``K``/``D`` or ROS2 ``k``/``d``) -> CameraInfo."""
-    K = getattr(msg, "k", None)
-    if K is None:
-        K = getattr(msg, "K", None)
-    D = getattr(msg, "d", None)
-    if D is None:
-        D = getattr(msg, "D", [])
-    K = np.asarray(K, dtype=np.float64).reshape(-1)
+    """sensor_msgs/CameraInfo (ROS1 ``K``/``D``/``P`` or ROS2 ``k``/``d``/``p``) ->
+    CameraInfo; DecodeError for a matrix that is no calibration, or for distortion without
+    a rectified projection P."""
+    K = np.asarray(_field(msg, "k"), dtype=np.float64).reshape(-1)
+    D = np.asarray(_field(msg, "d", []), dtype=np.float64).reshape(-1)
     if K.size != 9:
         raise DecodeError(f"CameraInfo K has {K.size} entries, expected 9")
     K = K.reshape(3, 3)
-    if not (np.isfinite(K).all() and K[0, 0] > 0 and K[1, 1] > 0 and K[2, 2] == 1):
+    if not _calibrated(K):
         raise DecodeError("CameraInfo K is not a calibrated camera matrix (fx, fy > 0)")
-    return CameraInfo(K=K, D=np.asarray(D, dtype=np.float64).reshape(-1),
-                      distortion_model=str(msg.distortion_model), width=int(msg.width),
-                      height=int(msg.height), frame_id=frame_id(msg.header.frame_id))
+    distorted = bool(D.size and np.abs(D).max() > 0)
+    if distorted:
+        P = np.asarray(_field(msg, "p", []), dtype=np.float64).reshape(-1)
+        if P.size != 12 or not _calibrated(P.reshape(3, 4)[:, :3]):
+            raise DecodeError("CameraInfo has non-zero distortion D but no rectified "
+                              "projection P; rectify the images (image_proc) and record "
+                              "image_rect with its camera_info")
+        K = P.reshape(3, 4)[:, :3].copy()
+    return CameraInfo(K=K, D=D, distortion_model=str(msg.distortion_model),
+                      width=int(msg.width), height=int(msg.height),
+                      frame_id=frame_id(msg.header.frame_id), from_projection=distorted)
 
 
 @dataclass(frozen=True)
@@ -460,11 +480,14 @@ def compressed_depth_msg(ts: Typestore, stamp: int, frame: str, units: np.ndarra
 
 
 def camera_info_msg(ts: Typestore, stamp: int, frame: str, K: np.ndarray, width: int,
-                    height: int, D: np.ndarray | None = None) -> Any:
-    """sensor_msgs/CameraInfo of a rectified pinhole camera (plumb_bob, R = I, P = [K | 0])."""
+                    height: int, D: np.ndarray | None = None, P: np.ndarray | None = None
+                    ) -> Any:
+    """sensor_msgs/CameraInfo of a pinhole camera (plumb_bob, R = I, P = [K | 0] unless
+    given: the (3, 4) projection of the rectified image)."""
     K = np.asarray(K, dtype=np.float64).reshape(3, 3)
     D = np.zeros(5) if D is None else np.asarray(D, dtype=np.float64).reshape(-1)
-    P = np.hstack([K, np.zeros((3, 1))]).reshape(-1)
+    P = (np.hstack([K, np.zeros((3, 1))]) if P is None else np.asarray(P, np.float64)
+         ).reshape(-1)
     roi = ts.types["sensor_msgs/msg/RegionOfInterest"](x_offset=0, y_offset=0, height=0,
                                                         width=0, do_rectify=False)
     fields = {"D": D, "K": K.reshape(-1), "R": np.eye(3).reshape(-1), "P": P}
