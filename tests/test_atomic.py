@@ -76,3 +76,26 @@ def test_an_output_killed_between_its_renames_comes_back(tmp_path: Path) -> None
     (old / "model.json").write_text("{}")
     assert remove_stale(tmp_path / "run") == []
     assert (tmp_path / "run" / "model.json").read_text() == "{}" and not old.exists()
+
+
+def test_an_output_through_a_symbolic_link_replaces_what_it_points_to(tmp_path: Path) -> None:
+    """The link keeps leading to the newest output and no temporary stays behind; a loop of
+    links is one InputError, not Python's RuntimeError."""
+    real = tmp_path / "real"
+    with atomic_dir(real) as tmp:
+        (tmp / "a.txt").write_text("first")
+    (tmp_path / "link").symlink_to("real")
+    with atomic_dir(tmp_path / "link") as tmp:
+        (tmp / "a.txt").write_text("second")
+    (tmp_path / "f.json").write_text("{}")
+    (tmp_path / "flink").symlink_to("f.json")
+    with atomic_file(tmp_path / "flink") as tmp:
+        tmp.write_text('{"new": 1}')
+    assert (tmp_path / "link").is_symlink() and (tmp_path / "flink").is_symlink()
+    assert (real / "a.txt").read_text() == "second"
+    assert (tmp_path / "f.json").read_text() == '{"new": 1}'
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["f.json", "flink", "link", "real"]
+    (tmp_path / "loop").symlink_to("loop")
+    for make in (atomic_dir, atomic_file):
+        with pytest.raises(InputError, match="loop of symbolic links"), make(tmp_path / "loop"):
+            pass

@@ -527,6 +527,34 @@ def test_an_output_inside_a_file_is_one_line(tmp_path: Path,
     assert sorted(p.name for p in tmp_path.iterdir()) == ["f.txt"]
 
 
+@pytest.mark.parametrize("case", ["evaluate_json", "evaluate_roc", "show", "study_report"])
+def test_a_file_output_never_replaces_an_input(case: str, run_dir: Path, dataset: Path,
+                                               walked: dict[str, Path], tmp_path: Path,
+                                               capsys: pytest.CaptureFixture[str]) -> None:
+    """--out / --json / --roc naming one of the command's own input files is refused, the
+    file untouched (it was overwritten with exit 0); a new file beside the inputs is fine."""
+    evaluate = ["evaluate", str(run_dir), str(dataset), "--pos", "val/sun_pos", "--neg",
+                "val/sun_neg", "--no-progress"]
+    sortie = _copy(walked["sortie"], tmp_path / "sortie")
+    study = tmp_path / "study"
+    study.mkdir()
+    (study / "results.sqlite").write_bytes(b"SQLite format 3\0 results")
+    target, argv, what = {
+        "evaluate_json": (run_dir / "model.json", [*evaluate, "--json"], "model"),
+        "evaluate_roc": (sorted((dataset / "val" / "sun_pos").iterdir())[0],
+                         [*evaluate, "--roc"], "data root"),
+        "show": (sortie / "sortie.json", ["show", str(sortie), "--out"], "sortie"),
+        "study_report": (study / "results.sqlite", ["study", "report", str(study), "--out"],
+                         "study")}[case]
+    before = target.read_bytes()
+    _expect_error([*argv, str(target)], capsys, str(target), f"would replace a file of the "
+                  f"{what}")
+    assert target.read_bytes() == before
+    if case == "show":
+        assert main([*argv, str(sortie / "sheet.png")]) == 0
+        assert (sortie / "sheet.png").stat().st_size > 0
+
+
 def test_infer_evaluate_without_labels_writes_nothing(walked: dict[str, Path], run_dir: Path,
                                                       tmp_path: Path,
                                                       capsys: pytest.CaptureFixture[str]

@@ -92,8 +92,12 @@ def remove_stale(path: str | Path) -> list[Path]:
 
 
 def _target(path: str | Path) -> Path:
-    """Absolute, normalised ``path`` (``.`` and ``..`` have no name to put a temporary by)."""
+    """Absolute, normalised ``path`` (``.`` and ``..`` have no name to put a temporary by);
+    a symbolic link stands for what it points to, which is replaced, so the link keeps
+    leading to the newest output."""
     path = Path(os.path.abspath(path))
+    if path.is_symlink():
+        path = _resolved(path)
     if path.parent == path:
         raise InputError("cannot write the file system's root", path)
     above = next((p for p in path.parents if p.exists()), None)
@@ -147,16 +151,35 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
+def _resolved(path: str | Path) -> Path:
+    """``path`` with its links followed (links lead to the same data); InputError for a
+    loop of links, which Python 3.11's ``resolve`` reports as a RuntimeError."""
+    try:
+        return Path(path).resolve()
+    except (RuntimeError, OSError) as exc:
+        raise InputError("is a loop of symbolic links" if isinstance(exc, RuntimeError)
+                         else f"cannot be resolved ({exc.strerror or exc})", path) from None
+
+
 def check_apart(out: str | Path, source: str | Path, source_what: str, *,
                 inside_ok: bool = False) -> None:
     """Refuse an output folder that is ``source``, holds it or (unless ``inside_ok``) lies in it.
 
     Replacing such a folder whole would delete the input.
     """
-    o, src = Path(out).resolve(), Path(source).resolve()  # links lead to the same data
+    o, src = _resolved(out), _resolved(source)
     if o == src or o in src.parents or (not inside_ok and src in o.parents):
         where = "be the {0} or hold it" if inside_ok else "be the {0}, inside it or hold it"
         raise InputError(f"the output folder must not {where.format(source_what)}", out)
+
+
+def check_file_apart(out: str | Path, source: str | Path, source_what: str) -> None:
+    """Refuse an output file that would replace an input: ``source`` itself, or a file
+    already inside the folder ``source`` (a new file beside the input is fine)."""
+    o, src = _resolved(out), _resolved(source)
+    if o == src or (src.is_dir() and src in o.parents and o.exists()):
+        raise InputError(f"would replace a file of the {source_what} ({source}); write it "
+                         "elsewhere", out)
 
 
 def check_replaceable(out: str | Path, marker: str, format_name: str, what: str,

@@ -17,7 +17,7 @@ import typer
 
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
-from anomalynav.atomic import check_apart, public_path
+from anomalynav.atomic import check_apart, check_file_apart, public_path
 from anomalynav.errors import InputError, Terminated, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
@@ -230,6 +230,12 @@ def evaluate(
     for path in (json_path, roc):
         if path is not None and path.is_dir():
             raise InputError("is a folder; give the name of the file to write", path)
+    if roc is None and json_path is not None:
+        roc = json_path.with_name(json_path.stem + "_roc.png")
+    for path in (json_path, roc):
+        if path is not None:
+            check_file_apart(path, run_dir, "model")
+            check_file_apart(path, data_root, "data root")
     pos_set = load_anna(data_root, [pos], modalities=det.modalities, progress=progress)
     neg_set = load_anna(data_root, [neg], modalities=det.modalities, progress=progress)
     s_pos, s_neg = det.score(pos_set), det.score(neg_set)
@@ -249,8 +255,6 @@ def evaluate(
         result["by_class"] = evaluate_by_class(s_pos, s_neg, classes, HAZARD_NAMES, thr)
         typer.echo(group_lines("by hazard class of the negatives (each against all "
                                "positives):", result["by_class"]))
-    if roc is None and json_path is not None:
-        roc = json_path.with_name(json_path.stem + "_roc.png")
     if roc is not None:
         png = roc_figure({f"{det.method} {det.modalities}": (s_pos, s_neg)},
                          f"ROC on {pos} vs {neg}", EVALUATE_ROC)
@@ -349,6 +353,7 @@ def show(
     from anomalynav.sim import contact_sheet
 
     _existing_dir(sortie, "sortie")
+    check_file_apart(out, sortie, "sortie")
     typer.echo(f"contact sheet: {contact_sheet(sortie, out, n_frames=frames)}")
 
 

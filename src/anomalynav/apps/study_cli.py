@@ -10,6 +10,7 @@ from typing import TYPE_CHECKING, Annotated, Any
 import typer
 
 from anomalynav.apps.threads import Threads, use_threads
+from anomalynav.atomic import check_file_apart
 from anomalynav.cores import ENV_THREADS
 from anomalynav.errors import InputError, Terminated
 from anomalynav.models.methods import DEFAULT_PRESET
@@ -89,6 +90,8 @@ def report(
 
     if fmt not in ("md", "latex", "html"):
         raise InputError(f"unknown format {fmt!r}; choose md, latex or html")
+    if out is not None:
+        check_file_apart(out, study, "study")
     text = render_report(study, fmt, out)  # type: ignore[arg-type]
     typer.echo(f"written to {out}" if out is not None else text)
 
