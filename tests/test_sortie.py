@@ -250,6 +250,38 @@ def test_bad_world_files(written: tuple[Path, list[dict[str, np.ndarray]], World
     assert err.value.path.name == "hazard.png"
 
 
+def test_an_empty_or_lying_height_npy_is_one_error(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    """An empty file (numpy: EOFError) or a header claiming more than the file holds."""
+    root = written[0]
+    path = root / "world" / "height.npy"
+    path.write_bytes(b"")
+    with pytest.raises(InputError, match="unreadable or truncated") as err:
+        _ = read_sortie(root).world
+    assert err.value.path.name == "height.npy"
+    with path.open("wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False,
+                                                 "shape": (10**6, 10**6)})
+    with pytest.raises(InputError, match="unreadable or truncated"):
+        _ = read_sortie(root).world
+
+
+@pytest.mark.parametrize("name", ["poses.csv", "footholds.csv"])
+def test_a_stamp_beyond_decimal_range_is_one_error(
+        name: str, written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    """float() reads 0e9999999999999999999 as 0; the exact stamp parser must refuse it."""
+    root = written[0]
+    lines = (root / name).read_text().splitlines()
+    cells = lines[1].split(",")
+    column = 1 if name == "poses.csv" else 0
+    cells[column] = "0e9999999999999999999" if name == "poses.csv" else "1e-9999999999999999999"
+    _corrupt(root, name, "\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    with pytest.raises(InputError, match=r"line 2: the stamp .* is not a number of seconds"
+                       ) as err:
+        read_sortie(root)
+    assert err.value.path.name == name
+
+
 def test_not_a_folder(tmp_path: Path) -> None:
     with pytest.raises(InputError, match="not a sortie folder"):
         read_sortie(tmp_path / "nothing")

@@ -471,5 +471,5 @@ def read_path_csv(csv_path: str | Path) -> np.ndarray:
         if not rows or rows[0] != ["x", "y"]:
             raise InputError("expected header x,y", p)
         return np.array([[float(a), float(b)] for a, b in rows[1:]], dtype=np.float64)
-    except (OSError, ValueError) as exc:
+    except (OSError, ValueError, csv.Error) as exc:
         raise InputError(f"unreadable path CSV ({exc})", p) from None

@@ -387,12 +387,11 @@ def read_sortie(path: str | Path) -> Sortie:
                          f"is beyond +-{MAX_STAMP_S:g} s", foot_path)
     fxyz = _floats(frows, slice(2, 5), foot_path).reshape(-1, 3)
     footholds = Footholds(stamp=fstamp, foot=np.array([r[1] for r in frows], dtype=str),
-                          xyz=fxyz, stamps_ns=np.array([_text_to_ns(r[0]) for r in frows],
-                                                       dtype=np.int64))
+                          xyz=fxyz, stamps_ns=_stamps_ns(frows, 0, foot_path))
 
     sortie = Sortie(root=root, meta=meta, K=K, width=width, height=height,
                     depth_scale=depth_scale, indices=indices, stamps=nums[:, 1].copy(),
-                    stamps_ns=np.array([_text_to_ns(r[1]) for r in rows], dtype=np.int64),
+                    stamps_ns=_stamps_ns(rows, 1, pose_path),
                     poses=poses, footholds=footholds)
     _check_frame_files(sortie, pose_path)
     return sortie
@@ -510,12 +509,13 @@ def _read_world(folder: Path) -> WorldTruth:
     height_path = folder / "height.npy"
     if not height_path.exists():
         raise InputError("missing height.npy", height_path)
-    try:
-        height = np.load(height_path, allow_pickle=False)
-    except (OSError, ValueError) as exc:
-        raise InputError(f"unreadable .npy ({exc})", height_path) from None
-    if height.ndim != 2 or height.dtype != np.float32:
-        raise InputError("expected a 2-D float32 array", height_path)
+    try:  # mapped first: a damaged header cannot ask for memory the file does not hold
+        mapped = np.load(height_path, mmap_mode="r", allow_pickle=False)
+        if mapped.ndim != 2 or mapped.dtype != np.float32:
+            raise InputError("expected a 2-D float32 array", height_path)
+        height = np.array(mapped)
+    except (OSError, ValueError, EOFError) as exc:  # EOFError: an empty file
+        raise InputError(f"unreadable or truncated .npy ({exc})", height_path) from None
     hazard = _read_png(folder / "hazard.png", cv2.IMREAD_UNCHANGED, height.shape, np.uint8)
     material = _read_png(folder / "material.png", cv2.IMREAD_UNCHANGED, height.shape, np.uint8)
     return WorldTruth(height=height, hazard=hazard, material=material, resolution=resolution,
@@ -533,9 +533,18 @@ def _ns_to_text(ns: int) -> str:
     return f"{sign}{ns // NS}.{ns % NS:09d}"
 
 
-def _text_to_ns(text: str) -> int:
-    """Nanoseconds of a decimal seconds text, exactly (rounded half to even below 1 ns)."""
-    return int((Decimal(text.strip()) * NS).to_integral_value())
+def _stamps_ns(rows: list[list[str]], column: int, path: Path) -> np.ndarray:
+    """(N,) int64 nanoseconds of each row's decimal seconds text in ``column``, exactly
+    (rounded half to even below 1 ns); the texts already read as floats within
+    ``MAX_STAMP_S``, so only an exponent beyond Decimal's range fails here."""
+    out = np.empty(len(rows), dtype=np.int64)
+    for i, row in enumerate(rows):
+        try:
+            out[i] = int((Decimal(row[column].strip()) * NS).to_integral_value())
+        except ArithmeticError:  # decimal.InvalidOperation, Overflow: e.g. 0e99999999999999999
+            raise InputError(f"line {i + 2}: the stamp {row[column].strip()[:40]!r} is not a "
+                             "number of seconds this file can hold", path) from None
+    return out
 
 
 class SortieWriter:

@@ -779,7 +779,7 @@ def read_sample_hazards(out: str | Path, cls: str = "neg") -> np.ndarray:
                                  path)
             rows = sorted((r["sample"], int(r["hazard"]) if r["hazard"] else UNKNOWN_HAZARD)
                           for r in reader if r["class"] == cls)
-    except (OSError, UnicodeDecodeError, ValueError) as e:
+    except (OSError, UnicodeDecodeError, ValueError, TypeError, csv.Error) as e:
         raise InputError(f"cannot read the samples' hazard classes: {e}", path) from None
     return np.array([h for _, h in rows], dtype=np.int64)
 
