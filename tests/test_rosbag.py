@@ -311,6 +311,8 @@ _BASE = "colour: /a\ndepth: /b\ncamera_info: /c\nodom_frame: odom\n"
     (_BASE + "pair_tolerance: " + "9" * 5000 + "\n", "not valid YAML"),
     (_BASE + "pair_tolerance: " + "9" * 4000 + "\n", "out of range"),
     (_BASE + "robot: {n: 0x" + "f" * 5000 + "}\n", "out of range"),
+    (_BASE + "pair_tolerance: 1.0e+300\n", "pair_tolerance must be > 0 and at most 3600"),
+    (_BASE + "poses: {max_gap: 1.0e+300}\n", "poses.max_gap must be > 0 and at most 3600"),
     (_BASE + "robot: {built: 2024-02-30}\n", "not valid YAML"),
     (_BASE + "robot: {mass: .nan}\n", "robot must hold only JSON values"),
     (_BASE + "robot: {built: 2024-02-03}\n", "robot must hold only JSON values"),

@@ -42,6 +42,12 @@ from anomalynav.ros import messages
 from anomalynav.ros.bag import BagReader
 
 NS = 1_000_000_000
+#: Upper bounds of the topics YAML's numbers, far beyond any real setting: a depth unit
+#: of 10 cm, a range of 1 km, an hour between paired stamps or pose samples, a mega-newton.
+MAX_DEPTH_SCALE = 0.1
+MAX_RANGE_M = 1000.0
+MAX_SECONDS = 3600.0
+MAX_FORCE_N = 1e6
 #: Largest topics YAML read (bytes); a real one is a few kilobytes.
 MAX_CONFIG_BYTES = 256 * 1024
 #: Deepest nesting of mappings and lists in a topics YAML (the file itself needs 3).
@@ -154,10 +160,14 @@ class _Cfg:
             raise InputError(f"{self.qualified(key)} must be finite", self.path)
         return value
 
-    def positive(self, key: str, default: float | None) -> float | None:
+    def positive(self, key: str, default: float | None, at_most: float) -> float | None:
+        """A number in (0, ``at_most``] (a bound far beyond any real setting: it refuses
+        typos such as 1e300, which would overflow the nanosecond and millimetre
+        arithmetic)."""
         value = self.get(key, float, default)
-        if value is not None and value <= 0:
-            raise InputError(f"{self.qualified(key)} must be > 0", self.path)
+        if value is not None and not 0 < value <= at_most:
+            raise InputError(f"{self.qualified(key)} must be > 0 and at most {at_most:g}",
+                             self.path)
         return value
 
     def topic(self, key: str, required: bool = True) -> str | None:
@@ -275,8 +285,8 @@ def load_config(path: str | Path) -> IngestConfig:
     if isinstance(depth, dict):
         dcfg = top.section("depth", {"topic", "scale", "max_range"})
         depth_topic = dcfg.topic("topic")
-        scale = dcfg.positive("scale", 0.001)
-        max_range = dcfg.positive("max_range", None)
+        scale = dcfg.positive("scale", 0.001, MAX_DEPTH_SCALE)
+        max_range = dcfg.positive("max_range", None, MAX_RANGE_M)
     else:
         depth_topic, scale, max_range = top.topic("depth"), 0.001, None
 
@@ -290,7 +300,8 @@ def load_config(path: str | Path) -> IngestConfig:
                                             {"translation", "quaternion", "rpy_deg", "optical"}))
     poses = PoseConfig(source=source,
                        topic=pcfg.topic("topic", required=source == "topic"),
-                       extrinsic=extrinsic, max_gap=pcfg.positive("max_gap", 0.1) or 0.1)
+                       extrinsic=extrinsic,
+                       max_gap=pcfg.positive("max_gap", 0.1, MAX_SECONDS) or 0.1)
     if source == "tf" and extrinsic is not None:
         raise InputError("poses.extrinsic is for poses.source: topic", path)
 
@@ -302,7 +313,7 @@ def load_config(path: str | Path) -> IngestConfig:
                          path)
     feet = FootholdConfig(source=fsource, topics=fcfg.names("topics"),
                           frames=fcfg.names("frames"), contacts=fcfg.names("contacts"),
-                          force_threshold=fcfg.positive("force_threshold", None),
+                          force_threshold=fcfg.positive("force_threshold", None, MAX_FORCE_N),
                           foot_radius=fcfg.get("foot_radius", float, 0.0))
     if fsource == "points" and not feet.topics:
         raise InputError("footholds.topics must name a PointStamped topic per foot", path)
@@ -331,7 +342,7 @@ def load_config(path: str | Path) -> IngestConfig:
         odom_frame=messages.frame_id(top.get("odom_frame", str, required=True)),
         camera_frame=messages.frame_id(camera_frame) if camera_frame else None,
         depth_scale=scale or 0.001, depth_max_range=max_range,
-        pair_tolerance=top.positive("pair_tolerance", 0.005) or 0.005,
+        pair_tolerance=top.positive("pair_tolerance", 0.005, MAX_SECONDS) or 0.005,
         tf_topics=topics("tf_topics", ("/tf",)),
         tf_static_topics=topics("tf_static_topics", ("/tf_static",)),
         poses=poses, footholds=feet, robot=robot)
