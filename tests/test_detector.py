@@ -328,6 +328,29 @@ def test_non_finite_weights_are_a_damaged_model(saved: tuple, tmp_path: Path) ->
     assert str(info.value).startswith(str(out / "model.safetensors"))
 
 
+@pytest.mark.parametrize("edit", ["out_of_range", "repeated", "inverse"])
+def test_a_flow_permutation_that_is_none_is_a_damaged_model(edit: str, saved: tuple,
+                                                              tmp_path: Path) -> None:
+    """perm / inv_perm buffers out of range (an index error later), repeated (wrong scores
+    with exit 0) or not each other's inverse are refused at load, naming the file."""
+    det, folder = saved
+    tensors = {k: v.detach().cpu().contiguous().clone()
+               for k, v in det.model_.state_dict().items()}
+    key = "flow.flow.couplings.1.perm"
+    if edit == "out_of_range":
+        tensors[key][0] = 10**9
+    elif edit == "repeated":
+        tensors[key][:] = 0
+    else:
+        key = key.replace("perm", "inv_perm")
+        tensors[key] = tensors[key].flip(0)
+    out = _edited_copy(folder, tmp_path / "m", lambda d: None, tensors)
+    with pytest.raises(InputError, match=f"{key}.*not a permutation") as info:
+        Detector.load(out)
+    assert str(info.value).startswith(str(out / "model.safetensors"))
+    assert Detector.load(folder).method == "nvp-fixed"
+
+
 def test_format_1_models_still_load(saved: tuple, tmp_path: Path, flat: dict) -> None:
     """Version 1 stored method and modalities in params too; it loads and scores the same."""
     det, folder = saved

@@ -46,6 +46,7 @@ from anomalynav.models.description import (
     checked_threshold,
     checked_training_data,
 )
+from anomalynav.models.flow import bad_permutation
 from anomalynav.models.gauss import patch_statistics
 from anomalynav.models.inputs import checked_patches, checked_stack, finite_scores, frame_scores
 from anomalynav.models.methods import (
@@ -538,7 +539,7 @@ class Detector:
             params, spec, preprocessing = _checked_identity(desc)
             cls(method=spec.name, modalities=str(preprocessing.modalities),
                 **params)._check_params()
-            model = _checked_model(desc, spec, preprocessing.modalities)
+            arch = _checked_model(desc, spec, preprocessing.modalities)
             threshold_value, threshold = checked_threshold(desc["threshold"])
             extras = {key: _checked_type(desc, key, kind) for key, kind in
                       (("training", dict), ("history", list))}
@@ -549,7 +550,7 @@ class Detector:
         except (KeyError, TypeError, ValueError, AttributeError) as exc:
             raise InputError(f"not a valid detector description ({type(exc).__name__}: "
                              f"{exc})", jpath) from None
-        _load_tensors(model, folder / MODEL_TENSORS, desc.get("tensors_sha256"))
+        model = _load_tensors(arch, folder / MODEL_TENSORS, desc.get("tensors_sha256"))
         if device is not None:
             params["device"] = device
         state = FittedState(model, spec, preprocessing, threshold_value, threshold,
@@ -614,8 +615,8 @@ _ARCH_MAX = {"in_channels": 64, "feature_dim": 4096, "n_couplings": 64, "hidden"
 
 
 def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
-                   ) -> AnomalyModel:
-    """An untrained model of the recorded architecture, which must be the method's."""
+                   ) -> Architecture:
+    """The recorded architecture, which must be the method's."""
     arch = _checked_type(desc, "architecture", dict)
     if arch.get("head") != spec.head:
         raise InputError(f"architecture head {arch.get('head')!r} is not the {spec.name} "
@@ -636,7 +637,7 @@ def _checked_model(desc: dict[str, Any], spec: Method, modalities: ModalitySet
         if key in _ARCH_MAX and (not isinstance(value, int) or value > _ARCH_MAX[key]):
             raise InputError(f"architecture.{key} must be an integer of at most "
                              f"{_ARCH_MAX[key]}, got {value!r}")
-    return AnomalyModel(Architecture.from_dict(arch))
+    return Architecture.from_dict(arch)
 
 
 #: Quantiles of the held-out scores recorded in ``threshold_info_`` (their spread sets the
@@ -676,7 +677,40 @@ def _read_description(path: Path) -> dict[str, Any]:
     return desc
 
 
-def _load_tensors(model: AnomalyModel, path: Path, sha256: str | None) -> None:
+#: safetensors' names of the dtypes a model's tensors have.
+_SAFETENSORS_DTYPES = {torch.float32: "F32", torch.float64: "F64", torch.float16: "F16",
+                       torch.bfloat16: "BF16", torch.int64: "I64", torch.int32: "I32",
+                       torch.uint8: "U8", torch.bool: "BOOL"}
+
+
+def _check_header(arch: Architecture, path: Path) -> None:
+    """InputError unless the file's tensor names, shapes and dtypes (read from its header
+    alone) are those of ``arch``'s model, built on the meta device: a model.json asking
+    for a huge network is refused before any memory is given to it."""
+    from safetensors import SafetensorError, safe_open
+
+    with torch.device("meta"):
+        shapes = AnomalyModel(arch).state_dict()
+    expected = {k: (tuple(v.shape), _SAFETENSORS_DTYPES.get(v.dtype, str(v.dtype)))
+                for k, v in shapes.items()}
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            found = {k: (tuple(f.get_slice(k).get_shape()), f.get_slice(k).get_dtype())
+                     for k in f.keys()}  # noqa: SIM118 (safe_open is no mapping)
+    except (OSError, SafetensorError, ValueError, RuntimeError) as exc:
+        raise InputError(f"damaged model weights ({exc})", path) from exc
+    if expected != found:
+        missing = sorted(set(expected) - set(found))
+        extra = sorted(set(found) - set(expected))
+        wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
+        raise InputError("tensors do not match the architecture in model.json "
+                         f"(missing {missing[:3]}, unexpected {extra[:3]}, "
+                         f"wrong shape/dtype {wrong[:3]})", path)
+
+
+def _load_tensors(arch: Architecture, path: Path, sha256: str | None) -> AnomalyModel:
+    """The model of ``arch`` with the weights of ``path``, each checked: the recorded
+    hash, the header against the architecture, finite values, valid permutations."""
     from safetensors import SafetensorError
     from safetensors.torch import load_file
 
@@ -685,24 +719,22 @@ def _load_tensors(model: AnomalyModel, path: Path, sha256: str | None) -> None:
     if sha256 is not None and _sha256(path) != sha256:
         raise InputError(f"damaged model weights: SHA-256 differs from the one recorded in "
                          f"{MODEL_JSON} (truncated, edited or from another save)", path)
+    _check_header(arch, path)
     try:
         tensors = load_file(str(path))
     except (OSError, SafetensorError, ValueError, RuntimeError) as exc:
         raise InputError(f"damaged model weights ({exc})", path) from exc
-    expected = {k: (tuple(v.shape), v.dtype) for k, v in model.state_dict().items()}
-    found = {k: (tuple(v.shape), v.dtype) for k, v in tensors.items()}
-    if expected != found:
-        missing = sorted(set(expected) - set(found))
-        extra = sorted(set(found) - set(expected))
-        wrong = sorted(k for k in set(expected) & set(found) if expected[k] != found[k])
-        raise InputError("tensors do not match the architecture in model.json "
-                         f"(missing {missing[:3]}, unexpected {extra[:3]}, "
-                         f"wrong shape/dtype {wrong[:3]})", path)
     damaged = sorted(k for k, v in tensors.items() if not bool(torch.isfinite(v).all()))
     if damaged:
         raise InputError(f"damaged model weights: tensor {damaged[0]!r} holds NaN or infinite "
                          f"values ({len(damaged)} such tensors)", path)
+    bad = bad_permutation(tensors)
+    if bad is not None:
+        raise InputError(f"damaged model weights: {bad!r} is not a permutation of the "
+                         "features, or not the inverse of its coupling's", path)
+    model = AnomalyModel(arch)
     model.load_state_dict(tensors, strict=True)
+    return model
 
 
 def _stage(stage: Stage, val_loss: _Scorer, score: _Scorer, split: _Split, run: StageRun

@@ -59,6 +59,23 @@ class _CouplingPlan:
     clamp: float
 
 
+def bad_permutation(tensors: dict[str, torch.Tensor]) -> str | None:
+    """The name of the first coupling buffer among a state dict's ``tensors`` that is not
+    a permutation of 0..D-1, or whose ``inv_perm`` is not its inverse; None when all are.
+    A damaged or edited file would otherwise index out of bounds, or score wrongly."""
+    for name, perm in tensors.items():
+        if not name.endswith(".perm"):
+            continue
+        inv = tensors.get(name.removesuffix("perm") + "inv_perm")
+        n = perm.numel()
+        if (perm.dim() != 1 or perm.is_floating_point()
+                or not torch.equal(torch.sort(perm).values, torch.arange(n))):
+            return name
+        if inv is None or inv.shape != perm.shape or not torch.equal(inv[perm], torch.arange(n)):
+            return name.removesuffix("perm") + "inv_perm"
+    return None
+
+
 class AffineCoupling(nn.Module):
     """Permute, then x = [x1, x2] -> [x1, x2 * exp(s(x1)) + t(x1)]; (N, D) -> (N, D)."""
 
