@@ -266,6 +266,27 @@ def test_an_empty_or_lying_height_npy_is_one_error(
         _ = read_sortie(root).world
 
 
+def test_footholds_and_world_beyond_any_odometry_frame_are_refused(
+        written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
+    """A foothold at 1e300 m made map report an 'inf cells' walk without naming the file;
+    a world origin at 1e308 gave overflow warnings and exit 0."""
+    root = written[0]
+    lines = (root / "footholds.csv").read_text().splitlines()
+    cells = lines[1].split(",")
+    cells[2] = "1e300"
+    _corrupt(root, "footholds.csv", "\n".join([lines[0], ",".join(cells), *lines[2:]]) + "\n")
+    with pytest.raises(InputError, match="line 2: the foothold is beyond") as err:
+        read_sortie(root)
+    assert err.value.path.name == "footholds.csv"
+    _corrupt(root, "footholds.csv", "\n".join(lines) + "\n")
+    info = json.loads((root / "world" / "world.json").read_text())
+    info["origin"] = [1e308, -1e308]
+    _corrupt(root, "world/world.json", json.dumps(info))
+    with pytest.raises(InputError, match="origin a finite") as err:
+        _ = read_sortie(root).world
+    assert err.value.path.name == "world.json"
+
+
 @pytest.mark.parametrize("name", ["poses.csv", "footholds.csv"])
 def test_a_stamp_beyond_decimal_range_is_one_error(
         name: str, written: tuple[Path, list[dict[str, np.ndarray]], WorldTruth]) -> None:
@@ -323,6 +344,7 @@ _KT = K.tolist()
     ({"camera_K": [[0.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "focal lengths"),
     ({"camera_K": [[-30.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "focal lengths"),
     ({"camera_K": [[30.0, 0, 19.5], [0, 1e9, 14.5], [0, 0, 1]]}, "focal lengths"),
+    ({"camera_K": [[1e-300, 0, 19.5], [0, 1e-300, 14.5], [0, 0, 1]]}, "focal lengths"),
     ({"camera_K": [[30.0, 2.0, 19.5], [0, 30.0, 14.5], [0, 0, 1]]}, "without skew"),
     ({"camera_K": [[30.0, 0, 19.5], [0, 30.0, 14.5], [0, 0, 2]]}, "without skew"),
     ({"camera_K": [[30.0, 0, 500.0], [0, 30.0, 14.5], [0, 0, 1]]}, "principal point"),

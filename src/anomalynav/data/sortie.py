@@ -54,7 +54,9 @@ LABEL_UNTRAVERSABLE = 2
 
 #: Largest image side (pixels) read_sortie accepts; no RGB-D camera comes near it.
 MAX_IMAGE_SIDE = 32768
-#: Largest focal length (pixels) read_sortie accepts.
+#: Focal lengths (pixels) read_sortie accepts: below one pixel a single pixel would span
+#: more than 90 degrees; no lens comes near either end.
+MIN_FOCAL_PX = 1.0
 MAX_FOCAL_PX = 1e6
 #: Largest depth_scale (metres per depth unit) read_sortie accepts.
 MAX_DEPTH_SCALE = 1.0
@@ -386,6 +388,10 @@ def read_sortie(path: str | Path) -> Sortie:
         raise InputError(f"line {int(np.argmax(np.abs(fstamp) > MAX_STAMP_S)) + 2}: the stamp "
                          f"is beyond +-{MAX_STAMP_S:g} s", foot_path)
     fxyz = _floats(frows, slice(2, 5), foot_path).reshape(-1, 3)
+    far = (np.abs(fxyz) > MAX_TRANSLATION_M).any(axis=1)
+    if far.any():
+        raise InputError(f"line {int(np.argmax(far)) + 2}: the foothold is beyond "
+                         f"{MAX_TRANSLATION_M:g} m", foot_path)
     footholds = Footholds(stamp=fstamp, foot=np.array([r[1] for r in frows], dtype=str),
                           xyz=fxyz, stamps_ns=_stamps_ns(frows, 0, foot_path))
 
@@ -429,8 +435,9 @@ def camera_matrix(value: Any, width: int, height: int, path: Path) -> np.ndarray
                          path)
     K = np.array(nums, dtype=np.float64).reshape(3, 3)
     fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-    if not (0 < fx <= MAX_FOCAL_PX and 0 < fy <= MAX_FOCAL_PX):
-        raise InputError(f"camera.K: focal lengths must be in (0, {MAX_FOCAL_PX:g}] px, got "
+    if not (MIN_FOCAL_PX <= fx <= MAX_FOCAL_PX and MIN_FOCAL_PX <= fy <= MAX_FOCAL_PX):
+        raise InputError(f"camera.K: focal lengths must be in [{MIN_FOCAL_PX:g}, "
+                         f"{MAX_FOCAL_PX:g}] px, got "
                          f"fx = {fx:g}, fy = {fy:g}", path)
     zeros = np.abs([K[0, 1], K[1, 0], K[2, 0], K[2, 1], K[2, 2] - 1.0])
     if (zeros > 1e-9 * np.array([fx, fy, 1.0, 1.0, 1.0])).any():  # rounding noise is fine
@@ -503,9 +510,9 @@ def _read_world(folder: Path) -> WorldTruth:
     except (TypeError, ValueError, AttributeError):
         raise InputError("bad resolution, origin or material_names", info_path) from None
     if not (math.isfinite(resolution) and resolution > 0 and origin.shape == (2,)
-            and np.isfinite(origin).all()):
+            and np.isfinite(origin).all() and (np.abs(origin) <= MAX_TRANSLATION_M).all()):
         raise InputError("resolution must be a positive number of metres and origin a "
-                         "finite [x, y]", info_path)
+                         f"finite [x, y] within {MAX_TRANSLATION_M:g} m", info_path)
     height_path = folder / "height.npy"
     if not height_path.exists():
         raise InputError("missing height.npy", height_path)
