@@ -924,3 +924,21 @@ def test_frame_cells_by_counting_and_by_sorting_agree(monkeypatch: pytest.Monkey
     sorted_ = fused()
     assert (counted[1] > 0).sum() > 200  # a real footprint, with cells below min_pixels too
     assert np.array_equal(counted[0], sorted_[0]) and np.array_equal(counted[1], sorted_[1])
+
+
+@pytest.mark.parametrize(("edit", "needle"), [
+    ({"threshold": float("nan")}, "threshold must be a finite number"),
+    ({"score_quantiles": [1, 2]}, "score_quantiles must be a JSON object"),
+    ({"centre_depth_m_q99": -5.0}, "centre_depth_m_q99 must be a positive depth"),
+    ({"run": 3}, "run must be a folder name"),
+])
+def test_the_model_record_of_an_infer_folder_is_validated(edit: dict, needle: str,
+                                                          tmp_path: Path) -> None:
+    """infer.json's model record sets the map's threshold, ramp and range: a bad value is
+    refused naming infer.json, not later naming the sortie (or, for a negative range, never)."""
+    good = ModelRecord("gauss", "RGB+G+N", "run", 1.5, {"q50": 1.0, "q95": 2.0}, 4.0)
+    path = tmp_path / "infer.json"
+    assert ModelRecord.from_json(good.to_json(), path) == good
+    with pytest.raises(InputError, match=needle) as err:
+        ModelRecord.from_json({**good.to_json(), **edit}, path)
+    assert err.value.path == path

@@ -157,6 +157,9 @@ class ModelRecord:
         if not isinstance(quantiles, dict):
             raise InputError("score_quantiles must be a JSON object", path)
         depth = obj.get("centre_depth_m_q99")
+        if depth is not None and finite_number(depth, "centre_depth_m_q99", path) <= 0:
+            raise InputError(f"centre_depth_m_q99 must be a positive depth (m), got {depth!r}",
+                             path)
         return cls(method=obj["method"], modalities=obj["modalities"], run=run,
                    threshold=finite_number(obj["threshold"], "threshold", path),
                    score_quantiles={str(k): finite_number(v, "score_quantiles", path)
