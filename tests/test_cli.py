@@ -517,6 +517,12 @@ def test_an_output_folder_holding_the_model_is_refused(command: str, tmp_path: P
     assert (run / "model.safetensors").is_file()
 
 
+def test_a_path_with_a_line_break_gives_a_one_line_error(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(["show", str(tmp_path / "my\nsortie"), "--out", str(tmp_path / "s.png")],
+                  capsys, "my\\nsortie")
+
+
 def test_an_output_inside_a_file_is_one_line(tmp_path: Path,
                                              capsys: pytest.CaptureFixture[str]) -> None:
     (tmp_path / "f.txt").write_text("mine\n")

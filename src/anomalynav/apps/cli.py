@@ -839,10 +839,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         app(args=argv)
     except InputError as exc:
-        print(f"anomalynav: error: {exc}", file=sys.stderr)
+        print(f"anomalynav: error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except OSError as exc:  # a full disk, a read-only folder: the output the user named
-        print(f"anomalynav: error: {os_error_line(exc, public_path)}", file=sys.stderr)
+        print(f"anomalynav: error: {_one_line(os_error_line(exc, public_path))}",
+              file=sys.stderr)
         return 2
     except Terminated:
         print("anomalynav: terminated (SIGTERM); no partial output was left",
@@ -862,6 +863,12 @@ def main(argv: list[str] | None = None) -> int:
         if in_main_thread:
             signal.signal(signal.SIGTERM, previous)
     return 0
+
+
+def _one_line(text: str) -> str:
+    """An error message on one line: line breaks inside it (a path with a newline in its
+    name, say) are shown escaped."""
+    return text.replace("\r", "\\r").replace("\n", "\\n")
 
 
 def _terminated(signum: int, frame: object) -> None:
