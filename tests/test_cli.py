@@ -427,6 +427,10 @@ def test_train_with_negatives_records_them_and_one_class_methods_refuse(
     _expect_error(_train_argv(dataset, tmp_path / "nvp", method="nvp-fixed",
                               negatives="val/sun_neg"), capsys, "positives only")
     assert not (tmp_path / "nvp").exists()
+    for negatives in ("train", "."):  # the training patches, or a folder holding them
+        _expect_error(_train_argv(dataset, tmp_path / "ae2", method="ae",
+                                  negatives=negatives), capsys, "overlaps the training folder")
+    assert not (tmp_path / "ae2").exists()
 
 
 # ------------------------------------------------------------- outputs that feed the next command

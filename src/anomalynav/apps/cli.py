@@ -155,6 +155,7 @@ def train(
         raise InputError("--monitor-pos and --monitor-neg go together")
     if negatives is not None:
         check_negatives(method_spec(method))
+        _check_negatives_apart(data_root, negatives, train_folders)
     inputs = [f for f in (*train_folders, monitor_pos, monitor_neg, negatives)
               if f is not None]
     check_apart(out, data_root, "data root", inside_ok=True)
@@ -179,6 +180,18 @@ def train(
     typer.echo(f"trained {method} on {ms} ({len(train_set)} patches{with_negs}) in "
                f"{time.perf_counter() - t0:.1f} s; threshold {det.threshold_:.4g}; "
                f"model in {out}")
+
+
+def _check_negatives_apart(data_root: Path, negatives: str, train_folders: list[str]) -> None:
+    """Refuse labelled negatives that are, hold or lie in a training folder: the same
+    patches cannot be hazards and traversable examples at once."""
+    negs = (data_root / negatives).resolve()
+    for folder in train_folders:
+        tr = (data_root / folder).resolve()
+        if negs == tr or negs in tr.parents or tr in negs.parents:
+            raise InputError(f"--negatives {negatives!r} overlaps the training folder "
+                             f"{folder!r}: labelled hazards cannot be traversable examples "
+                             "too", data_root)
 
 
 def _negative_classes(neg_dir: Path, n: int) -> np.ndarray | None:
