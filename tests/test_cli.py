@@ -582,6 +582,17 @@ def test_infer_evaluate_without_labels_writes_nothing(walked: dict[str, Path], r
     assert not (tmp_path / "new").exists()
 
 
+@pytest.mark.parametrize(("option", "value"), [("--max-step", "1e308"),
+                                              ("--decisive-range", "nan"),
+                                              ("--full-confidence-m", "-1")])
+def test_map_option_errors_name_the_option(option: str, value: str, walked: dict[str, Path],
+                                           tmp_path: Path,
+                                           capsys: pytest.CaptureFixture[str]) -> None:
+    _expect_error(["map", str(walked["infer"]), "--out", str(tmp_path / "m"), option, value,
+                   "--no-progress"], capsys, f"{option} must be")
+    assert not (tmp_path / "m").exists()
+
+
 def test_a_failed_plan_leaves_the_earlier_plan_whole(walked: dict[str, Path], tmp_path: Path,
                                                      capsys: pytest.CaptureFixture[str]
                                                      ) -> None:

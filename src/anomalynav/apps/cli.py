@@ -63,6 +63,11 @@ NAVIGATE_FLAGS = {"world_seed": "--world-seed", "seed": "--seed",
                   "frame_interval_s": "--frame-interval", "footprint_m": "--footprint",
                   "unknown_cost": "--unknown-cost", "decisive_range_m": "--decisive-range",
                   "time_limit_s": "--time-limit"}
+#: Fusion settings of ``map`` -> its options.
+MAP_FLAGS = {"target_rate": "--target-rate", "traversable_logit": "--traversable-logit",
+             "border_px": "--border-px", "full_confidence_m": "--full-confidence-m",
+             "full_confidence_cos": "--full-confidence-cos", "max_step_m": "--max-step",
+             "decisive_range_m": "--decisive-range"}
 #: navigate's start and goal are checked on the world, once it is built.
 ENDS_FLAGS = {"start_xy": "--start", "goal_xy": "--goal"}
 ONLINE_FLAGS = {"buffer_frames": "--buffer-frames", "recent_rows": "--recent-rows",
@@ -632,7 +637,7 @@ def map_(
         raise InputError("give an infer output folder, or a run folder and a sortie folder",
                          inputs[0])
     check_map_out(out, sortie)  # before the slow part
-    with naming(sortie):  # --resolution, --every: what they make of this sortie
+    with naming(sortie, MAP_FLAGS):  # --resolution, --every: what they make of this sortie
         settings = MapSettings(resolution=resolution, every=every, frame_id=frame_id,
                                target_rate=target_rate, traversable_logit=traversable_logit,
                                border_px=border_px, full_confidence_m=full_confidence_m,
