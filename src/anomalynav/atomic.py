@@ -97,7 +97,7 @@ def _target(path: str | Path) -> Path:
     leading to the newest output."""
     path = Path(os.path.abspath(path))
     if path.is_symlink():
-        path = _resolved(path)
+        path = resolved(path)
     if path.parent == path:
         raise InputError("cannot write the file system's root", path)
     above = next((p for p in path.parents if p.exists()), None)
@@ -151,9 +151,9 @@ def atomic_dir(path: str | Path) -> Iterator[Path]:
             shutil.rmtree(tmp, ignore_errors=True)
 
 
-def _resolved(path: str | Path) -> Path:
-    """``path`` with its links followed (links lead to the same data); InputError for a
-    loop of links, which Python 3.11's ``resolve`` reports as a RuntimeError."""
+def resolved(path: str | Path) -> Path:
+    """``path`` with its links followed (links lead to the same data); InputError naming
+    it for a loop of links, which Python 3.11's ``resolve`` reports as a RuntimeError."""
     try:
         return Path(path).resolve()
     except (RuntimeError, OSError) as exc:
@@ -167,7 +167,7 @@ def check_apart(out: str | Path, source: str | Path, source_what: str, *,
 
     Replacing such a folder whole would delete the input.
     """
-    o, src = _resolved(out), _resolved(source)
+    o, src = resolved(out), resolved(source)
     if o == src or o in src.parents or (not inside_ok and src in o.parents):
         where = "be the {0} or hold it" if inside_ok else "be the {0}, inside it or hold it"
         raise InputError(f"the output folder must not {where.format(source_what)}", out)
@@ -176,7 +176,7 @@ def check_apart(out: str | Path, source: str | Path, source_what: str, *,
 def check_file_apart(out: str | Path, source: str | Path, source_what: str) -> None:
     """Refuse an output file that would replace an input: ``source`` itself, or a file
     already inside the folder ``source`` (a new file beside the input is fine)."""
-    o, src = _resolved(out), _resolved(source)
+    o, src = resolved(out), resolved(source)
     if o == src or (src.is_dir() and src in o.parents and o.exists()):
         raise InputError(f"would replace a file of the {source_what} ({source}); write it "
                          "elsewhere", out)

@@ -17,7 +17,7 @@ import typer
 
 from anomalynav.apps.study_cli import study_app
 from anomalynav.apps.threads import Threads, release_threads, use_threads
-from anomalynav.atomic import check_apart, check_file_apart, public_path
+from anomalynav.atomic import check_apart, check_file_apart, public_path, resolved
 from anomalynav.errors import InputError, Terminated, naming, os_error_line
 from anomalynav.models.methods import (
     DEFAULT_METHOD,
@@ -190,9 +190,9 @@ def train(
 def _check_negatives_apart(data_root: Path, negatives: str, train_folders: list[str]) -> None:
     """Refuse labelled negatives that are, hold or lie in a training folder: the same
     patches cannot be hazards and traversable examples at once."""
-    negs = (data_root / negatives).resolve()
+    negs = resolved(data_root / negatives)
     for folder in train_folders:
-        tr = (data_root / folder).resolve()
+        tr = resolved(data_root / folder)
         if negs == tr or negs in tr.parents or tr in negs.parents:
             raise InputError(f"--negatives {negatives!r} overlaps the training folder "
                              f"{folder!r}: labelled hazards cannot be traversable examples "

@@ -90,8 +90,11 @@ def report(
 
     if fmt not in ("md", "latex", "html"):
         raise InputError(f"unknown format {fmt!r}; choose md, latex or html")
-    if out is not None:
-        check_file_apart(out, study, "study")
+    if out is not None:  # a report may go beside the results, never over them
+        from anomalynav.experiments.db import DB_NAME
+
+        for name in (DB_NAME, f"{DB_NAME}-journal", f"{DB_NAME}-wal", f"{DB_NAME}-shm"):
+            check_file_apart(out, study / name, "study")
     text = render_report(study, fmt, out)  # type: ignore[arg-type]
     typer.echo(f"written to {out}" if out is not None else text)
 

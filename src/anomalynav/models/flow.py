@@ -60,19 +60,19 @@ class _CouplingPlan:
 
 
 def bad_permutation(tensors: dict[str, torch.Tensor]) -> str | None:
-    """The name of the first coupling buffer among a state dict's ``tensors`` that is not
-    a permutation of 0..D-1, or whose ``inv_perm`` is not its inverse; None when all are.
-    A damaged or edited file would otherwise index out of bounds, or score wrongly."""
+    """The name of the first coupling buffer among a state dict's ``tensors`` (already of
+    the architecture's names, shapes and dtypes) that is not a permutation of 0..D-1, or
+    whose ``inv_perm`` is not its inverse; None when all are. A damaged or edited file
+    would otherwise index out of bounds, or score wrongly."""
     for name, perm in tensors.items():
         if not name.endswith(".perm"):
             continue
-        inv = tensors.get(name.removesuffix("perm") + "inv_perm")
-        n = perm.numel()
-        if (perm.dim() != 1 or perm.is_floating_point()
-                or not torch.equal(torch.sort(perm).values, torch.arange(n))):
+        identity = torch.arange(perm.numel())
+        if not torch.equal(torch.sort(perm).values, identity):
             return name
-        if inv is None or inv.shape != perm.shape or not torch.equal(inv[perm], torch.arange(n)):
-            return name.removesuffix("perm") + "inv_perm"
+        inverse = name.removesuffix("perm") + "inv_perm"
+        if not torch.equal(tensors[inverse][perm], identity):
+            return inverse
     return None
 
 

@@ -44,7 +44,7 @@ from anomalynav.ros.bag import BagReader
 NS = 1_000_000_000
 #: Upper bounds of the topics YAML's numbers, far beyond any real setting: a depth unit
 #: of 10 cm, a range of 1 km, an hour between paired stamps or pose samples, a mega-newton.
-MAX_DEPTH_SCALE = 0.1
+MAX_DEPTH_UNIT_M = 0.1
 MAX_RANGE_M = 1000.0
 MAX_SECONDS = 3600.0
 MAX_FORCE_N = 1e6
@@ -285,7 +285,7 @@ def load_config(path: str | Path) -> IngestConfig:
     if isinstance(depth, dict):
         dcfg = top.section("depth", {"topic", "scale", "max_range"})
         depth_topic = dcfg.topic("topic")
-        scale = dcfg.positive("scale", 0.001, MAX_DEPTH_SCALE)
+        scale = dcfg.positive("scale", 0.001, MAX_DEPTH_UNIT_M)
         max_range = dcfg.positive("max_range", None, MAX_RANGE_M)
     else:
         depth_topic, scale, max_range = top.topic("depth"), 0.001, None
