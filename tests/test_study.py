@@ -372,6 +372,24 @@ def test_markdown_matches_database(local_study: Path, tmp_path: Path) -> None:
         render_report(local_study, "pdf")  # type: ignore[arg-type]
 
 
+def test_study_report_writes_beside_its_results_but_never_over_them(
+        local_study: Path, tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import shutil
+
+    from anomalynav.apps.cli import main
+
+    study = tmp_path / "study"
+    shutil.copytree(local_study, study)
+    db = (study / "results.sqlite").read_bytes()
+    for _ in range(2):  # a report rewritten in place
+        assert main(["study", "report", str(study), "--out", str(study / "t.md")]) == 0
+    assert "| runs per cell | 2 (requested 2) |" in (study / "t.md").read_text()
+    capsys.readouterr()
+    assert main(["study", "report", str(study), "--out", str(study / "results.sqlite")]) == 2
+    assert "would replace a file of the study" in capsys.readouterr().err
+    assert (study / "results.sqlite").read_bytes() == db
+
+
 def test_html_report_renders_in_chromium(local_study: Path, tmp_path: Path) -> None:
     page = tmp_path / "table1.html"
     html = render_report(local_study, "html", out=page)
