@@ -116,3 +116,20 @@ def test_sparse_depth_keeps_its_pixels_with_despeckle_off() -> None:
     assert counts == [0, 96]
     with pytest.raises(InputError, match="despeckle"):
         FusionParams(despeckle="no")  # type: ignore[arg-type]
+
+
+def test_noisy_far_ground_is_no_speckle_and_islands_are_not_given_far_depth() -> None:
+    """A D435's depth noise (0.0038 z^2 m) on ground 3-10 m away stays as measured: in
+    inverse depth no patch of it stands apart (an absolute 0.1 m cut 85-100 % of the ground
+    beyond 5 m into speckles, and the fill made it a wall of the nearest depth). An island
+    of depth among holes is left invalid, never given depth from metres away."""
+    rng = np.random.default_rng(0)
+    z = np.broadcast_to(np.linspace(10.0, 3.0, H, dtype=np.float64)[:, None], (H, W))
+    noisy = np.rint((z + rng.normal(0.0, 1.0, z.shape) * 0.0038 * z**2) * 1000) / 1000
+    assert np.array_equal(speckles_filled(noisy), noisy.astype(np.float32))
+    assert np.array_equal(despeckled(noisy), noisy)
+    island = np.zeros((H, W))
+    island[:40] = 2.0            # measured ground at the top
+    island[100:105, 70:75] = 5.0  # a 25 px island 60 px below it, holes around
+    filled = speckles_filled(island)
+    assert (filled[100:105, 70:75] == 0).all() and (filled[:40] == 2.0).all()

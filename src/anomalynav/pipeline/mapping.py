@@ -245,8 +245,9 @@ class FusionParams:
     traversable ground, rises 0.09 m. None: off. Set it to your robot's step limit.
 
     ``despeckle``: drop each frame's depth speckles before projecting scores and heights
-    (``data.depthclean.despeckled``: blobs of at most 60 px standing 0.1 m apart, such as
-    rain drops, which return 0.25-1.2 m and would land on the unseen ground just in front
+    (``data.depthclean.despeckled``: blobs of at most 60 px standing apart by 0.1 m at
+    1 m, in inverse depth (2.5 m at 5 m), such as rain drops, which return 0.25-1.2 m and
+    would land on the unseen ground just in front
     of the feet, condemning it with their anomalous scores or lifting it into a phantom
     step). Off for sparse depth (projected lidar, synthetic test pixels), where every
     valid pixel stands alone.
