@@ -50,6 +50,9 @@ class Spec:
     #: CameraInfo of a distorting lens: "rectified" (the raw K and D, P = the sortie's K:
     #: the images are image_rect), "no_projection" (the same with P all zero) or None.
     lens: str | None = None
+    depth_frame: str = CAM  # the depth messages' frame id (another: depth not registered)
+    backstep_s: float = 0.0  # > 0: a last colour image stamped this far behind the others
+    chatter: bool = False  # contacts flicker for 2 ms at every touchdown and lift-off
 
 
 def stamp_ns(s: float) -> int:
@@ -95,7 +98,7 @@ def _colour_msg(ts: object, spec: Spec, stamp: int, rgb: np.ndarray) -> object:
 
 def _depth_msg(ts: object, spec: Spec, stamp: int, mm: np.ndarray) -> object:
     if spec.depth == "16UC1":
-        return messages.image_msg(ts, stamp, CAM, mm, "16UC1")
+        return messages.image_msg(ts, stamp, spec.depth_frame, mm, "16UC1")
     if spec.depth == "32FC1":
         m = (mm.astype(np.float64) / 1000).astype(np.float32)
         invalid = np.flatnonzero(mm.reshape(-1) == 0)
@@ -151,18 +154,29 @@ def write_bag(path: Path, sortie: Sortie, spec: Spec) -> Path:
             if spec.unpaired and i == 1:
                 s = stamp + NS // 2
                 bag.write("/camera/depth/image_raw", s, _depth_msg(ts, spec, s, mm))
+        if spec.backstep_s:
+            s = stamp + NS // 100
+            back = stamp - stamp_ns(spec.backstep_s)
+            bag.write("/camera/color/image_raw", s, _colour_msg(ts, spec, back, f.rgb))
         _write_feet(bag, sortie, spec)
     return path
 
 
-def _write_contact(bag: BagWriter, spec: Spec, foot: str, stamp: int, down: bool) -> None:
-    """One contact sample of ``foot``: Bool, or a WrenchStamped of 121 N (down) or 0 N."""
+def _write_contact(bag: BagWriter, spec: Spec, foot: str, stamp: int, down: bool,
+                   edge: bool = True) -> None:
+    """One contact sample of ``foot``: Bool, or a WrenchStamped of 121 N (down) or 0 N;
+    at an ``edge`` (touchdown, lift-off) with ``chatter`` followed by the opposite at
+    +1 ms and the same again at +2 ms."""
     topic = f"/contact/{foot}"
-    if spec.feet == "bool":
-        bag.write(topic, stamp, messages.bool_msg(bag.ts, down))
-    else:
-        force = np.array([5.0, 0.0, 120.0]) if down else np.zeros(3)
-        bag.write(topic, stamp, messages.wrench_stamped_msg(bag.ts, stamp, foot, force))
+    flicker = ([(0, down), (1, not down), (2, down)] if spec.chatter and edge
+               else [(0, down)])
+    for dt_ms, state in flicker:
+        t = stamp + dt_ms * 1_000_000
+        if spec.feet == "bool":
+            bag.write(topic, t, messages.bool_msg(bag.ts, state))
+        else:
+            force = np.array([5.0, 0.0, 120.0]) if state else np.zeros(3)
+            bag.write(topic, t, messages.wrench_stamped_msg(bag.ts, t, foot, force))
 
 
 def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
@@ -186,7 +200,7 @@ def _write_feet(bag: BagWriter, sortie: Sortie, spec: Spec) -> None:
                 bag.write("/tf", start, messages.tf_msg(ts, [foot_tf]))
                 _write_contact(bag, spec, foot, start, True)
             if k == 0:
-                _write_contact(bag, spec, foot, s - NS // 20, False)
+                _write_contact(bag, spec, foot, s - NS // 20, False, edge=False)
             bag.write("/tf", s, messages.tf_msg(ts, [transform("odom", f"{foot}_FOOT", s, T)]))
             _write_contact(bag, spec, foot, s, True)
             lift = (s + stamps[k + 1]) // 2 if k + 1 < len(stamps) else s + NS // 10

@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+import yaml
 from bags import CAM, GAP_FRAME, NS, Spec, stamp_ns, transform, write_bag, write_config
 from scipy.spatial.transform import Rotation
 
@@ -130,6 +131,38 @@ def test_foot_down_at_the_first_contact_sample_is_no_touchdown(feet: str, source
     assert summary["foothold_tf_gap_skipped"] == 0
     _check_sortie(tmp_path / "out", source, list(range(len(source))), foot_atol=1e-12,
                   epoch_ns=spec.epoch_ns)
+
+
+@pytest.mark.parametrize("feet", ["bool", "wrench"])
+def test_contact_chatter_is_one_touchdown_per_stance(feet: str, source: Sortie,
+                                                     tmp_path: Path) -> None:
+    """A contact signal flickering for 2 ms at touchdown and lift-off (a force sensor at
+    its threshold) gives the same footholds as a clean one, not one per flicker."""
+    spec = Spec(fmt="ros2", feet=feet, chatter=True, gap_frame=None, unpaired=False)
+    bag = write_bag(tmp_path / "log", source, spec)
+    cfg = yaml.safe_load(write_config(tmp_path / "t.yaml", spec).read_text())
+    cfg["footholds"]["frames"] = {f: "/" + name for f, name in cfg["footholds"]["frames"].items()}
+    (tmp_path / "t.yaml").write_text(yaml.safe_dump(cfg))  # ROS1-style leading '/' too
+    summary = ingest_bag(bag, tmp_path / "t.yaml", tmp_path / "out", progress=False)
+    assert summary["footholds"] == len(source.footholds)
+    _check_sortie(tmp_path / "out", source, list(range(len(source))), foot_atol=1e-12)
+
+
+@pytest.mark.parametrize("spec, needle", [
+    (Spec(fmt="ros1", backstep_s=30.0), "header stamps go back by 30 s at message"),
+    (Spec(fmt="ros2", depth_frame="camera_depth_optical_frame"),
+     "must be registered to the colour image"),
+])
+def test_a_bag_that_is_not_one_walk_of_one_aligned_camera_is_refused(
+        spec: Spec, needle: str, source: Sortie, tmp_path: Path) -> None:
+    """Two recordings in one bag would be merged by stamp into wrong poses; depth in its
+    own optical frame is not registered to the colour image."""
+    bag = write_bag(tmp_path / ("log.bag" if spec.fmt == "ros1" else "log"), source, spec)
+    with pytest.raises(InputError, match=needle) as info:
+        ingest_bag(bag, write_config(tmp_path / "t.yaml", spec), tmp_path / "out",
+                   progress=False)
+    assert str(info.value).startswith(str(bag))
+    assert not (tmp_path / "out").exists()
 
 
 def test_ingested_sortie_feeds_extract(source: Sortie, tmp_path: Path) -> None:

@@ -312,7 +312,9 @@ def load_config(path: str | Path) -> IngestConfig:
         raise InputError(f"footholds.source must be points, contacts or none, not {fsource!r}",
                          path)
     feet = FootholdConfig(source=fsource, topics=fcfg.names("topics"),
-                          frames=fcfg.names("frames"), contacts=fcfg.names("contacts"),
+                          frames={foot: messages.frame_id(frame)
+                                  for foot, frame in fcfg.names("frames").items()},
+                          contacts=fcfg.names("contacts"),
                           force_threshold=fcfg.positive("force_threshold", None, MAX_FORCE_N),
                           foot_radius=fcfg.get("foot_radius", float, 0.0))
     if fsource == "points" and not feet.topics:
@@ -593,6 +595,7 @@ class _Pass1:
     colour_stamps: list[int] = field(default_factory=list)
     depth_stamps: list[int] = field(default_factory=list)
     colour_frame: str = ""
+    depth_frame: str = ""
     info: messages.CameraInfo | None = None
     poses: _Samples = field(default_factory=_Samples)
     pose_frames: tuple[str, str] | None = None
@@ -629,6 +632,7 @@ def _first_pass(reader: BagReader, cfg: IngestConfig, bag: Path,
         if topic == cfg.depth_topic:
             _check_encoding(msg, msgtype, messages.DEPTH_ENCODINGS, topic, bag)
             p.depth_stamps.append(messages.header_stamp(msg))
+            p.depth_frame = p.depth_frame or messages.frame_id(msg.header.frame_id)
         if topic == cfg.camera_info_topic and p.info is None:
             try:
                 p.info = messages.camera_info(msg)
@@ -656,7 +660,36 @@ def _first_pass(reader: BagReader, cfg: IngestConfig, bag: Path,
                 stamp, value = messages.contact_value(msg, msgtype)
                 p.contacts.setdefault(foot, []).append((log_ns if stamp is None else stamp,
                                                         value))
+    _check_pass(p, cfg, bag)
     return p
+
+
+#: A header stamp this far (s) behind an earlier one on the same image topic is a second
+#: recording or a clock reset in the bag, not messages logged out of order.
+MAX_STAMP_BACKSTEP_S = 1.0
+
+
+def _check_pass(p: _Pass1, cfg: IngestConfig, bag: Path) -> None:
+    """Refuse what the first pass shows cannot be one walk of one aligned camera: header
+    stamps that go back (two recordings in one bag: their frames and poses would be
+    merged by stamp), or depth in another optical frame than the colour (not registered
+    to it, so every depth pixel would be placed wrongly)."""
+    for topic, stamps in ((cfg.colour_topic, p.colour_stamps),
+                          (cfg.depth_topic, p.depth_stamps)):
+        if len(stamps) < 2:
+            continue
+        s = np.asarray(stamps, dtype=np.int64)
+        back = np.maximum.accumulate(s)[:-1] - s[1:]
+        if back.max() > MAX_STAMP_BACKSTEP_S * NS:
+            i = int(np.argmax(back > MAX_STAMP_BACKSTEP_S * NS)) + 1
+            raise InputError(f"topic {topic}: header stamps go back by {back[i - 1] / NS:.3g} "
+                             f"s at message {i} (two recordings, or a clock reset, in one "
+                             "bag?); split the bag there", bag)
+    if p.colour_frame and p.depth_frame and p.colour_frame != p.depth_frame:
+        raise InputError(f"depth topic {cfg.depth_topic} is in frame {p.depth_frame!r}, the "
+                         f"colour in {p.colour_frame!r}: the depth must be registered to the "
+                         "colour image (RealSense: align_depth, the aligned_depth_to_color "
+                         "topic)", bag)
 
 
 def _check_topics(reader: BagReader, cfg: IngestConfig) -> dict[str, str]:
@@ -748,6 +781,23 @@ def _point_footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> list[_FootTr
     return tracks
 
 
+#: Contact lost for less than this (s) is chatter within one stance (a force sensor
+#: crossing its threshold back and forth at touchdown or lift-off), not a new step.
+CONTACT_DEBOUNCE_S = 0.05
+
+
+def _touchdowns(stamps: np.ndarray, on: np.ndarray) -> np.ndarray:
+    """Indices of the touchdowns in a foot's time-ordered contact samples ((N,) int64 ns,
+    (N,) bool in contact): each observed rising edge after at least
+    ``CONTACT_DEBOUNCE_S`` out of contact. A foot already down at the first sample touched
+    down before the log began, at an unknown instant: no touchdown until it lands again."""
+    rising = np.flatnonzero(on[1:] & ~on[:-1]) + 1
+    falling = np.flatnonzero(~on[1:] & on[:-1]) + 1
+    last_fall = np.searchsorted(falling, rising) - 1  # -1: off since the first sample
+    off_since = np.where(last_fall >= 0, stamps[falling[np.maximum(last_fall, 0)]], -2**62)
+    return rising[stamps[rising] - off_since >= round(CONTACT_DEBOUNCE_S * NS)]
+
+
 def _contact_footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> list[_FootTrack]:
     """Touchdowns per foot from its contact topic, at the foot frame's TF position."""
     fc = cfg.footholds
@@ -759,10 +809,7 @@ def _contact_footholds(p: _Pass1, cfg: IngestConfig, tf: TfBuffer) -> list[_Foot
         s = np.array([r[0] for r in rows], dtype=np.int64)
         v = np.array([r[1] for r in rows], dtype=np.float64)
         threshold = 0.5 if fc.force_threshold is None else fc.force_threshold
-        on = v > threshold
-        # touchdowns: observed rising edges; a foot already down at the first sample
-        # touched down before the log began, at an unknown instant
-        s = s[1:][on[1:] & ~on[:-1]]
+        s = s[_touchdowns(s, v > threshold)]
         if not len(s):
             continue
         T, ok = tf.lookup(cfg.odom_frame, frame, s, cfg.poses.max_gap)
