@@ -201,6 +201,21 @@ def test_candidate_views_horizon_and_bounds() -> None:
     assert (~v2.before).sum() > 0 and (v2.travel[~v2.before] < 0).all()
 
 
+def test_a_touchdown_after_the_last_frame_has_no_views() -> None:
+    """Frames cover 0-4 s; a touchdown at 100 s (a later lap, after the camera stopped) has
+    no known travel: interp clamped it to the last frame's and all of the last 3 m's
+    frames became its views. One at 4.5 s, within a frame interval, keeps its views."""
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, :3, :3] = camera.R_LINK_OPTICAL
+    poses[:, 0, 3] = np.arange(5) * 1.0
+    poses[:, 2, 3] = 0.5
+    xyz = np.array([[5.5, 0.0, 0.0], [5.0, 0.0, 0.0]])
+    v = candidate_views(poses, np.arange(5.0), K, W, H, xyz, np.array([100.0, 4.5]),
+                        ViewRules(horizon_m=2.0, after_m=1.5))
+    assert 0 not in v.foothold.tolist()
+    assert sorted(v.frame[v.foothold == 1].tolist()) == [2, 3, 4]  # travel >= 4 - 2 m
+
+
 def test_view_cap_keeps_lowest_keys() -> None:
     cap = ViewCap(2)
     for key, item in [(0.5, "a"), (0.2, "b"), (0.9, "c"), (0.1, "d")]:

@@ -240,9 +240,15 @@ def candidate_views(poses: np.ndarray, stamps: np.ndarray, K: np.ndarray, width:
     k_lo = np.searchsorted(travel, s_touch - rules.horizon_m, side="left")
     if rules.horizon_s is not None:
         k_lo = np.maximum(k_lo, np.searchsorted(stamps, tf - rules.horizon_s, side="left"))
+    # A touchdown more than a frame interval after the last frame (a camera topic that
+    # ended early, --max-frames) has no known travel: interp would clamp it to the last
+    # frame's, and every frame of the last 3 m would seem to precede it.
+    late = tf > stamps[-1] + (float(np.median(np.diff(stamps))) if len(stamps) > 1 else 0.0)
+    k_lo = np.where(late, k_end, k_lo)
     owners, frames = _ranges(k_lo, k_end)
     if rules.after_m > 0:
-        k_after = np.searchsorted(travel, s_touch + rules.after_m, side="right")
+        k_after = np.where(late, 0, np.searchsorted(travel, s_touch + rules.after_m,
+                                                    side="right"))
         o2, f2 = _ranges(k_end, np.maximum(k_after, k_end))
         owners, frames = np.concatenate([owners, o2]), np.concatenate([frames, f2])
     order = np.lexsort((owners, frames))
