@@ -24,6 +24,7 @@ its traversable patches), which shows what a method misses rather than how much.
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import statistics
 import time
@@ -71,12 +72,34 @@ def _record(task: RunTask, outcome: Any, classes: dict[str, np.ndarray]) -> dict
             "results": res}
 
 
+def data_identity(root: Path) -> dict[str, Any]:
+    """What names the validation set a result was measured on: its folder and its
+    manifest's hash and time (a set rebuilt in place, by other code, is another set)."""
+    manifest = root / "manifest.json"
+    return {"root": str(root), "manifest_sha256": hashlib.sha256(
+        manifest.read_bytes()).hexdigest(), "manifest_mtime_ns": manifest.stat().st_mtime_ns}
+
+
+def earlier_runs(out: Path, data: dict[str, Any]) -> dict[str, Any]:
+    """The runs ``out`` holds for the validation set ``data`` (``data_identity``), to be
+    resumed; none when it holds another set's (they are set aside, never mixed in)."""
+    if not out.is_file():
+        return {"data": data, "runs": {}}
+    saved = json.loads(out.read_text(encoding="utf-8"))
+    if saved.get("data") == data:
+        return saved
+    print(f"{out} holds runs of another validation set (or an older format): starting anew",
+          flush=True)
+    return {"data": data, "runs": {}}
+
+
 def run_all(tasks: list[RunTask], jobs: int, threads: int, out: Path,
-            records: dict[str, dict[str, Any]], classes: dict[str, np.ndarray]) -> None:
-    """Run ``tasks`` not yet in ``records``; save ``records`` to ``out`` after each run
-    (``classes``: each condition's negatives' hazard classes)."""
+            records: dict[str, Any], classes: dict[str, np.ndarray]) -> None:
+    """Run ``tasks`` not yet in ``records["runs"]``; save ``records`` to ``out`` after each
+    run (``classes``: each condition's negatives' hazard classes)."""
+    runs = records["runs"]
     todo = [t for t in tasks if _run_id(t.key.method, t.config.preset, t.key.modalities,
-                                        t.seed) not in records]
+                                        t.seed) not in runs]
     print(f"{len(tasks) - len(todo)} runs already in {out}; {len(todo)} to do "
           f"({jobs} jobs x {threads} threads)", flush=True)
     backend = make_backend("local", jobs=jobs, threads=threads)
@@ -91,8 +114,8 @@ def run_all(tasks: list[RunTask], jobs: int, threads: int, out: Path,
             for handle in backend.wait(list(pending), timeout=5.0):
                 task = pending.pop(handle)
                 rec = _record(task, backend.result(handle), classes)
-                records[_run_id(rec["method"], rec["preset"], rec["modalities"],
-                                rec["seed"])] = rec
+                runs[_run_id(rec["method"], rec["preset"], rec["modalities"],
+                             rec["seed"])] = rec
                 with atomic_file(out) as tmp:
                     tmp.write_text(json.dumps(records, indent=1) + "\n", encoding="utf-8")
                 mean = statistics.fmean(r["auroc"] for r in rec["results"].values())
@@ -198,10 +221,10 @@ def main() -> None:
              for method in parse_methods(args.methods)
              for preset in args.presets.split(",") for i, seed in enumerate(seeds)]
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    records = json.loads(args.out.read_text()) if args.out.is_file() else {}
+    records = earlier_runs(args.out, data_identity(root))
     classes = {c: read_sample_hazards(root / c) for c in CONDITIONS}
     run_all(tasks, args.jobs, args.threads, args.out, records, classes)
-    wanted = [records[_run_id(t.key.method, t.config.preset, t.key.modalities, t.seed)]
+    wanted = [records["runs"][_run_id(t.key.method, t.config.preset, t.key.modalities, t.seed)]
               for t in tasks]
     manifest = json.loads((root / "manifest.json").read_text())
     print(f"\nvalidation set {root} (seed {manifest.get('seed')}); AUROC, traversable = "
