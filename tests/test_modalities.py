@@ -100,11 +100,18 @@ def _direct_fals(d: np.ndarray, R: np.ndarray, i: int, j: int, window: int = 15)
     r = window // 2
     apart = lambda a, b: (a > 0) & (b > 0) & ((a > 1.25 * b) | (b > 1.25 * a))  # noqa: E731
     jump = np.zeros(d.shape, bool)
-    for a, b in (((slice(None), slice(None, -1)), (slice(None), slice(1, None))),
-                 ((slice(None, -1), slice(None)), (slice(1, None), slice(None)))):
-        pair = apart(d[a], d[b])
-        jump[a] |= pair
-        jump[b] |= pair
+    for axis, step in ((0, 1), (0, -1), (1, 1), (1, -1)):
+        # the next valid depth in this direction, across up to r holes (0: none)
+        nxt = np.zeros_like(d)
+        for k in range(r, 0, -1):  # nearest last, so it wins
+            shifted = np.zeros_like(d)
+            src = [slice(None)] * 2
+            dst = [slice(None)] * 2
+            src[axis] = slice(k, None) if step > 0 else slice(None, -k)
+            dst[axis] = slice(None, -k) if step > 0 else slice(k, None)
+            shifted[tuple(dst)] = d[tuple(src)]
+            nxt = np.where(shifted > 0, shifted, nxt)
+        jump |= apart(d, nxt)
     rows, cols = slice(max(i - r, 0), i + r + 1), slice(max(j - r, 0), j + r + 1)
     vv, uu = np.nonzero(d[rows, cols] > 0)
     vv, uu = vv + rows.start, uu + cols.start
@@ -255,6 +262,21 @@ def test_valid_mask_excludes_depth_jump_edges():
     # The threshold is what removes them: with a huge max_jump the edge becomes "valid".
     _, valid_loose = fals_normals(depth, K, R, window=15, max_jump=10.0)
     assert valid_loose[rows][:, near].all()
+
+
+@pytest.mark.parametrize("band", [0, 1, 2, 4, 7])
+def test_a_depth_jump_is_seen_across_the_holes_between_its_surfaces(band: int):
+    """A stereo camera leaves 1-4 px without depth between the two surfaces of an occlusion
+    edge; windows spanning the edge must still be invalid (they gave blended normals up to
+    81 degrees off, marked valid), not only where the two surfaces touch."""
+    R = R_LINK_OPTICAL
+    depth = np.full((H, W), 3.0, np.float32)  # a wall at 3 m
+    depth[:, 300:548] = 1.5                   # a box face in front of it
+    depth[:, 300 - band:300] = 0.0             # the occlusion shadow
+    normals, valid = fals_normals(depth, K, R, window=15)
+    rows = slice(10, H - 10)
+    assert valid[rows].any()
+    assert angle_deg(normals[valid], (-1.0, 0.0, 0.0)).max() < 1e-3
 
 
 def test_yaw_does_not_change_g_or_n():

@@ -269,7 +269,9 @@ def fals_normals(depth: np.ndarray, K: np.ndarray, R_oc: np.ndarray,
     A normal is invalid (zero) where: the pixel's depth is invalid; fewer than
     ``min_valid_fraction`` of the window's pixels have depth (outside the image counts as
     missing); the valid pixels are nearly collinear; or the window contains a depth jump,
-    i.e. a pair of 4-neighbours with ``z_far > (1 + max_jump) z_near``. A per-pair ratio is
+    i.e. a pair of 4-neighbours with ``z_far > (1 + max_jump) z_near`` (neighbours across
+    up to ``window // 2`` missing pixels: the holes a stereo camera leaves between the two
+    surfaces of an occlusion edge must not hide it). A per-pair ratio is
     used, not the window's depth range, because a ground plane near the horizon legitimately
     spans a large depth range in one window (adjacent pixels on the ground differ by
     ~z / (fy h), ~5 % at 10 m for a camera 0.5 m high), and D435 noise on the ratio of two
@@ -332,24 +334,49 @@ def _apart(z1: float, z2: float, ratio: float) -> bool:
 
 
 @numba.njit(cache=True, nogil=True)
+def _next_valid(d: np.ndarray, y: int, x: int, dy: int, dx: int, reach: int) -> float:
+    """The depth of the first valid pixel from (y, x) in the direction (dy, dx), at most
+    ``reach`` pixels away; 0 if there is none (holes or the image's edge)."""
+    H, W = d.shape
+    for k in range(1, reach + 1):
+        yy, xx = y + k * dy, x + k * dx
+        if yy < 0 or yy >= H or xx < 0 or xx >= W:
+            return 0.0
+        if d[yy, xx] > 0.0:
+            return d[yy, xx]
+    return 0.0
+
+
+@numba.njit(cache=True, nogil=True)
 def _row_sums(d: np.ndarray, ratio: float, y: int, r: int, prefix: np.ndarray,
               out: np.ndarray) -> None:
     """out[j] = the (count, u, v, uu, uv, vv, w, uw, vw, jump) terms of row y summed over
     columns j-r..j+r (zero outside the image); u, v pixel coordinates centred on the image,
-    w = 1/z, jump = 1 where the pixel and one of its 4-neighbours lie apart. ``prefix``:
-    (W + 1, 10) scratch."""
+    w = 1/z, jump = 1 where the pixel and the next valid pixel left, right, up or down of it
+    (across up to r holes: a stereo camera's occlusion shadow lies between the two surfaces
+    of an edge) lie apart. ``prefix``: (W + 1, 10) scratch."""
     H, W = d.shape
     uc, vc = 0.5 * (W - 1), 0.5 * (H - 1)
     dv = y - vc
-    up, down = max(y - 1, 0), min(y + 1, H - 1)  # the row itself is never apart from itself
     prefix[0, :] = 0.0
     for x in range(W):
         z = d[y, x]
         if z > 0.0:
+            # the 4-neighbours, read directly where they are valid (the common case)
             left = d[y, x - 1] if x > 0 else 0.0
             right = d[y, x + 1] if x + 1 < W else 0.0
+            up = d[y - 1, x] if y > 0 else 0.0
+            down = d[y + 1, x] if y + 1 < H else 0.0
+            if left <= 0.0:
+                left = _next_valid(d, y, x, 0, -1, r)
+            if right <= 0.0:
+                right = _next_valid(d, y, x, 0, 1, r)
+            if up <= 0.0:
+                up = _next_valid(d, y, x, -1, 0, r)
+            if down <= 0.0:
+                down = _next_valid(d, y, x, 1, 0, r)
             jump = 1.0 if (_apart(z, left, ratio) | _apart(z, right, ratio)
-                           | _apart(z, d[up, x], ratio) | _apart(z, d[down, x], ratio)) else 0.0
+                           | _apart(z, up, ratio) | _apart(z, down, ratio)) else 0.0
             du, w = x - uc, 1.0 / z
             t = (1.0, du, dv, du * du, du * dv, dv * dv, w, w * du, w * dv, jump)
             for k in range(10):
